@@ -1,0 +1,67 @@
+"""The ``fusiondrive`` command line.
+
+The root app lives here; each subpackage adds its own commands through ``register(app)`` so a
+reader finds a command next to the code it drives.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import typer
+
+from fusiondrive.errors import UserError
+
+# pygame (MetaDrive's top-down renderer) prints ALSA errors on machines without sound.
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+
+app = typer.Typer(
+    name="fusiondrive",
+    help="Offline safe RL for autonomous driving: collect data, train FUSION and baselines, evaluate, report.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _register_commands() -> None:
+    from fusiondrive.algos import cli as algos_cli
+    from fusiondrive.data import cli as data_cli
+    from fusiondrive.eval import cli as eval_cli
+
+    data_cli.register(app)
+    algos_cli.register(app)
+    eval_cli.register(app)
+
+
+_register_commands()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the app, turning ``UserError`` into a one-line message and exit code 2."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return err.exit_code
+    except typer.Exit as exit_:
+        return exit_.exit_code
+    except typer.Abort:
+        print("aborted", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # click's usage errors come through here
+        import click
+
+        if isinstance(err, click.ClickException):
+            err.show()
+            return err.exit_code
+        raise
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

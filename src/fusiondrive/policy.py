@@ -1,0 +1,41 @@
+"""The one policy interface every evaluator drives.
+
+FUSION, every baseline and the IDM experts act through ``Policy``, so the evaluator has one
+code path for all of them. Observations and actions are batched over ``B`` environments that
+start their episodes together (``reset``); a policy keeps whatever context it needs.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+
+class Policy(abc.ABC):
+    """Acts in ``B`` environments at once.
+
+    Call order per episode: ``reset``, then per step ``act`` -> env.step -> ``observe``.
+    """
+
+    @abc.abstractmethod
+    def reset(
+        self,
+        batch_size: int = 1,
+        *,
+        target_return: float | None = None,
+        cost_budget: float | None = None,
+        envs: Sequence[Any] | None = None,
+    ) -> None:
+        """Start new episodes. ``target_return``/``cost_budget`` condition return-conditioned
+        policies (``None`` = the policy's documented default); ``envs`` is only read by
+        privileged policies such as the IDM expert."""
+
+    @abc.abstractmethod
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Map batched observations ``{modality: [B, ...]}`` to actions ``[B, 2]`` in [-1, 1]."""
+
+    def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:  # noqa: B027 - optional hook
+        """Receive the reward and cost ``[B]`` of the step just taken (default: ignore)."""
