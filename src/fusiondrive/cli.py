@@ -18,7 +18,7 @@ os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
 app = typer.Typer(
     name="fusiondrive",
-    help="Offline safe RL for autonomous driving: collect data, train FUSION and baselines, evaluate, report.",
+    help="Offline safe RL for driving: collect data, train FUSION and baselines, evaluate, report.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,

@@ -1,1 +1,1 @@
-"""fusiondrive.algos"""
+"""fusiondrive.algos: FUSION, its ablations and the baselines behind one interface."""

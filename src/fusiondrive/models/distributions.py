@@ -1,0 +1,76 @@
+"""Action and prediction distributions shared by FUSION and the baselines.
+
+Actions live in [-1, 1]; policies are tanh-squashed diagonal Gaussians. Their log-probability
+needs the change-of-variables term ``-sum log(1 - tanh(u)^2)``, which public implementations
+often drop or compute unstably; it is written once here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+LOG_STD_MIN = -5.0
+LOG_STD_MAX = 2.0
+_LOG_2PI = math.log(2.0 * math.pi)
+# atanh is infinite at +-1; data actions are clipped to [-1, 1], so pull them just inside.
+_ATANH_EPS = 1e-6
+
+
+def clamp_log_std(log_std: torch.Tensor) -> torch.Tensor:
+    """Soft-clamp a raw log-std into [LOG_STD_MIN, LOG_STD_MAX] (tanh keeps gradients alive)."""
+    return LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1.0)
+
+
+def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """Log density of a diagonal Gaussian, summed over the last dimension."""
+    z = (value - mean) * torch.exp(-log_std)
+    return (-0.5 * z.pow(2) - log_std - 0.5 * _LOG_2PI).sum(-1)
+
+
+def gaussian_nll(mean: torch.Tensor, log_std: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """Negative log-likelihood of ``value`` under a diagonal Gaussian, summed over the last dim."""
+    return -gaussian_log_prob(mean, log_std, value)
+
+
+def _log_one_minus_tanh_sq(pre_tanh: torch.Tensor) -> torch.Tensor:
+    # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), exact and stable for large |u|.
+    return 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+
+
+class TanhGaussian:
+    """``a = tanh(u)``, ``u ~ N(mean, exp(log_std)^2)`` per action dimension."""
+
+    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor):
+        self.mean = mean
+        self.log_std = log_std
+
+    @property
+    def std(self) -> torch.Tensor:
+        return self.log_std.exp()
+
+    def rsample(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterized sample; returns ``(action, pre_tanh)``."""
+        pre_tanh = self.mean + self.std * torch.randn_like(self.mean)
+        return torch.tanh(pre_tanh), pre_tanh
+
+    def sample_with_log_prob(self) -> tuple[torch.Tensor, torch.Tensor]:
+        action, pre_tanh = self.rsample()
+        return action, self.log_prob(action, pre_tanh=pre_tanh)
+
+    def log_prob(self, action: torch.Tensor, pre_tanh: torch.Tensor | None = None) -> torch.Tensor:
+        """Log-density of a squashed action, summed over action dims.
+
+        Pass ``pre_tanh`` when the action was sampled here (exact); otherwise it is recovered
+        with atanh of the action pulled just inside (-1, 1).
+        """
+        if pre_tanh is None:
+            clipped = action.clamp(-1.0 + _ATANH_EPS, 1.0 - _ATANH_EPS)
+            pre_tanh = torch.atanh(clipped)
+        return gaussian_log_prob(self.mean, self.log_std, pre_tanh) - _log_one_minus_tanh_sq(pre_tanh).sum(-1)
+
+    def mode(self) -> torch.Tensor:
+        """Deterministic action used at evaluation: ``tanh(mean)``."""
+        return torch.tanh(self.mean)
