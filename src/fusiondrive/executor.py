@@ -1,0 +1,309 @@
+"""Run independent tasks on a pool of long-lived workers: local processes or Ray actors.
+
+Collection and evaluation both use this. Each worker runs ``init_fn()`` once (building one
+simulator is expensive, and MetaDrive allows one engine per process) and then runs tasks
+``task_fn(state, task)`` one after another. A worker that dies mid-task (segfault, OOM kill,
+``os._exit``) is replaced and the task re-run with the same inputs, at most ``max_retries``
+times; each retry is logged and recorded in ``TaskRun.retries``. An ordinary Python exception
+inside a task is a bug, not a crash: it is re-raised in the caller with the worker's traceback.
+
+The local backend does not use ``multiprocessing.Pool`` because a pool hides which task a
+dead worker held (and hangs on it). Here the parent hands each worker one task at a time over
+its own pipe, so it always knows what a dead worker was doing.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+from fusiondrive.errors import UserError
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("local", "ray")
+RAY_EXTRA_HINT = "install the 'ray' extra: pip install 'fusiondrive[ray]'"
+
+
+@dataclass
+class ExecutorConfig:
+    backend: str = "local"  # "local" (spawn process pool) | "ray"
+    workers: int = 1
+    address: str | None = None  # Ray cluster address; None starts/joins a local Ray
+    max_retries: int = 2  # a task whose worker died is re-run (same inputs) this often
+    cpus_per_worker: float = 1.0  # Ray resource request per actor (one simulator per CPU)
+
+    def validate(self) -> None:
+        if self.backend not in BACKENDS:
+            raise UserError(f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise UserError(f"workers must be a positive integer, got {self.workers!r}")
+        if self.max_retries < 0:
+            raise UserError(f"max_retries must be >= 0, got {self.max_retries!r}")
+        if self.address is not None and self.backend != "ray":
+            raise UserError("an address is only used by the Ray backend; add --backend ray or drop --address")
+
+
+@dataclass(frozen=True)
+class RetryRecord:
+    task_index: int
+    attempt: int  # the attempt that failed, 1 = first try
+    reason: str
+
+
+class WorkerCrashError(RuntimeError):
+    """A task killed its worker more often than ``max_retries`` allows."""
+
+
+class TaskError(RuntimeError):
+    """``init_fn`` or ``task_fn`` raised; carries the worker-side traceback."""
+
+
+@dataclass
+class TaskRun:
+    """The iterator ``run_tasks`` returns: yields ``(task_index, result)``; ``retries`` fills as it runs."""
+
+    _generator: Iterator[tuple[int, Any]]
+    retries: list[RetryRecord] = field(default_factory=list)
+
+    def __iter__(self) -> TaskRun:
+        return self
+
+    def __next__(self) -> tuple[int, Any]:
+        return next(self._generator)
+
+    def close(self) -> None:
+        """Stop all workers (also done when iteration ends or raises)."""
+        self._generator.close()  # type: ignore[attr-defined]
+
+    def __enter__(self) -> TaskRun:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def run_tasks(
+    init_fn: Callable[[], Any],
+    task_fn: Callable[[Any, Any], Any],
+    tasks: Iterable[Any],
+    config: ExecutorConfig | None = None,
+) -> TaskRun:
+    """Run ``task_fn(state, task)`` for every task; yield ``(task_index, result)`` as tasks finish."""
+    config = config or ExecutorConfig()
+    config.validate()
+    task_list = list(tasks)
+    retries: list[RetryRecord] = []
+    if config.backend == "ray":
+        ray = _import_ray()
+        generator = _run_ray(ray, init_fn, task_fn, task_list, config, retries)
+    else:
+        generator = _run_local(init_fn, task_fn, task_list, config, retries)
+    return TaskRun(generator, retries)
+
+
+def _record_retry(retries: list[RetryRecord], index: int, attempt: int, reason: str, max_retries: int) -> None:
+    if attempt > max_retries:
+        raise WorkerCrashError(
+            f"task {index} killed its worker {attempt} times (last: {reason}); giving up after "
+            f"max_retries={max_retries}"
+        )
+    retries.append(RetryRecord(index, attempt, reason))
+    log.warning("worker died running task %d (attempt %d: %s); re-running it", index, attempt, reason)
+
+
+# --------------------------------------------------------------------------------------------
+# local backend
+
+
+def _local_worker(conn: Connection, init_fn: Callable[[], Any], task_fn: Callable[[Any, Any], Any]) -> None:
+    try:
+        state = init_fn()
+    except BaseException:  # report any init failure to the parent instead of dying silently
+        conn.send(("init_error", -1, traceback.format_exc()))
+        return
+    conn.send(("ready", -1, None))
+    while True:
+        message = conn.recv()
+        if message is None:
+            return
+        index, task = message
+        try:
+            result = task_fn(state, task)
+        except BaseException:
+            conn.send(("task_error", index, traceback.format_exc()))
+            continue
+        conn.send(("result", index, result))
+
+
+class _LocalWorker:
+    def __init__(self, context: Any, init_fn: Callable, task_fn: Callable):
+        self.conn, child_conn = context.Pipe(duplex=True)
+        self.process = context.Process(target=_local_worker, args=(child_conn, init_fn, task_fn), daemon=True)
+        self.process.start()
+        child_conn.close()  # so the parent sees EOF when the child dies
+        self.task: tuple[int, Any] | None = None
+        self.ready = False
+
+    def stop(self) -> None:
+        if self.process.is_alive():
+            try:
+                self.conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+            self.process.join(timeout=5)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(timeout=5)
+        self.conn.close()
+
+
+def _run_local(
+    init_fn: Callable,
+    task_fn: Callable,
+    tasks: list[Any],
+    config: ExecutorConfig,
+    retries: list[RetryRecord],
+) -> Iterator[tuple[int, Any]]:
+    if not tasks:
+        return
+    context = mp.get_context("spawn")  # one simulator engine per process; fork would copy engine state
+    pending: deque[tuple[int, Any]] = deque(enumerate(tasks))
+    attempts = [0] * len(tasks)
+    remaining = len(tasks)
+    workers = [_LocalWorker(context, init_fn, task_fn) for _ in range(min(config.workers, len(tasks)))]
+
+    def assign(worker: _LocalWorker) -> None:
+        if pending and worker.ready and worker.task is None:
+            worker.task = pending.popleft()
+            worker.conn.send(worker.task)
+
+    try:
+        while remaining:
+            ready = wait([w.conn for w in workers] + [w.process.sentinel for w in workers])
+            for slot, worker in enumerate(list(workers)):
+                message = None
+                dead = False
+                if worker.conn in ready or worker.process.sentinel in ready:
+                    try:
+                        if worker.conn.poll():
+                            message = worker.conn.recv()
+                        elif not worker.process.is_alive():
+                            dead = True
+                    except (EOFError, OSError):
+                        dead = True
+                if dead:
+                    worker.process.join(timeout=5)
+                    reason = f"exit code {worker.process.exitcode}"
+                    if worker.task is None:
+                        if not worker.ready:
+                            raise WorkerCrashError(f"a worker died while starting up ({reason})")
+                    else:
+                        index, task = worker.task
+                        attempts[index] += 1
+                        _record_retry(retries, index, attempts[index], reason, config.max_retries)
+                        pending.appendleft((index, task))
+                    worker.stop()
+                    workers[slot] = _LocalWorker(context, init_fn, task_fn)
+                    continue
+                if message is None:
+                    continue
+                kind, index, payload = message
+                if kind == "ready":
+                    worker.ready = True
+                elif kind == "init_error":
+                    raise TaskError(f"worker initialisation failed:\n{payload}")
+                elif kind == "task_error":
+                    raise TaskError(f"task {index} raised:\n{payload}")
+                else:
+                    worker.task = None
+                    remaining -= 1
+                    yield index, payload
+                assign(worker)
+    finally:
+        for worker in workers:
+            worker.stop()
+
+
+# --------------------------------------------------------------------------------------------
+# Ray backend
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as err:
+        raise UserError(f"the Ray backend needs Ray, which is not installed; {RAY_EXTRA_HINT}") from err
+    return ray
+
+
+def _run_ray(
+    ray: Any,
+    init_fn: Callable,
+    task_fn: Callable,
+    tasks: list[Any],
+    config: ExecutorConfig,
+    retries: list[RetryRecord],
+) -> Iterator[tuple[int, Any]]:
+    if not tasks:
+        return
+    started_here = False
+    if not ray.is_initialized():
+        try:
+            ray.init(address=config.address, include_dashboard=False, log_to_driver=False)
+        except ConnectionError as err:
+            raise UserError(f"cannot reach the Ray cluster at {config.address!r}: {err}") from err
+        started_here = True
+
+    @ray.remote(num_cpus=config.cpus_per_worker, max_restarts=0)
+    class _Actor:
+        def __init__(self, init_fn_: Callable, task_fn_: Callable):
+            self.state = init_fn_()
+            self.task_fn = task_fn_
+
+        def run(self, task: Any) -> Any:
+            return self.task_fn(self.state, task)
+
+    pending: deque[tuple[int, Any]] = deque(enumerate(tasks))
+    attempts = [0] * len(tasks)
+    actors = [_Actor.remote(init_fn, task_fn) for _ in range(min(config.workers, len(tasks)))]
+    in_flight: dict[Any, tuple[int, Any, Any]] = {}  # ref -> (index, task, actor)
+    idle = list(actors)
+
+    try:
+        while pending or in_flight:
+            while pending and idle:
+                actor = idle.pop()
+                index, task = pending.popleft()
+                in_flight[actor.run.remote(task)] = (index, task, actor)
+            done, _ = ray.wait(list(in_flight), num_returns=1)
+            ref = done[0]
+            index, task, actor = in_flight.pop(ref)
+            try:
+                result = ray.get(ref)
+            except ray.exceptions.RayActorError as err:
+                attempts[index] += 1
+                _record_retry(retries, index, attempts[index], f"Ray actor died: {type(err).__name__}",
+                              config.max_retries)
+                pending.appendleft((index, task))
+                ray.kill(actor, no_restart=True)
+                idle.append(_Actor.remote(init_fn, task_fn))
+                continue
+            except ray.exceptions.RayTaskError as err:
+                raise TaskError(f"task {index} raised:\n{err}") from err
+            idle.append(actor)
+            yield index, result
+    finally:
+        for actor in actors + idle:
+            try:
+                ray.kill(actor, no_restart=True)
+            except Exception:  # an actor that already died cannot be killed again
+                pass
+        if started_here:
+            ray.shutdown()

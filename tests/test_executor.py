@@ -1,0 +1,133 @@
+"""The shared executor: results, crash retries, and local vs Ray equality."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusiondrive.errors import UserError
+from fusiondrive.executor import ExecutorConfig, TaskError, WorkerCrashError, run_tasks
+
+
+def init_offset() -> dict:
+    # Each worker's state: proves init_fn ran in the worker and its result reaches task_fn.
+    return {"offset": 1000, "pid": os.getpid()}
+
+
+def square_task(state: dict, task: int) -> tuple[int, float]:
+    rng = np.random.default_rng(task)  # a result fully determined by the task input
+    return task * task + state["offset"], float(rng.random())
+
+
+def pid_task(state: dict, task: int) -> int:
+    return state["pid"]
+
+
+def crash_once_task(state: dict, task: tuple[int, str]) -> int:
+    value, marker_dir = task
+    marker = Path(marker_dir) / f"attempted-{value}"
+    if value % 2 == 0 and not marker.exists():
+        marker.touch()
+        os._exit(13)  # simulate a simulator segfault on the first attempt only
+    return value * 10
+
+
+def always_crash_task(state: dict, task: int) -> int:
+    os._exit(7)
+
+
+def raising_task(state: dict, task: int) -> int:
+    raise ValueError(f"bad task {task}")
+
+
+def expected_square(task: int) -> tuple[int, float]:
+    return square_task({"offset": 1000}, task)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_local_results_complete_and_correct(workers: int) -> None:
+    tasks = list(range(7))
+    results = dict(run_tasks(init_offset, square_task, tasks, ExecutorConfig(workers=workers)))
+    assert sorted(results) == tasks
+    for task in tasks:
+        assert results[task] == expected_square(task)
+
+
+def test_two_workers_are_two_processes() -> None:
+    pids = {pid for _, pid in run_tasks(init_offset, pid_task, range(8), ExecutorConfig(workers=2))}
+    assert os.getpid() not in pids
+    assert 1 <= len(pids) <= 2
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_crashed_task_is_retried_with_same_inputs(tmp_path: Path, workers: int) -> None:
+    tasks = [(value, str(tmp_path)) for value in range(5)]
+    run = run_tasks(init_offset, crash_once_task, tasks, ExecutorConfig(workers=workers, max_retries=2))
+    results = dict(run)
+    assert results == {i: i * 10 for i in range(5)}
+    retried = sorted(record.task_index for record in run.retries)
+    assert retried == [0, 2, 4]  # the even tasks crashed once each
+    assert all(record.attempt == 1 and "13" in record.reason for record in run.retries)
+
+
+def test_retries_are_bounded() -> None:
+    with pytest.raises(WorkerCrashError, match="max_retries=1"):
+        list(run_tasks(init_offset, always_crash_task, [0], ExecutorConfig(max_retries=1)))
+
+
+def test_task_exception_is_reraised_with_traceback() -> None:
+    with pytest.raises(TaskError, match="bad task 3"):
+        list(run_tasks(init_offset, raising_task, [3], ExecutorConfig()))
+
+
+def test_bad_config_is_user_error() -> None:
+    with pytest.raises(UserError, match="unknown backend"):
+        run_tasks(init_offset, square_task, [1], ExecutorConfig(backend="spark"))
+    with pytest.raises(UserError, match="workers"):
+        run_tasks(init_offset, square_task, [1], ExecutorConfig(workers=0))
+
+
+def test_missing_ray_gives_install_hint(monkeypatch: pytest.MonkeyPatch) -> None:
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_ray(name: str, *args, **kwargs):
+        if name == "ray" or name.startswith("ray."):
+            raise ImportError("No module named 'ray'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    with pytest.raises(UserError, match=r"pip install 'fusiondrive\[ray\]'"):
+        run_tasks(init_offset, square_task, [1], ExecutorConfig(backend="ray"))
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray = pytest.importorskip("ray")
+    repo_root = str(Path(__file__).resolve().parents[1])
+    # Ray workers do not inherit the test's sys.path; they must import this module by name.
+    pythonpath = os.pathsep.join(p for p in [repo_root, os.environ.get("PYTHONPATH", "")] if p)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": pythonpath}})
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.ray
+def test_ray_matches_local(local_ray, tmp_path: Path) -> None:
+    tasks = list(range(6))
+    local = dict(run_tasks(init_offset, square_task, tasks, ExecutorConfig(workers=2)))
+    on_ray = dict(run_tasks(init_offset, square_task, tasks, ExecutorConfig(backend="ray", workers=2)))
+    assert on_ray == local
+
+
+@pytest.mark.ray
+def test_ray_retries_dead_actor(local_ray, tmp_path: Path) -> None:
+    tasks = [(value, str(tmp_path)) for value in range(3)]
+    run = run_tasks(init_offset, crash_once_task, tasks, ExecutorConfig(backend="ray", workers=2))
+    assert dict(run) == {0: 0, 1: 10, 2: 20}
+    assert sorted(record.task_index for record in run.retries) == [0, 2]
