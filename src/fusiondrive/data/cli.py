@@ -1,7 +1,104 @@
-"""Commands of this subpackage (filled in by its owner)."""
+"""``fusiondrive collect``, ``fusiondrive dataset info`` and ``fusiondrive dataset export``."""
+
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
 
 import typer
+
+from fusiondrive.errors import UserError
+
+
+def _split(value: str | None) -> list[str] | None:
+    return None if value is None else [part.strip() for part in value.split(",")]
+
+
+def collect_command(
+    preset: str = typer.Option(..., "--preset", help="smoke (seconds), quick (minutes, 2 cores) or paper"),
+    out: Path = typer.Option(..., "--out", help="dataset directory (created; re-run the same command to resume)"),
+    episodes: int | None = typer.Option(None, "--episodes", help="number of episodes (default: the preset's)"),
+    roads: str | None = typer.Option(None, "--roads", help="comma-separated roads, e.g. straight,roundabout"),
+    density: float | None = typer.Option(None, "--density", help="traffic density in (0, 1]"),
+    workers: int | None = typer.Option(None, "--workers", help="simulator processes (default: the preset's)"),
+    seed: int | None = typer.Option(None, "--seed", help="collection seed 0..9 (default 0)"),
+    bev: bool | None = typer.Option(None, "--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)"),
+    levels: str | None = typer.Option(None, "--levels", help="comma-separated driver levels (equal shares)"),
+    backend: str = typer.Option("local", "--backend", help="local (process pool) or ray"),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster address (with --backend ray)"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+) -> None:
+    """Collect a dataset with IDM drivers of mixed quality (parallel, deterministic, resumable)."""
+    from fusiondrive.data.collect import build_spec, collect, load_preset
+    from fusiondrive.executor import ExecutorConfig
+
+    spec = build_spec(preset, episodes=episodes, roads=_split(roads), density=density, seed=seed, bev=bev,
+                      levels=_split(levels))
+    workers = load_preset(preset).workers if workers is None else workers
+    executor = ExecutorConfig(backend=backend, workers=workers, address=address)
+    executor.validate()
+    command = ["fusiondrive", "collect", "--preset", preset, "--out", str(out)]
+    for flag, value in (("--episodes", episodes), ("--roads", roads), ("--density", density), ("--seed", seed),
+                        ("--levels", levels)):
+        if value is not None:
+            command += [flag, str(value)]
+    if bev is not None:
+        command.append("--bev" if bev else "--no-bev")
+    result = collect(spec, out, executor=executor, created_by=shlex.join(command), progress=not quiet)
+    manifest = result.manifest
+    if result.units_run == 0:
+        typer.echo(f"{out} already holds this complete dataset ({manifest['num_episodes']} episodes); nothing to do")
+    else:
+        resumed = f", resumed past {result.units_skipped} finished units" if result.units_skipped else ""
+        typer.echo(
+            f"wrote {manifest['num_episodes']} episodes / {manifest['num_steps']} steps to {out} "
+            f"({result.steps_per_second:.0f} steps/s{resumed}); inspect with: fusiondrive dataset info {out}"
+        )
+    for retry in result.retries:
+        typer.echo(f"note: unit {retry.task_index} was re-run after its worker died ({retry.reason})", err=True)
+
+
+dataset_app = typer.Typer(help="Inspect, validate and export datasets.", no_args_is_help=True)
+
+
+@dataset_app.command("info")
+def info_command(
+    directory: Path = typer.Argument(..., help="dataset directory"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary and validation as JSON"),
+) -> None:
+    """Validate a dataset fully and print per-road / per-driver-level statistics."""
+    from fusiondrive.data.info import format_summary, summarize, validate_dataset
+    from fusiondrive.data.sampler import OfflineDataset
+
+    problems = validate_dataset(directory)
+    summary = None
+    if not problems:
+        summary = summarize(OfflineDataset(directory))
+    if as_json:
+        typer.echo(json.dumps({"valid": not problems, "problems": problems, "summary": summary}, indent=2))
+    elif summary is not None:
+        typer.echo(format_summary(summary))
+        typer.echo("\nvalidation: OK (schema, shapes, dtypes, NaN/inf, episode index, checksums of every shard)")
+    if problems:
+        more = f" (and {len(problems) - 1} more problems; see --json)" if len(problems) > 1 else ""
+        raise UserError(f"dataset {directory} is invalid: {problems[0]}{more}; re-collect it")
+
+
+@dataset_app.command("export")
+def export_command(
+    directory: Path = typer.Argument(..., help="dataset directory"),
+    fmt: str = typer.Option(..., "--format", help="dsrl (one flat HDF5 file) or minari"),
+    out: Path = typer.Option(..., "--out", help="output file (dsrl) or directory (minari); must not exist"),
+) -> None:
+    """Export a dataset as a flat D4RL/DSRL HDF5 file or a Minari dataset."""
+    from fusiondrive.data.export import export_dataset
+
+    path = export_dataset(directory, fmt, out)
+    typer.echo(f"exported {directory} as {fmt} to {path}")
 
 
 def register(app: typer.Typer) -> None:
     """Add this subpackage's commands to the root app."""
+    app.command("collect")(collect_command)
+    app.add_typer(dataset_app, name="dataset")

@@ -26,7 +26,7 @@ ROAD_BLOCKS = {
 # A multi-block route joins road names with "+", e.g. "straight+roundabout" -> blocks "SO".
 ROUTE_SEPARATOR = "+"
 MODALITIES = ("state", "lidar", "bev")
-TRAFFIC_MODES = ("respawn", "hybrid", "trigger")
+TRAFFIC_MODES = ("continuous", "trigger")
 # MetaDrive's traffic_density is the probability that a spawn slot holds a vehicle.
 MIN_TRAFFIC_DENSITY = 0.0  # exclusive: an empty road is not a traffic context
 MAX_TRAFFIC_DENSITY = 1.0
@@ -120,7 +120,7 @@ class EnvConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     cost: CostConfig = field(default_factory=CostConfig)
     # --- MetaDrive behaviours set on purpose (docs/env.md, "MetaDrive behaviours") ---
-    traffic_mode: str = "respawn"
+    traffic_mode: str = "continuous"
     accident_prob: float = 0.0
     crash_object_done: bool = True
     continuous_line_is_out_of_road: bool = True
@@ -142,7 +142,8 @@ class EnvConfig:
         density = _finite("traffic_density", self.traffic_density)
         if not MIN_TRAFFIC_DENSITY < density <= MAX_TRAFFIC_DENSITY:
             raise UserError(
-                f"traffic_density must be in ({MIN_TRAFFIC_DENSITY}, {MAX_TRAFFIC_DENSITY}], got {density!r}; "
+                f"traffic_density must be in ({MIN_TRAFFIC_DENSITY}, {MAX_TRAFFIC_DENSITY}], "
+                f"got {density!r}; "
                 "it is the probability that a spawn slot holds a vehicle (0.15 is typical)"
             )
         if self.traffic_style not in TRAFFIC_STYLES:
@@ -165,7 +166,11 @@ class EnvConfig:
             raise UserError(f"accident_prob must be in [0, 1], got {accident_prob!r}")
         if not 2.0 <= _finite("lane_width", self.lane_width) <= 6.0:
             raise UserError(f"lane_width must be in [2, 6] metres, got {self.lane_width!r}")
-        if isinstance(self.lane_num, bool) or not isinstance(self.lane_num, int) or not 1 <= self.lane_num <= 4:
+        if (
+            isinstance(self.lane_num, bool)
+            or not isinstance(self.lane_num, int)
+            or not 1 <= self.lane_num <= 4
+        ):
             raise UserError(f"lane_num must be an integer in [1, 4], got {self.lane_num!r}")
 
     def road_for_seed(self, seed: int) -> str:

@@ -1,7 +1,101 @@
-"""Commands of this subpackage (filled in by its owner)."""
+"""Commands of the evaluation subpackage: ``evaluate``, ``report`` and ``demo``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
 
 import typer
 
 
 def register(app: typer.Typer) -> None:
     """Add this subpackage's commands to the root app."""
+
+    @app.command("evaluate")
+    def evaluate_command(
+        target: Annotated[
+            str, typer.Argument(help="A training run directory, or expert:<level> (needs --data).")
+        ],
+        setting: Annotated[
+            str,
+            typer.Option(
+                help="policy-mismatch (the dataset's contexts) or dynamics-mismatch (1.5x traffic)."
+            ),
+        ] = "policy-mismatch",
+        episodes: Annotated[
+            int, typer.Option(help="Episodes to run; every one runs to its end and is counted.")
+        ] = 60,
+        start_seed: Annotated[
+            int, typer.Option(help="First scenario seed; seeds start..start+N-1 must be new to the dataset.")
+        ] = 100_000,
+        roads: Annotated[
+            str | None, typer.Option(help="Comma-separated roads (default: the dataset's).")
+        ] = None,
+        workers: Annotated[int, typer.Option(help="Simulator processes (one MetaDrive each).")] = 1,
+        backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
+        address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
+        target_return: Annotated[
+            float | None, typer.Option(help="Return-to-go target R0 for return-conditioned policies.")
+        ] = None,
+        cost_budget: Annotated[float | None, typer.Option(help="Cost-to-go budget C0 (episodic).")] = None,
+        data: Annotated[
+            str | None, typer.Option(help="Dataset directory: contexts and seeds for an expert target.")
+        ] = None,
+        out: Annotated[
+            Path | None, typer.Option(help="Output JSON (default: RUN/eval/<setting>_seed<S>_n<N>.json).")
+        ] = None,
+        allow_seed_overlap: Annotated[
+            bool, typer.Option(help="Evaluate on dataset seeds anyway (recorded in the output).")
+        ] = False,
+        record_frames: Annotated[
+            bool, typer.Option(help="Keep BEV frames of one episode per road for the report's case study.")
+        ] = False,
+    ) -> None:
+        """Evaluate a trained run or the IDM expert online, on new scenario seeds."""
+        from fusiondrive.eval.evaluate import evaluate
+
+        evaluate(
+            target,
+            setting,
+            episodes,
+            start_seed,
+            roads=roads,
+            workers=workers,
+            backend=backend,
+            target_return=target_return,
+            cost_budget=cost_budget,
+            out=out,
+            address=address,
+            data=data,
+            allow_seed_overlap=allow_seed_overlap,
+            record_frames=record_frames,
+        )
+
+    @app.command("report")
+    def report_command(
+        inputs: Annotated[
+            list[str],
+            typer.Argument(help="Evaluation JSON files, run directories, or directories holding them."),
+        ],
+        out: Annotated[Path, typer.Option(help="Report directory (index.md, tables, figures).")] = Path(
+            "report"
+        ),
+        attention_windows: Annotated[
+            int, typer.Option(help="Dataset windows averaged per attention map.")
+        ] = 30,
+    ) -> None:
+        """Tables I and II, radar, attention maps, learning curves and case study from evaluations."""
+        from fusiondrive.eval.report import build_report
+
+        index = build_report(inputs, out, attention_windows=attention_windows)
+        print(f"report: {index}")
+
+    @app.command("demo")
+    def demo_command(
+        out: Annotated[Path, typer.Option(help="Directory for every stage's output.")] = Path("demo"),
+        workers: Annotated[int, typer.Option(help="Simulator processes for collection and evaluation.")] = 2,
+    ) -> None:
+        """The whole quick pipeline: collect -> train FUSION -> evaluate both settings -> report."""
+        from fusiondrive.eval.demo import run_demo
+
+        run_demo(out, workers=workers)

@@ -17,7 +17,7 @@ from fusiondrive.errors import UserError
 from fusiondrive.policy import Policy
 
 EXPERT_PREFIX = "expert:"
-# The generator seed that fixes each level's driver spec; part of what "expert:<level>" means.
+# Fixes each level's driver spec and the driver's noise seed; part of what "expert:<level>" means.
 EXPERT_SPEC_SEED = 0
 
 
@@ -46,15 +46,6 @@ def expert_spec(level: str) -> Any:
     return sample_driver(level, np.random.default_rng(EXPERT_SPEC_SEED))
 
 
-def _episode_seed(env: Any) -> int:
-    # The scenario seed makes the driver's own action noise reproducible per episode.
-    for attribute in ("current_seed", "seed_value", "scenario_seed"):
-        value = getattr(env, attribute, None)
-        if isinstance(value, (int, np.integer)):
-            return int(value)
-    return 0
-
-
 class ExpertPolicy(Policy):
     """Drives each env with an ``IDMDriver`` of the level's fixed spec."""
 
@@ -64,6 +55,15 @@ class ExpertPolicy(Policy):
         self._envs: list[Any] = []
         self._drivers: list[Any] = []
 
+    def _driver(self, index: int) -> Any:
+        from fusiondrive.envs import IDMDriver
+
+        # IDMDriver seeds its action noise from (this seed, the env's scenario seed) on each
+        # reset, so an episode is reproducible wherever it runs.
+        while len(self._drivers) <= index:
+            self._drivers.append(IDMDriver(self.spec, EXPERT_SPEC_SEED))
+        return self._drivers[index]
+
     def reset(
         self,
         batch_size: int = 1,
@@ -72,20 +72,20 @@ class ExpertPolicy(Policy):
         cost_budget: float | None = None,
         envs: Sequence[Any] | None = None,
     ) -> None:
-        from fusiondrive.envs import IDMDriver
-
         if envs is None or len(envs) != batch_size:
-            raise ValueError("the IDM expert drives from the simulator: pass one env per batch entry as envs=")
+            raise ValueError(
+                "the IDM expert drives from the simulator: pass one env per batch entry as envs="
+            )
         self._envs = list(envs)
-        self._drivers = []
-        for env in self._envs:
-            driver = IDMDriver(self.spec, _episode_seed(env))
-            driver.reset(env)
-            self._drivers.append(driver)
+        for index, env in enumerate(self._envs):
+            self._driver(index).reset(env)
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.stack(
-            [np.asarray(driver.act(env), dtype=np.float32) for driver, env in zip(self._drivers, self._envs)]
+            [
+                np.asarray(driver.act(env), dtype=np.float32)
+                for driver, env in zip(self._drivers, self._envs, strict=True)
+            ]
         )
 
 

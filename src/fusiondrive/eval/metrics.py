@@ -128,7 +128,14 @@ def combine_seeds(per_seed_records: Sequence[Sequence[EpisodeRecord]], horizon: 
     if len(per_seed) == 1:
         out["std_over"] = "episodes"
         overall = _overall(pooled)
-        for name in ("reward", "cost", "success_rate", "cost_collision", "cost_out_of_road", "cost_overspeed"):
+        for name in (
+            "reward",
+            "cost",
+            "success_rate",
+            "cost_collision",
+            "cost_out_of_road",
+            "cost_overspeed",
+        ):
             out[name] = overall[name]
     else:
         out["std_over"] = "training seeds"

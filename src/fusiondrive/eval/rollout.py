@@ -35,6 +35,9 @@ class EpisodeTask:
     target_return: float | None = None
     cost_budget: float | None = None
     record_frames: bool = False
+    # Observation keys the policy sees; None = all. Recording frames may add a BEV the policy
+    # was not trained on, and the policy must not see it.
+    policy_modalities: tuple[str, ...] | None = None
 
 
 @dataclass
@@ -79,8 +82,8 @@ def init_worker(env_factory: Callable[[], Any], policy_factory: Callable[[], Pol
     return WorkerState(env=env_factory(), policy=policy_factory())
 
 
-def _batch(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {key: np.asarray(value)[None] for key, value in obs.items()}
+def _batch(obs: dict[str, np.ndarray], keys: tuple[str, ...] | None) -> dict[str, np.ndarray]:
+    return {key: np.asarray(value)[None] for key, value in obs.items() if keys is None or key in keys}
 
 
 def run_episode(state: WorkerState, task: EpisodeTask) -> EpisodeOutcome:
@@ -104,7 +107,7 @@ def run_episode(state: WorkerState, task: EpisodeTask) -> EpisodeOutcome:
             frames["cost"].append(totals["cost"])
             frames["speed_kph"].append(float(info.get("speed_kph", 0.0)))
         start = time.perf_counter()
-        action = policy.act(_batch(obs))
+        action = policy.act(_batch(obs, task.policy_modalities))
         middle = time.perf_counter()
         obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32)[0])
         env_seconds += time.perf_counter() - middle
@@ -121,7 +124,8 @@ def run_episode(state: WorkerState, task: EpisodeTask) -> EpisodeOutcome:
         out_of_road = out_of_road or bool(info["out_of_road"])
         if length > task.horizon + HORIZON_SLACK:
             raise RuntimeError(
-                f"episode seed={task.seed} road={task.road} ran {length} steps past its horizon {task.horizon}"
+                f"episode seed={task.seed} road={task.road} ran {length} steps, "
+                f"past its horizon {task.horizon}"
             )
     record = EpisodeRecord(
         seed=task.seed,
@@ -162,7 +166,12 @@ def run_episodes(
             if progress is not None:
                 progress(done, len(tasks))
         retry_log = [
-            {"episode_index": r.task_index, "seed": tasks[r.task_index].seed, "attempt": r.attempt, "reason": r.reason}
+            {
+                "episode_index": r.task_index,
+                "seed": tasks[r.task_index].seed,
+                "attempt": r.attempt,
+                "reason": r.reason,
+            }
             for r in task_run.retries
         ]
     wall = time.perf_counter() - start

@@ -1,0 +1,191 @@
+"""BCQ-Lag: batch-constrained Q-learning (Fujimoto et al., 2019) with a cost critic and a PID
+Lagrange multiplier on the cost constraint.
+
+Per update, on a batch of transitions ``(s, a, r, c, s', d)``:
+
+1. Behaviour VAE: ``L_vae = |a - dec(s, z)|^2 + w_kl KL(q(z|s,a) || N(0, I))``.
+2. Critics. At ``s'`` draw ``n`` actions from the VAE and perturb them with the target actor;
+   score each with the clipped double-Q mix ``mix * min + (1 - mix) * max`` of the target reward
+   critics and the pessimistic (max) target cost critic; take the candidate maximizing
+   ``Q_r - lambda Q_c``. Targets: ``y_r = r + gamma (1 - d) Q_r'``, ``y_c = c + gamma (1 - d) Q_c'``
+   (the ``(1 - d)`` matters for the cost too: a crash ends the episode, nothing is owed after).
+   ``L_critic = sum_i (Q_r,i - y_r)^2 + sum_j (Q_c,j - y_c)^2``.
+3. Actor (perturbation model ``xi``): ``L_actor = -Q_r,1(s, a~) + lambda Q_c,1(s, a~)`` with
+   ``a~ = a_vae + phi tanh(xi(s, a_vae))``.
+4. ``lambda <- PID(mean Q_c(s, a~) - threshold)``, threshold from ``per_step_cost_threshold``.
+
+Acting (deterministic): decode ``n`` candidates at fixed latents, perturb, pick the best
+``Q_r,1 - lambda Q_c,1``.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from fusiondrive.algos.base import Algorithm, DataSpec
+from fusiondrive.algos.nets import (
+    VAE,
+    FeedForwardPolicy,
+    ObsEncoder,
+    PerturbationActor,
+    PIDLagrangian,
+    QEnsemble,
+    SafeQConfig,
+    cost_threshold,
+    load_module_state,
+    module_state,
+    soft_update,
+    transition_tensors,
+)
+from fusiondrive.algos.registry import register
+from fusiondrive.models.optim import adamw
+from fusiondrive.policy import Policy
+
+
+@dataclass
+class BCQLagConfig(SafeQConfig):
+    num_candidates: int = 10  # VAE actions scored per state, in the backup and when acting
+    perturbation: float = 0.05  # phi: how far (in action units) the actor may move a VAE action
+    double_q_mix: float = 0.75  # weight of min(Q1, Q2) in the clipped double-Q target
+
+
+@register("bcq-lag")
+class BCQLag(Algorithm):
+    name = "bcq-lag"
+    description = "BCQ (VAE + perturbation actor + twin critics) with a cost critic and PID Lagrangian"
+    config_cls = BCQLagConfig
+    sampler_kind = "transition"
+
+    def __init__(self, config: BCQLagConfig, spec: DataSpec, device="cpu"):
+        super().__init__(config, spec, device)
+        c = config
+        self.threshold = cost_threshold(spec, c.gamma)
+        self.encoder = ObsEncoder(spec, c.modalities, c.bev_features).to(self.device)
+        dim, act = self.encoder.out_dim, spec.action_dim
+        self.vae = VAE(dim, act, c.vae_latent_dim, c.hidden).to(self.device)
+        self.actor = PerturbationActor(dim, act, c.hidden, c.perturbation).to(self.device)
+        self.reward_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
+        self.cost_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
+        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
+        # The encoder (parameter-free unless BEV is used) learns from the critics' TD errors.
+        critic_params = [*self.reward_critic.parameters(), *self.cost_critic.parameters(), *self.encoder.parameters()]
+        self.optimizers = {
+            "vae": adamw(self.vae.parameters(), c.vae_lr),
+            "actor": adamw(self.actor.parameters(), c.actor_lr),
+            "critic": adamw(critic_params, c.critic_lr),
+        }
+        self.lagrangian = PIDLagrangian(
+            self.threshold, c.pid_kp, c.pid_ki, c.pid_kd, max_value=c.lagrangian_max
+        )
+        # Fixed latents make acting deterministic while still scoring several VAE modes.
+        generator = torch.Generator().manual_seed(0)
+        latents = torch.randn(c.num_candidates, c.vae_latent_dim, generator=generator)
+        self.act_latents = latents.clamp(-VAE.LATENT_CLIP, VAE.LATENT_CLIP).to(self.device)
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        return {
+            "encoder": self.encoder,
+            "vae": self.vae,
+            "actor": self.actor,
+            "reward_critic": self.reward_critic,
+            "cost_critic": self.cost_critic,
+            "actor_target": self.actor_target,
+            "reward_critic_target": self.reward_critic_target,
+            "cost_critic_target": self.cost_critic_target,
+        }
+
+    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+        c = self.config
+        b = transition_tensors(batch, c.modalities, self.device)
+        lam = self.lagrangian.value
+        features = self.encoder(b["obs"])
+        with torch.no_grad():
+            next_features = self.encoder(b["next_obs"])
+
+        # 1. behaviour VAE
+        vae_loss, vae_metrics = self.vae.loss(features.detach(), b["actions"], c.vae_kl_weight)
+        self.optimizers["vae"].zero_grad(set_to_none=True)
+        vae_loss.backward()
+        self.optimizers["vae"].step()
+
+        # 2. reward and cost critics
+        with torch.no_grad():
+            batch_size, n = next_features.shape[0], c.num_candidates
+            repeated = next_features.repeat_interleave(n, dim=0)
+            candidates = self.actor_target(repeated, self.vae.decode(repeated))
+            q_r = self.reward_critic_target(repeated, candidates)
+            q_r = c.double_q_mix * q_r.min(0).values + (1 - c.double_q_mix) * q_r.max(0).values
+            q_c = self.cost_critic_target(repeated, candidates).max(0).values
+            q_r, q_c = q_r.view(batch_size, n), q_c.view(batch_size, n)
+            best = (q_r - lam * q_c).argmax(1, keepdim=True)
+            not_done = 1.0 - b["dones"]
+            target_r = b["rewards"] + c.gamma * not_done * q_r.gather(1, best).squeeze(1)
+            target_c = b["costs"] + c.gamma * not_done * q_c.gather(1, best).squeeze(1)
+        q_r_data = self.reward_critic(features, b["actions"])
+        q_c_data = self.cost_critic(features, b["actions"])
+        reward_critic_loss = sum(F.mse_loss(q, target_r) for q in q_r_data)
+        cost_critic_loss = sum(F.mse_loss(q, target_c) for q in q_c_data)
+        self.optimizers["critic"].zero_grad(set_to_none=True)
+        (reward_critic_loss + cost_critic_loss).backward()
+        self.optimizers["critic"].step()
+
+        # 3. perturbation actor on the Lagrangian
+        state = features.detach()
+        with torch.no_grad():
+            vae_actions = self.vae.decode(state)
+        actions = self.actor(state, vae_actions)
+        q_r_pi = self.reward_critic(state, actions)[0]
+        q_c_pi = self.cost_critic(state, actions)[0]
+        actor_loss = (-q_r_pi + lam * q_c_pi).mean()
+        self.optimizers["actor"].zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.optimizers["actor"].step()
+
+        # 4. multiplier from the policy's estimated cost
+        policy_cost = q_c_pi.detach().mean().item()
+        self.lagrangian.update(policy_cost)
+
+        soft_update(self.actor_target, self.actor, c.tau)
+        soft_update(self.reward_critic_target, self.reward_critic, c.tau)
+        soft_update(self.cost_critic_target, self.cost_critic, c.tau)
+        return {
+            "vae_loss": vae_loss.item(),
+            **vae_metrics,
+            "reward_critic_loss": reward_critic_loss.item(),
+            "cost_critic_loss": cost_critic_loss.item(),
+            "actor_loss": actor_loss.item(),
+            "q_reward": q_r_pi.mean().item(),
+            "q_cost": policy_cost,
+            "cost_threshold": self.threshold,
+            "lagrangian": self.lagrangian.value,
+        }
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Deterministic action: the best of the perturbed VAE candidates at fixed latents."""
+        features = self.encoder(obs)
+        batch_size, n = features.shape[0], self.act_latents.shape[0]
+        repeated = features.repeat_interleave(n, dim=0)
+        latents = self.act_latents.repeat(batch_size, 1)
+        candidates = self.actor(repeated, self.vae.decode(repeated, latents))
+        score = self.reward_critic(repeated, candidates)[0] - self.lagrangian.value * self.cost_critic(
+            repeated, candidates
+        )[0]
+        best = score.view(batch_size, n).argmax(1)
+        return candidates.view(batch_size, n, -1)[torch.arange(batch_size), best]
+
+    def policy(self) -> Policy:
+        return FeedForwardPolicy(self.act, self.config.modalities, self.device)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**module_state(self._modules(), self.optimizers), "lagrangian": self.lagrangian.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        load_module_state(state, self._modules(), self.optimizers)
+        self.lagrangian.load_state_dict(state["lagrangian"])

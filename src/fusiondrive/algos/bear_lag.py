@@ -1,0 +1,207 @@
+"""BEAR-Lag: bootstrapping error accumulation reduction (Kumar et al., 2019) with a cost critic
+and a PID Lagrange multiplier on the cost constraint.
+
+Per update, on a batch of transitions ``(s, a, r, c, s', d)``:
+
+1. Behaviour VAE (as in BCQ): reconstruction + ``w_kl`` KL.
+2. Critics. At ``s'`` sample ``n`` actions from the squashed-Gaussian actor, score them with the
+   clipped double-Q mix of the target reward critics and the pessimistic (max) target cost
+   critic, keep the one maximizing ``Q_r - lambda Q_c``; ``y = r + gamma (1 - d) Q'`` for the
+   reward and ``y_c = c + gamma (1 - d) Q_c'`` for the cost.
+3. Actor: ``L = -min_i Q_r,i(s, a_pi) + lambda Q_c(s, a_pi) + alpha (MMD(pi, beta) - eps)``
+   with ``a_pi`` a reparameterized tanh-Gaussian sample and MMD a Laplacian-kernel distance
+   between ``k`` actor samples and ``k`` VAE samples at the same state (the support constraint).
+4. Dual ``alpha``: gradient ascent on ``alpha (MMD - eps)`` (``log alpha`` clipped).
+5. ``lambda <- PID(mean Q_c(s, a_pi) - threshold)``.
+
+Acting (deterministic): ``tanh(mean)``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from fusiondrive.algos.base import Algorithm, DataSpec
+from fusiondrive.algos.nets import (
+    VAE,
+    FeedForwardPolicy,
+    GaussianActor,
+    ObsEncoder,
+    PIDLagrangian,
+    QEnsemble,
+    SafeQConfig,
+    cost_threshold,
+    load_module_state,
+    module_state,
+    soft_update,
+    transition_tensors,
+)
+from fusiondrive.algos.registry import register
+from fusiondrive.models.optim import adamw
+from fusiondrive.policy import Policy
+
+
+@dataclass
+class BEARLagConfig(SafeQConfig):
+    num_backup_samples: int = 10  # actor samples scored at s' in the critic backup
+    num_mmd_samples: int = 5  # actor and VAE samples per state in the MMD
+    mmd_sigma: float = 0.4  # Laplacian kernel width, in action units ([-1, 1] box)
+    mmd_epsilon: float = 0.05  # the support constraint MMD <= eps
+    init_log_alpha: float = 0.0
+    log_alpha_range: tuple[float, float] = (-5.0, 10.0)
+    alpha_lr: float = 1e-3
+    double_q_mix: float = 0.75
+
+
+def mmd_laplacian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor:
+    """MMD between sample sets ``x [B, n, A]`` and ``y [B, m, A]`` per state ``[B]``,
+    kernel ``exp(-|x - y|_1 / (2 sigma))``."""
+
+    def mean_kernel(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.exp(-(a.unsqueeze(2) - b.unsqueeze(1)).abs().sum(-1) / (2.0 * sigma)).mean((1, 2))
+
+    squared = mean_kernel(x, x) + mean_kernel(y, y) - 2.0 * mean_kernel(x, y)
+    return torch.sqrt(squared.clamp(min=0.0) + 1e-6)
+
+
+@register("bear-lag")
+class BEARLag(Algorithm):
+    name = "bear-lag"
+    description = "BEAR (MMD support constraint, squashed-Gaussian actor, dual alpha) with cost critic and PID Lagrangian"
+    config_cls = BEARLagConfig
+    sampler_kind = "transition"
+
+    def __init__(self, config: BEARLagConfig, spec: DataSpec, device="cpu"):
+        super().__init__(config, spec, device)
+        c = config
+        self.threshold = cost_threshold(spec, c.gamma)
+        self.encoder = ObsEncoder(spec, c.modalities, c.bev_features).to(self.device)
+        dim, act = self.encoder.out_dim, spec.action_dim
+        self.vae = VAE(dim, act, c.vae_latent_dim, c.hidden).to(self.device)
+        self.actor = GaussianActor(dim, act, c.hidden).to(self.device)
+        self.reward_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
+        self.cost_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
+        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
+        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
+        self.log_alpha = torch.tensor(float(c.init_log_alpha), device=self.device, requires_grad=True)
+        critic_params = [*self.reward_critic.parameters(), *self.cost_critic.parameters(), *self.encoder.parameters()]
+        self.optimizers = {
+            "vae": adamw(self.vae.parameters(), c.vae_lr),
+            "actor": adamw(self.actor.parameters(), c.actor_lr),
+            "critic": adamw(critic_params, c.critic_lr),
+            "alpha": torch.optim.Adam([self.log_alpha], lr=c.alpha_lr),
+        }
+        self.lagrangian = PIDLagrangian(self.threshold, c.pid_kp, c.pid_ki, c.pid_kd, max_value=c.lagrangian_max)
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        return {
+            "encoder": self.encoder,
+            "vae": self.vae,
+            "actor": self.actor,
+            "reward_critic": self.reward_critic,
+            "cost_critic": self.cost_critic,
+            "reward_critic_target": self.reward_critic_target,
+            "cost_critic_target": self.cost_critic_target,
+        }
+
+    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+        c = self.config
+        b = transition_tensors(batch, c.modalities, self.device)
+        lam = self.lagrangian.value
+        features = self.encoder(b["obs"])
+        with torch.no_grad():
+            next_features = self.encoder(b["next_obs"])
+
+        # 1. behaviour VAE
+        vae_loss, vae_metrics = self.vae.loss(features.detach(), b["actions"], c.vae_kl_weight)
+        self.optimizers["vae"].zero_grad(set_to_none=True)
+        vae_loss.backward()
+        self.optimizers["vae"].step()
+
+        # 2. critics
+        with torch.no_grad():
+            batch_size, n = next_features.shape[0], c.num_backup_samples
+            repeated = next_features.repeat_interleave(n, dim=0)
+            candidates, _ = self.actor(repeated).rsample()
+            q_r = self.reward_critic_target(repeated, candidates)
+            q_r = c.double_q_mix * q_r.min(0).values + (1 - c.double_q_mix) * q_r.max(0).values
+            q_c = self.cost_critic_target(repeated, candidates).max(0).values
+            q_r, q_c = q_r.view(batch_size, n), q_c.view(batch_size, n)
+            best = (q_r - lam * q_c).argmax(1, keepdim=True)
+            not_done = 1.0 - b["dones"]
+            target_r = b["rewards"] + c.gamma * not_done * q_r.gather(1, best).squeeze(1)
+            target_c = b["costs"] + c.gamma * not_done * q_c.gather(1, best).squeeze(1)
+        reward_critic_loss = sum(F.mse_loss(q, target_r) for q in self.reward_critic(features, b["actions"]))
+        cost_critic_loss = sum(F.mse_loss(q, target_c) for q in self.cost_critic(features, b["actions"]))
+        self.optimizers["critic"].zero_grad(set_to_none=True)
+        (reward_critic_loss + cost_critic_loss).backward()
+        self.optimizers["critic"].step()
+
+        # 3. actor: Lagrangian objective under the MMD support constraint
+        state = features.detach()
+        k = c.num_mmd_samples
+        state_k = state.repeat_interleave(k, dim=0)
+        with torch.no_grad():
+            behaviour = self.vae.decode(state_k).view(batch_size, k, -1)
+        policy_samples, _ = self.actor(state_k).rsample()
+        mmd = mmd_laplacian(policy_samples.view(batch_size, k, -1), behaviour, c.mmd_sigma)
+        actions = policy_samples.view(batch_size, k, -1)[:, 0]
+        q_r_pi = self.reward_critic(state, actions).min(0).values
+        q_c_pi = self.cost_critic(state, actions)[0]
+        alpha = self.log_alpha.exp().detach()
+        actor_loss = (-q_r_pi + lam * q_c_pi + alpha * (mmd - c.mmd_epsilon)).mean()
+        self.optimizers["actor"].zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.optimizers["actor"].step()
+
+        # 4. dual ascent on alpha: grows while the MMD exceeds eps
+        alpha_loss = -(self.log_alpha.exp() * (mmd.detach() - c.mmd_epsilon)).mean()
+        self.optimizers["alpha"].zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.optimizers["alpha"].step()
+        with torch.no_grad():
+            self.log_alpha.clamp_(*c.log_alpha_range)
+
+        # 5. multiplier
+        policy_cost = q_c_pi.detach().mean().item()
+        self.lagrangian.update(policy_cost)
+
+        soft_update(self.reward_critic_target, self.reward_critic, c.tau)
+        soft_update(self.cost_critic_target, self.cost_critic, c.tau)
+        return {
+            "vae_loss": vae_loss.item(),
+            **vae_metrics,
+            "reward_critic_loss": reward_critic_loss.item(),
+            "cost_critic_loss": cost_critic_loss.item(),
+            "actor_loss": actor_loss.item(),
+            "mmd": mmd.mean().item(),
+            "alpha": math.exp(self.log_alpha.item()),
+            "q_reward": q_r_pi.mean().item(),
+            "q_cost": policy_cost,
+            "cost_threshold": self.threshold,
+            "lagrangian": self.lagrangian.value,
+        }
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.actor(self.encoder(obs)).mode()
+
+    def policy(self) -> Policy:
+        return FeedForwardPolicy(self.act, self.config.modalities, self.device)
+
+    def state_dict(self) -> dict[str, Any]:
+        state = module_state(self._modules(), self.optimizers)
+        state["log_alpha"] = self.log_alpha.detach().clone()
+        state["lagrangian"] = self.lagrangian.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        load_module_state(state, self._modules(), self.optimizers)
+        self.lagrangian.load_state_dict(state["lagrangian"])

@@ -1,0 +1,172 @@
+"""CPQ: constraints penalized Q-learning (Xu et al., 2022).
+
+Out-of-distribution (OOD) actions are treated as unsafe: the cost critic is pushed up on them,
+and the reward backup and the actor only count value where the cost critic is within the
+threshold. Per update, on a batch ``(s, a, r, c, s', d)``:
+
+1. Behaviour VAE: reconstruction + ``w_kl`` KL. An action is OOD at ``s`` when its latent KL
+   ``KL(q(z|s,a) || N(0, I))`` exceeds ``ood_kl_factor`` times the batch's mean KL of the
+   dataset's own actions (a scale-free cut: data actions sit near 1x).
+2. Cost critic: ``(Q_c(s, a) - y_c)^2`` with ``y_c = c + gamma (1 - d) max_j Q_c,j'(s', a')``,
+   ``a' ~ pi(s')``, plus ``w_ood * relu(ood_cost - Q_c(s, a_pi))^2`` on OOD policy actions:
+   they are pushed up to at least ``ood_cost = ood_cost_factor * threshold`` (bounded so the
+   push cannot diverge).
+3. Reward critic: ``y_r = r + gamma (1 - d) min_i Q_r,i'(s', a') * 1[Q_c'(s', a') <= threshold]``.
+4. Actor (tanh-Gaussian): ``L = -min_i Q_r,i(s, a_pi) * 1[Q_c(s, a_pi) <= threshold]
+   + 1[Q_c(s, a_pi) > threshold] * max_j Q_c,j(s, a_pi) + w_ent log pi(a_pi | s)``
+   (tanh-corrected log-probability). The second term is ours: with the indicator alone an
+   action past the threshold gets no gradient at all, so an actor that starts (or drifts) into
+   an unsafe region stays there; descending Q_c there leads it back to the feasible set.
+
+Acting (deterministic): ``tanh(mean)``.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from fusiondrive.algos.base import Algorithm, DataSpec
+from fusiondrive.algos.nets import (
+    VAE,
+    FeedForwardPolicy,
+    GaussianActor,
+    ObsEncoder,
+    QEnsemble,
+    SafeQConfig,
+    cost_threshold,
+    load_module_state,
+    module_state,
+    soft_update,
+    transition_tensors,
+)
+from fusiondrive.algos.registry import register
+from fusiondrive.models.optim import adamw
+from fusiondrive.policy import Policy
+
+
+@dataclass
+class CPQConfig(SafeQConfig):
+    ood_kl_factor: float = 2.0  # OOD when the action's VAE KL exceeds this times the data's mean KL
+    ood_weight: float = 1.0  # weight of the OOD push-up term in the cost critic loss
+    ood_cost_factor: float = 2.0  # OOD actions are pushed up to this times the Q_c threshold
+    entropy_weight: float = 0.01  # w_ent: keeps the actor from collapsing before the critics settle
+
+
+@register("cpq")
+class CPQ(Algorithm):
+    name = "cpq"
+    description = "Constraints Penalized Q-learning: VAE OOD detection, cost critic pushed up on OOD, masked backup"
+    config_cls = CPQConfig
+    sampler_kind = "transition"
+
+    def __init__(self, config: CPQConfig, spec: DataSpec, device="cpu"):
+        super().__init__(config, spec, device)
+        c = config
+        self.threshold = cost_threshold(spec, c.gamma)
+        self.ood_cost = c.ood_cost_factor * self.threshold
+        self.encoder = ObsEncoder(spec, c.modalities, c.bev_features).to(self.device)
+        dim, act = self.encoder.out_dim, spec.action_dim
+        self.vae = VAE(dim, act, c.vae_latent_dim, c.hidden).to(self.device)
+        self.actor = GaussianActor(dim, act, c.hidden).to(self.device)
+        self.reward_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
+        self.cost_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
+        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
+        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
+        critic_params = [*self.reward_critic.parameters(), *self.cost_critic.parameters(), *self.encoder.parameters()]
+        self.optimizers = {
+            "vae": adamw(self.vae.parameters(), c.vae_lr),
+            "actor": adamw(self.actor.parameters(), c.actor_lr),
+            "critic": adamw(critic_params, c.critic_lr),
+        }
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        return {
+            "encoder": self.encoder,
+            "vae": self.vae,
+            "actor": self.actor,
+            "reward_critic": self.reward_critic,
+            "cost_critic": self.cost_critic,
+            "reward_critic_target": self.reward_critic_target,
+            "cost_critic_target": self.cost_critic_target,
+        }
+
+    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+        c = self.config
+        b = transition_tensors(batch, c.modalities, self.device)
+        features = self.encoder(b["obs"])
+        with torch.no_grad():
+            next_features = self.encoder(b["next_obs"])
+        state = features.detach()
+
+        # 1. behaviour VAE and the OOD test
+        vae_loss, vae_metrics = self.vae.loss(state, b["actions"], c.vae_kl_weight)
+        self.optimizers["vae"].zero_grad(set_to_none=True)
+        vae_loss.backward()
+        self.optimizers["vae"].step()
+        with torch.no_grad():
+            policy_actions, _ = self.actor(state).rsample()
+            data_kl = self.vae.kl(state, b["actions"]).mean()
+            ood = (self.vae.kl(state, policy_actions) > c.ood_kl_factor * data_kl).float()
+
+        # 2.-3. critics with the masked reward backup
+        with torch.no_grad():
+            next_actions, _ = self.actor(next_features).rsample()
+            next_q_c = self.cost_critic_target(next_features, next_actions).max(0).values
+            safe_next = (next_q_c <= self.threshold).float()
+            next_q_r = self.reward_critic_target(next_features, next_actions).min(0).values
+            not_done = 1.0 - b["dones"]
+            target_r = b["rewards"] + c.gamma * not_done * next_q_r * safe_next
+            target_c = b["costs"] + c.gamma * not_done * next_q_c
+        reward_critic_loss = sum(F.mse_loss(q, target_r) for q in self.reward_critic(features, b["actions"]))
+        cost_td_loss = sum(F.mse_loss(q, target_c) for q in self.cost_critic(features, b["actions"]))
+        q_c_ood = self.cost_critic(features, policy_actions)
+        ood_loss = (ood * F.relu(self.ood_cost - q_c_ood).pow(2)).sum(0).mean()
+        cost_critic_loss = cost_td_loss + c.ood_weight * ood_loss
+        self.optimizers["critic"].zero_grad(set_to_none=True)
+        (reward_critic_loss + cost_critic_loss).backward()
+        self.optimizers["critic"].step()
+
+        # 4. actor: reward value only where the cost critic allows it
+        dist = self.actor(state)
+        actions, log_prob = dist.sample_with_log_prob()
+        q_r_pi = self.reward_critic(state, actions).min(0).values
+        q_c_pi = self.cost_critic(state, actions).max(0).values
+        safe = (q_c_pi <= self.threshold).float().detach()
+        actor_loss = (-q_r_pi * safe + (1.0 - safe) * q_c_pi + c.entropy_weight * log_prob).mean()
+        self.optimizers["actor"].zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.optimizers["actor"].step()
+
+        soft_update(self.reward_critic_target, self.reward_critic, c.tau)
+        soft_update(self.cost_critic_target, self.cost_critic, c.tau)
+        return {
+            "vae_loss": vae_loss.item(),
+            **vae_metrics,
+            "reward_critic_loss": reward_critic_loss.item(),
+            "cost_critic_loss": cost_critic_loss.item(),
+            "cost_td_loss": cost_td_loss.item(),
+            "ood_loss": ood_loss.item(),
+            "ood_fraction": ood.mean().item(),
+            "actor_loss": actor_loss.item(),
+            "q_reward": q_r_pi.mean().item(),
+            "q_cost": q_c_pi.mean().item(),
+            "safe_fraction": safe.mean().item(),
+            "cost_threshold": self.threshold,
+        }
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.actor(self.encoder(obs)).mode()
+
+    def policy(self) -> Policy:
+        return FeedForwardPolicy(self.act, self.config.modalities, self.device)
+
+    def state_dict(self) -> dict[str, Any]:
+        return module_state(self._modules(), self.optimizers)
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        load_module_state(state, self._modules(), self.optimizers)

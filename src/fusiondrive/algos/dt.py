@@ -1,0 +1,29 @@
+"""A plain decision transformer (Chen et al. 2021) of the same size as FUSION.
+
+Same encoders and transformer as FUSION, reward-to-go/state/action tokens only, deterministic
+tanh action head with MSE, no world-model heads, no bisimulation, and the plain return-to-go
+decrement online. It is both a registered baseline and the reference of the throughput benchmark.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig
+from fusiondrive.algos.registry import register
+
+
+@dataclass
+class DTConfig(FusionConfig):
+    use_cost_token: bool = False
+    use_cewm: bool = False
+    use_cbl: bool = False
+    action_loss: str = "mse"
+    token_update: str = "dt"
+
+
+@register("dt")
+class DecisionTransformer(FusionAlgorithm):
+    name = "dt"
+    description = "Decision transformer (return-conditioned, MSE actions) of FUSION's size"
+    config_cls = DTConfig

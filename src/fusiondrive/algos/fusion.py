@@ -1,0 +1,441 @@
+"""FUSION: a safety-aware causal transformer trained with CEWM and CBL, and its online policy.
+
+docs/fusion.md explains the model, the losses and their defaults. In short, per timestep the
+tokens are ``C_t, R_t, s_t, a_t`` (cost-to-go, reward-to-go, encoded state, action):
+
+- the state-token output gives the policy ``p(a_t | ...)`` (tanh-squashed Gaussian);
+- the action-token output at ``t`` gives the reward and cost critics (``R_{t+1}``, ``C_{t+1}``)
+  and one diagonal-Gaussian dynamics head per state component (``s_{t+1}^i``);
+- ``L_traj = w_rtg L_rtg + w_ctg L_ctg + w_act L_act + w_dyn L_dyn`` (Gaussian NLLs), padding masked;
+- CBL (Algorithm 1): each valid step is paired with a random permutation of the minibatch's steps,
+  ``L_bisim = (||phi(s1) - sg(phi(s2))||_1 - d(s1, s2))^2``.
+
+Parameters split into two groups with one AdamW each: the state encoder phi and everything else
+(theta). One forward pass gives both losses; theta is stepped with grad L_traj, then phi with
+grad (L_traj + w_bisim L_bisim) -- Algorithm 2's alternation, each parameter stepped once.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from fusiondrive.algos.base import IMAGE_MODALITIES, AlgoConfig, Algorithm, DataSpec
+from fusiondrive.algos.registry import register
+from fusiondrive.errors import UserError
+from fusiondrive.models.distributions import gaussian_nll
+from fusiondrive.models.encoders import LIDAR_ENCODERS, EncoderConfig, StateEncoder
+from fusiondrive.models.heads import GaussianHead, PolicyHead, bisimulation_distance, bisimulation_loss
+from fusiondrive.models.normalize import ObsNormalizer
+from fusiondrive.models.optim import adamw, clip_and_step, set_lr, warmup_lr
+from fusiondrive.models.transformer import CausalTransformer, KVCache
+from fusiondrive.policy import Policy
+
+# The tanh-Gaussian density explodes at |a| = 1 (atanh -> inf); expert data hits the limits often
+# (full brake), so the likelihood is taken at actions pulled this far inside.
+ACTION_LIKELIHOOD_LIMIT = 0.999
+TOKEN_UPDATES = ("auto", "fusion", "dt")
+ACTION_LOSSES = ("nll", "mse")
+
+
+@dataclass
+class FusionConfig(AlgoConfig):
+    steps: int = 10_000
+    batch_size: int = 64
+    lr: float = 3e-4
+    modalities: tuple[str, ...] = ("state", "lidar")
+    # transformer
+    context_length: int = 20  # H, steps per window
+    embed_dim: int = 128
+    n_layers: int = 3
+    n_heads: int = 4
+    dropout: float = 0.1
+    # state encoder phi
+    feature_dim: int = 64
+    latent_dim: int = 64
+    encoder_hidden: int = 128
+    lidar_encoder: str = "conv"
+    # token scales: rtg/ctg tokens are the undiscounted suffix sums times these
+    reward_scale: float = 0.01
+    cost_scale: float = 1.0
+    # switches (ablations and the plain DT)
+    use_cost_token: bool = True
+    use_cewm: bool = True  # False: behaviour-cloning term only (fusion-no-cewm)
+    use_cbl: bool = True  # False: no bisimulation term (fusion-no-cbl)
+    action_loss: str = "nll"  # "nll": tanh-Gaussian NLL; "mse": deterministic DT head
+    # L_traj weights
+    w_act: float = 1.0
+    w_rtg: float = 1.0
+    w_ctg: float = 1.0
+    w_dyn: float = 1.0
+    # CBL
+    bisim_weight: float = 0.1
+    bisim_cost_weight: float = 1.0  # lambda
+    bisim_dynamics_weight: float = 0.99  # gamma
+    bisim_every: int = 1
+    # optimization
+    encoder_lr: float | None = None  # None: same as lr
+    weight_decay: float = 1e-4
+    warmup_steps: int = 1000
+    grad_clip: float = 0.25
+    # online policy (Algorithm 2)
+    token_update: str = "auto"  # "fusion": max/min with critics; "dt": plain decrement; auto: fusion iff CEWM
+    target_return: float | None = None  # R0 in reward units; None: the dataset's best episode return
+    cost_budget: float | None = None  # C0 in cost units; None: the cost limit kappa (1)
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.context_length >= 1, "context_length must be >= 1"),
+            (self.embed_dim % self.n_heads == 0, "embed_dim must be divisible by n_heads"),
+            (self.lidar_encoder in LIDAR_ENCODERS, f"lidar_encoder must be one of {LIDAR_ENCODERS}"),
+            (self.token_update in TOKEN_UPDATES, f"token_update must be one of {TOKEN_UPDATES}"),
+            (self.action_loss in ACTION_LOSSES, f"action_loss must be one of {ACTION_LOSSES}"),
+            (self.bisim_every >= 1, "bisim_every must be >= 1"),
+            (len(self.modalities) > 0, "modalities must not be empty"),
+            (not (self.token_update == "fusion" and not self.use_cewm), "token_update=fusion needs use_cewm"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise UserError(f"bad {type(self).__name__}: {message}")
+
+
+@dataclass
+class ModelOutput:
+    state_out: torch.Tensor  # [B, H, W] transformer output at the state tokens
+    action_out: torch.Tensor  # [B, H, W] ... at the action tokens
+    latent: torch.Tensor  # [B, H, latent] phi(s_t)
+    attention: list[torch.Tensor] | None
+
+
+class FusionModel(nn.Module):
+    """Encoder phi, token embeddings, causal transformer and heads."""
+
+    def __init__(self, config: FusionConfig, spec: DataSpec):
+        super().__init__()
+        self.config = config
+        self.modalities = tuple(config.modalities)
+        width = config.embed_dim
+        self.token_kinds = (("ctg",) if config.use_cost_token else ()) + ("rtg", "state", "action")
+        self.state_index = self.token_kinds.index("state")
+        self.normalizer = ObsNormalizer(spec)
+        encoder_config = EncoderConfig(
+            modalities=self.modalities,
+            feature_dim=config.feature_dim,
+            latent_dim=config.latent_dim,
+            hidden=config.encoder_hidden,
+            lidar_encoder=config.lidar_encoder,
+        )
+        self.encoder = StateEncoder(encoder_config, spec.obs_shapes)
+        sizes = {"ctg": 1, "rtg": 1, "state": config.latent_dim, "action": spec.action_dim}
+        self.embed = nn.ModuleDict({k: nn.Linear(sizes[k], width) for k in self.token_kinds})
+        # Timesteps past the env horizon (a longer evaluation) share the last embedding.
+        self.max_timestep = int(spec.horizon)
+        self.embed_time = nn.Embedding(self.max_timestep + 1, width)
+        self.embed_ln = nn.LayerNorm(width)
+        self.transformer = CausalTransformer(width, config.n_layers, config.n_heads, config.dropout)
+        self.policy_head = PolicyHead(width, spec.action_dim)
+        if config.use_cewm:
+            self.rtg_head = GaussianHead(width, 1)
+            self.ctg_head = GaussianHead(width, 1)
+            dims = {
+                m: (config.feature_dim if m in IMAGE_MODALITIES else spec.obs_shapes[m][0])
+                for m in self.modalities
+            }
+            self.dynamics_heads = nn.ModuleDict({m: GaussianHead(width, d) for m, d in dims.items()})
+
+    def encoder_parameters(self) -> list[nn.Parameter]:
+        return list(self.encoder.parameters())
+
+    def transformer_parameters(self) -> list[nn.Parameter]:
+        phi = {id(p) for p in self.encoder.parameters()}
+        return [p for p in self.parameters() if id(p) not in phi]
+
+    def embed_token(self, kind: str, value: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        time = self.embed_time(timesteps.long().clamp(0, self.max_timestep))
+        return self.embed_ln(self.embed[kind](value) + time)
+
+    def encode(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Raw observations ``{m: [N, ...]}`` -> ``(phi(s) [N, latent], normalized obs)``."""
+        normalized = self.normalizer(obs)
+        return self.encoder(normalized), normalized
+
+    def dynamics_targets(self, next_obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``s_{t+1}^i`` per component: normalized vectors; for BEV the stop-gradient BEV feature."""
+        normalized = self.normalizer(next_obs)
+        targets = {}
+        for m in self.modalities:
+            if m in IMAGE_MODALITIES:
+                with torch.no_grad():
+                    targets[m] = self.encoder.encoders[m](normalized[m])
+            else:
+                targets[m] = normalized[m]
+        return targets
+
+    def forward(self, batch: dict[str, torch.Tensor], return_attention: bool = False) -> ModelOutput:
+        mask = batch["mask"].bool()
+        size, horizon = mask.shape
+        obs = {m: batch[f"obs/{m}"].flatten(0, 1) for m in self.modalities}
+        latent, _ = self.encode(obs)
+        latent = latent.view(size, horizon, -1)
+        values = {
+            "ctg": batch["ctg"].float().unsqueeze(-1),
+            "rtg": batch["rtg"].float().unsqueeze(-1),
+            "state": latent,
+            "action": batch["actions"].float(),
+        }
+        timesteps = batch["timesteps"]
+        tokens = torch.stack([self.embed_token(k, values[k], timesteps) for k in self.token_kinds], dim=2)
+        kinds = len(self.token_kinds)
+        key_mask = mask.repeat_interleave(kinds, dim=1)
+        hidden, attention, _ = self.transformer(
+            tokens.reshape(size, horizon * kinds, -1), key_mask, return_attention=return_attention
+        )
+        hidden = hidden.view(size, horizon, kinds, -1)
+        return ModelOutput(hidden[:, :, self.state_index], hidden[:, :, -1], latent, attention)
+
+
+def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    return (values * weights).sum() / count
+
+
+@register(
+    "fusion-no-cbl",
+    description="FUSION ablation: no bisimulation term (CBL off)",
+    overrides={"use_cbl": False},
+)
+@register(
+    "fusion-no-cewm",
+    description="FUSION ablation: behaviour-cloning term only (no world model: critics, dynamics)",
+    overrides={"use_cewm": False},
+)
+@register("fusion-short", description="FUSION ablation: short context H=5", overrides={"context_length": 5})
+@register("fusion")
+class FusionAlgorithm(Algorithm):
+    name = "fusion"
+    description = "FUSION: safety-aware causal transformer with CEWM world-model losses and CBL bisimulation"
+    config_cls = FusionConfig
+    sampler_kind = "sequence"
+
+    def __init__(self, config: FusionConfig, spec: DataSpec, device: str | torch.device = "cpu"):
+        super().__init__(config, spec, device)
+        self.model = FusionModel(config, spec).to(self.device)
+        self.encoder_lr = config.lr if config.encoder_lr is None else config.encoder_lr
+        self.opt_theta = adamw(self.model.transformer_parameters(), config.lr, config.weight_decay)
+        self.opt_phi = adamw(self.model.encoder_parameters(), self.encoder_lr, config.weight_decay)
+
+    # -- training -------------------------------------------------------------------------------
+    def compute_losses(self, batch: dict[str, torch.Tensor], with_bisim: bool) -> dict[str, torch.Tensor]:
+        """Every loss term (tensors) and ``total``; the hand-made-batch tests call this directly."""
+        cfg, model = self.config, self.model
+        out = model(batch)
+        mask = batch["mask"].bool()
+        weights = mask.float()
+        count = weights.sum().clamp_min(1.0)
+        policy = model.policy_head(out.state_out)
+        actions = batch["actions"].float()
+        if cfg.action_loss == "nll":
+            clipped = actions.clamp(-ACTION_LIKELIHOOD_LIMIT, ACTION_LIKELIHOOD_LIMIT)
+            act = _masked_mean(-policy.log_prob(clipped), weights, count)
+        else:
+            act = _masked_mean((policy.mode() - actions).pow(2).sum(-1), weights, count)
+        losses = {"act": act}
+        total = cfg.w_act * act
+        next_mean = next_std = None
+        if cfg.use_cewm:
+            for key, head, target in (
+                ("rtg", model.rtg_head, batch["next_rtg"]),
+                ("ctg", model.ctg_head, batch["next_ctg"]),
+            ):
+                mean, log_std = head(out.action_out)
+                losses[key] = _masked_mean(
+                    gaussian_nll(mean, log_std, target.float().unsqueeze(-1)), weights, count
+                )
+            size, horizon = mask.shape
+            targets = model.dynamics_targets(
+                {m: batch[f"next_obs/{m}"].flatten(0, 1) for m in model.modalities}
+            )
+            means, stds, dyn_terms = [], [], []
+            for m in model.modalities:
+                mean, log_std = model.dynamics_heads[m](out.action_out)
+                target = targets[m].view(size, horizon, -1)
+                # Per-dimension NLL, so the 240 lidar beams do not drown the other components.
+                nll = gaussian_nll(mean, log_std, target) / target.shape[-1]
+                losses[f"dyn_{m}"] = _masked_mean(nll, weights, count)
+                dyn_terms.append(losses[f"dyn_{m}"])
+                means.append(mean)
+                stds.append(log_std.exp())
+            losses["dyn"] = torch.stack(dyn_terms).mean()
+            total = total + cfg.w_rtg * losses["rtg"] + cfg.w_ctg * losses["ctg"] + cfg.w_dyn * losses["dyn"]
+            next_mean, next_std = torch.cat(means, -1), torch.cat(stds, -1)
+        if with_bisim:
+            valid = mask.flatten().nonzero().squeeze(1)
+            latent = out.latent.flatten(0, 1)[valid]
+            permutation = torch.randperm(len(valid), device=latent.device)
+            gamma = cfg.bisim_dynamics_weight if cfg.use_cewm else 0.0
+            target = bisimulation_distance(
+                batch["rewards"].float().flatten()[valid],
+                batch["costs"].float().flatten()[valid],
+                None if next_mean is None else next_mean.flatten(0, 1)[valid],
+                None if next_std is None else next_std.flatten(0, 1)[valid],
+                permutation,
+                cost_weight=cfg.bisim_cost_weight,
+                dynamics_weight=gamma,
+            )
+            losses["bisim"] = bisimulation_loss(latent, permutation, target)
+            losses["bisim_target"] = target.mean().detach()
+            total = total + cfg.bisim_weight * losses["bisim"]
+        losses["total"] = total
+        return losses
+
+    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+        cfg = self.config
+        self.model.train()
+        lr = warmup_lr(cfg.lr, step, cfg.warmup_steps)
+        set_lr(self.opt_theta, lr)
+        set_lr(self.opt_phi, warmup_lr(self.encoder_lr, step, cfg.warmup_steps))
+        losses = self.compute_losses(batch, with_bisim=cfg.use_cbl and step % cfg.bisim_every == 0)
+        losses["total"].backward()
+        # theta's gradient holds only L_traj (the bisim target is detached); phi's holds both.
+        theta_norm = clip_and_step(self.opt_theta, cfg.grad_clip)
+        phi_norm = clip_and_step(self.opt_phi, cfg.grad_clip)
+        metrics = {f"loss/{k}": float(v.detach()) for k, v in losses.items()}
+        metrics.update({"lr": lr, "grad_norm/theta": theta_norm, "grad_norm/phi": phi_norm})
+        return metrics
+
+    @torch.no_grad()
+    def validation_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        self.model.eval()
+        losses = self.compute_losses(batch, with_bisim=self.config.use_cbl)
+        return {f"loss/{k}": float(v) for k, v in losses.items()}
+
+    # -- inspection -----------------------------------------------------------------------------
+    @torch.no_grad()
+    def attention_maps(self, batch: dict[str, torch.Tensor]) -> list[np.ndarray]:
+        """Per layer ``[B, heads, L, L]`` (rows = query token), ``L = H * tokens per step``."""
+        from fusiondrive.algos.trainer import flatten_batch, to_device
+
+        self.model.eval()
+        out = self.model(to_device(flatten_batch(batch), self.device), return_attention=True)
+        return [a.cpu().numpy() for a in out.attention]
+
+    # -- acting / persistence -------------------------------------------------------------------
+    def policy(self) -> FusionPolicy:
+        return FusionPolicy(self.model, self.config, self.spec)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "model": self.model.state_dict(),
+            "opt_theta": self.opt_theta.state_dict(),
+            "opt_phi": self.opt_phi.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        self.opt_theta.load_state_dict(state["opt_theta"])
+        self.opt_phi.load_state_dict(state["opt_phi"])
+
+
+class FusionPolicy(Policy):
+    """Algorithm 2's online inference, batched over ``B`` environments that start together.
+
+    The context holds the last ``H - 1`` complete steps as already-embedded tokens (each frame is
+    encoded once). To act at step ``t`` the transformer runs the cached steps, reads the critics
+    at the action token of step ``t - 1`` (``R_hat_t``, ``C_hat_t``), sets
+    ``R_t = max(R_hat_t, R_{t-1} - r_{t-1})`` and ``C_t = max(0, min(C_hat_t, C_{t-1} - c_{t-1}))``
+    (or the plain DT decrement), then runs ``C_t, R_t, s_t`` against the cached keys/values and
+    takes ``tanh(mean)`` of the policy at the state token. At ``t = 0`` the window is just
+    ``C_0, R_0, s_0``: no padding, no zero-filled steps.
+    """
+
+    def __init__(self, model: FusionModel, config: FusionConfig, spec: DataSpec, device: str = "cpu"):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.config = config
+        self.spec = spec
+        self.use_critics = config.token_update == "fusion" or (
+            config.token_update == "auto" and config.use_cewm
+        )
+        self.default_target_return = (
+            float(config.target_return)
+            if config.target_return is not None
+            else float(spec.max_episode_return)
+        )
+        self.default_cost_budget = (
+            float(config.cost_budget) if config.cost_budget is not None else float(spec.cost_limit)
+        )
+        self.reset()
+
+    def reset(
+        self,
+        batch_size: int = 1,
+        *,
+        target_return: float | None = None,
+        cost_budget: float | None = None,
+        envs: Sequence[Any] | None = None,
+    ) -> None:
+        self.batch_size = batch_size
+        r0 = self.default_target_return if target_return is None else float(target_return)
+        c0 = self.default_cost_budget if cost_budget is None else float(cost_budget)
+        # Tokens are kept in the scaled units the model was trained on.
+        self.rtg = torch.full((batch_size, 1), r0 * self.config.reward_scale, device=self.device)
+        self.ctg = torch.full((batch_size, 1), c0 * self.config.cost_scale, device=self.device)
+        self.history: deque[torch.Tensor] = deque(maxlen=self.config.context_length - 1)
+        self.t = 0
+        self.awaiting_observe = False
+        self.last_reward = torch.zeros(batch_size, 1, device=self.device)
+        self.last_cost = torch.zeros(batch_size, 1, device=self.device)
+        # What the tokens of each step were (for tests and debugging): lists of [B] arrays.
+        self.rtg_trace: list[np.ndarray] = []
+        self.ctg_trace: list[np.ndarray] = []
+
+    def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:
+        self.last_reward = torch.as_tensor(np.asarray(rewards, np.float32), device=self.device).view(-1, 1)
+        self.last_cost = torch.as_tensor(np.asarray(costs, np.float32), device=self.device).view(-1, 1)
+        self.awaiting_observe = False
+
+    def _update_tokens(self, cache_out: torch.Tensor) -> None:
+        cfg = self.config
+        decremented_rtg = self.rtg - self.last_reward * cfg.reward_scale
+        decremented_ctg = self.ctg - self.last_cost * cfg.cost_scale
+        if self.use_critics:
+            predicted_rtg, _ = self.model.rtg_head(cache_out)
+            predicted_ctg, _ = self.model.ctg_head(cache_out)
+            self.rtg = torch.maximum(predicted_rtg, decremented_rtg)
+            self.ctg = torch.minimum(predicted_ctg, decremented_ctg).clamp_min(0.0)
+        else:
+            self.rtg, self.ctg = decremented_rtg, decremented_ctg
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self.awaiting_observe:
+            raise RuntimeError("call observe(rewards, costs) after each act() before the next act()")
+        model = self.model
+        tensors = {m: torch.as_tensor(np.asarray(obs[m]), device=self.device) for m in model.modalities}
+        size = next(iter(tensors.values())).shape[0]
+        if size != self.batch_size:
+            raise ValueError(f"observations have batch {size} but reset() was called with {self.batch_size}")
+        latent, _ = model.encode(tensors)
+        timestep = torch.full((size, 1), self.t, dtype=torch.long, device=self.device)
+        cache: KVCache | None = None
+        if self.history:
+            prefix = torch.cat(list(self.history), dim=1)
+            hidden, _, cache = model.transformer(prefix)
+            self._update_tokens(hidden[:, -1])
+        values = {"ctg": self.ctg, "rtg": self.rtg, "state": latent.unsqueeze(1)}
+        kinds = model.token_kinds[:-1]
+        current = torch.cat([model.embed_token(k, values[k], timestep) for k in kinds], dim=1)
+        hidden, _, _ = model.transformer(current, past=cache)
+        action = model.policy_head(hidden[:, -1]).mode()
+        action_token = model.embed_token("action", action.unsqueeze(1), timestep)
+        self.history.append(torch.cat([current, action_token], dim=1))
+        self.rtg_trace.append(self.rtg.squeeze(1).cpu().numpy() / self.config.reward_scale)
+        self.ctg_trace.append(self.ctg.squeeze(1).cpu().numpy() / self.config.cost_scale)
+        self.t += 1
+        self.awaiting_observe = True
+        return action.cpu().numpy().astype(np.float32)

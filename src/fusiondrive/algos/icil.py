@@ -1,0 +1,180 @@
+"""ICIL: invariant causal imitation learning (Bica et al., 2021).
+
+The observation features ``x`` are split by two encoders into causal (invariant) features
+``z_c = f_c(x)``, on which the policy acts, and noise features ``z_n = f_n(x)`` that absorb
+what varies between environments. Per update on transitions ``(s, a, s')``:
+
+- ``L_bc    = |pi(z_c) - a|^2`` — imitation from the invariant features only.
+- ``L_recon = |dec(z_c, z_n) - sg(x)|^2`` — together the two parts keep the observation.
+- ``L_dyn   = |g(z_c, a) - sg(f_c(x'))|^2`` — z_c carries the controllable dynamics.
+- ``L_mi    = max(0, CLUB estimate of I(z_c; z_n))`` (Cheng et al., 2020): ``E[log q(z_n|z_c)]
+  - E[log q(z_n'|z_c)]`` with ``z_n'`` from shuffled samples; the variational ``q`` is trained
+  by its own likelihood loss. Minimizing it makes the causal part independent of the noise
+  part. Both feature sets are tanh-bounded.
+- ``L_energy = E(g(sg(z_c), pi(sg(z_c))))`` — the next state the policy leads to should have low
+  energy under an energy model of the data's next causal states; the energy model is trained
+  contrastively: ``E(z_c') - E(z_c' + noise) + w_reg (E(z_c')^2 + E(z_c' + noise)^2)``.
+
+``L = L_bc + w_recon L_recon + w_dyn L_dyn + w_mi L_mi + w_energy L_energy``.
+Acting (deterministic): ``pi(tanh(f_c(x)))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
+from fusiondrive.algos.nets import (
+    DeterministicActor,
+    FeedForwardPolicy,
+    ObsEncoder,
+    load_module_state,
+    module_state,
+    transition_tensors,
+)
+from fusiondrive.algos.registry import register
+from fusiondrive.models.distributions import clamp_log_std, gaussian_log_prob
+from fusiondrive.models.mlp import mlp
+from fusiondrive.models.optim import adamw
+from fusiondrive.policy import Policy
+
+
+@dataclass
+class ICILConfig(AlgoConfig):
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (256, 256)
+    bev_features: int = 128
+    causal_dim: int = 32
+    noise_dim: int = 16
+    recon_weight: float = 1.0
+    dynamics_weight: float = 1.0
+    mi_weight: float = 0.1
+    energy_weight: float = 0.1
+    energy_noise_std: float = 0.5  # negatives for the energy model: data next states + this noise
+    energy_reg_weight: float = 0.1  # keeps energies near 0 (the contrastive loss alone is unbounded)
+    aux_lr: float = 3e-4  # learning rate of the CLUB estimator and the energy model
+
+
+@register("icil")
+class ICIL(Algorithm):
+    name = "icil"
+    description = "Invariant Causal Imitation Learning: causal/noise encoders, latent dynamics, MI and energy terms"
+    config_cls = ICILConfig
+    sampler_kind = "transition"
+
+    def __init__(self, config: ICILConfig, spec: DataSpec, device="cpu"):
+        super().__init__(config, spec, device)
+        c = config
+        self.encoder = ObsEncoder(spec, c.modalities, c.bev_features).to(self.device)
+        dim, act = self.encoder.out_dim, spec.action_dim
+        self.causal_encoder = mlp(dim, c.hidden, c.causal_dim).to(self.device)
+        self.noise_encoder = mlp(dim, c.hidden, c.noise_dim).to(self.device)
+        self.decoder = mlp(c.causal_dim + c.noise_dim, c.hidden, dim).to(self.device)
+        self.dynamics = mlp(c.causal_dim + act, c.hidden, c.causal_dim).to(self.device)
+        self.actor = DeterministicActor(c.causal_dim, act, c.hidden).to(self.device)
+        self.mi_estimator = mlp(c.causal_dim, c.hidden, 2 * c.noise_dim).to(self.device)  # q(z_n | z_c)
+        self.energy = mlp(c.causal_dim, c.hidden, 1).to(self.device)
+        main = [self.encoder, self.causal_encoder, self.noise_encoder, self.decoder, self.dynamics, self.actor]
+        self.optimizers = {
+            "main": adamw([p for m in main for p in m.parameters()], c.lr),
+            "mi": adamw(self.mi_estimator.parameters(), c.aux_lr),
+            "energy": adamw(self.energy.parameters(), c.aux_lr),
+        }
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        return {
+            "encoder": self.encoder,
+            "causal_encoder": self.causal_encoder,
+            "noise_encoder": self.noise_encoder,
+            "decoder": self.decoder,
+            "dynamics": self.dynamics,
+            "actor": self.actor,
+            "mi_estimator": self.mi_estimator,
+            "energy": self.energy,
+        }
+
+    # Both feature sets are tanh-bounded: otherwise the encoders can shrink the CLUB estimate by
+    # rescaling z_n faster than q follows, instead of by removing shared information.
+    def _causal(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.causal_encoder(x))
+
+    def _noise(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.noise_encoder(x))
+
+    def _noise_log_likelihood(self, z_c: torch.Tensor, z_n: torch.Tensor) -> torch.Tensor:
+        mean, log_std = self.mi_estimator(z_c).chunk(2, -1)
+        return gaussian_log_prob(mean, clamp_log_std(log_std), z_n)
+
+    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+        c = self.config
+        b = transition_tensors(batch, c.modalities, self.device)
+        x = self.encoder(b["obs"])
+        z_c, z_n = self._causal(x), self._noise(x)
+        with torch.no_grad():
+            next_z_c = self._causal(self.encoder(b["next_obs"]))
+
+        bc_loss = (self.actor(z_c) - b["actions"]).pow(2).sum(-1).mean()
+        recon_loss = (self.decoder(torch.cat([z_c, z_n], -1)) - x.detach()).pow(2).mean()
+        predicted_next = self.dynamics(torch.cat([z_c, b["actions"]], -1))
+        dynamics_loss = (predicted_next - next_z_c).pow(2).mean()
+        shuffled = torch.randperm(z_n.shape[0], device=self.device)
+        mi_estimate = (self._noise_log_likelihood(z_c, z_n) - self._noise_log_likelihood(z_c, z_n[shuffled])).mean()
+        # A negative estimate only says q is not fitted yet (the true MI is >= 0): nothing to follow.
+        mi_upper = mi_estimate.clamp_min(0.0)
+        state = z_c.detach()
+        policy_next = self.dynamics(torch.cat([state, self.actor(state)], -1))
+        energy_policy = self.energy(policy_next).mean()
+        loss = (
+            bc_loss
+            + c.recon_weight * recon_loss
+            + c.dynamics_weight * dynamics_loss
+            + c.mi_weight * mi_upper
+            + c.energy_weight * energy_policy
+        )
+        self.optimizers["main"].zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizers["main"].step()
+        # The estimator and energy model received gradients above that are not theirs to follow.
+        self.optimizers["mi"].zero_grad(set_to_none=True)
+        self.optimizers["energy"].zero_grad(set_to_none=True)
+
+        # CLUB's variational q(z_n | z_c): maximum likelihood on the current (detached) features.
+        mi_fit_loss = -self._noise_log_likelihood(z_c.detach(), z_n.detach()).mean()
+        self.optimizers["mi"].zero_grad(set_to_none=True)
+        mi_fit_loss.backward()
+        self.optimizers["mi"].step()
+
+        # Energy model of the data's next causal states: low on data, high on perturbed states.
+        negatives = next_z_c + c.energy_noise_std * torch.randn_like(next_z_c)
+        e_pos, e_neg = self.energy(next_z_c), self.energy(negatives)
+        energy_loss = (e_pos - e_neg).mean() + c.energy_reg_weight * (e_pos.pow(2) + e_neg.pow(2)).mean()
+        self.optimizers["energy"].zero_grad(set_to_none=True)
+        energy_loss.backward()
+        self.optimizers["energy"].step()
+
+        return {
+            "loss": loss.item(),
+            "bc_loss": bc_loss.item(),
+            "recon_loss": recon_loss.item(),
+            "dynamics_loss": dynamics_loss.item(),
+            "mi_estimate": mi_estimate.item(),
+            "mi_fit_loss": mi_fit_loss.item(),
+            "energy_policy": energy_policy.item(),
+            "energy_loss": energy_loss.item(),
+            "energy_gap": (e_neg - e_pos).mean().item(),
+        }
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.actor(self._causal(self.encoder(obs)))
+
+    def policy(self) -> Policy:
+        return FeedForwardPolicy(self.act, self.config.modalities, self.device)
+
+    def state_dict(self) -> dict[str, Any]:
+        return module_state(self._modules(), self.optimizers)
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        load_module_state(state, self._modules(), self.optimizers)

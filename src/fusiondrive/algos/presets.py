@@ -1,0 +1,94 @@
+"""Training presets: ``configs/train/<name>.yaml`` holds ``quick`` and ``paper`` sections.
+
+A config is built as: the config class's defaults, then the preset section of the algorithm's
+YAML file (``<name>.yaml``, falling back to the file of the class's base name so an ablation
+shares its parent's presets), then the registry entry's overrides (the ablation switch), then
+the caller's overrides. No YAML file means the class defaults are both presets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from fusiondrive.algos.base import AlgoConfig
+from fusiondrive.algos.registry import AlgoEntry
+from fusiondrive.errors import UserError
+
+PRESETS = ("quick", "paper")
+
+
+PRESET_DIR = Path(__file__).resolve().parent.parent / "configs" / "train"
+
+
+def _preset_file_text(stem: str) -> str | None:
+    path = PRESET_DIR / f"{stem}.yaml"
+    return path.read_text() if path.is_file() else None
+
+
+def preset_values(entry: AlgoEntry, preset: str) -> dict[str, Any]:
+    """The ``preset`` section for this entry (empty when no YAML file exists)."""
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    for stem in dict.fromkeys((entry.name, entry.cls.name)):
+        text = _preset_file_text(stem)
+        if text is None:
+            continue
+        data = yaml.safe_load(text) or {}
+        if not isinstance(data, dict) or not all(isinstance(data.get(p, {}), dict) for p in PRESETS):
+            raise ValueError(f"configs/train/{stem}.yaml must map each of {PRESETS} to a mapping")
+        return dict(data.get(preset) or {})
+    return {}
+
+
+def _coerce(field: dataclasses.Field, value: Any) -> Any:
+    # JSON and YAML give lists where the dataclass holds tuples (modalities, hidden sizes).
+    if isinstance(value, list) and str(field.type).startswith("tuple"):
+        return tuple(value)
+    return value
+
+
+def config_from_dict(config_cls: type[AlgoConfig], values: dict[str, Any], *, base: AlgoConfig | None = None):
+    """``config_cls`` with ``values`` applied (on top of ``base`` if given); unknown keys -> UserError."""
+    fields = {f.name: f for f in dataclasses.fields(config_cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise UserError(
+            f"unknown config keys {unknown} for {config_cls.__name__}; known: {', '.join(sorted(fields))}"
+        )
+    current = dataclasses.asdict(base) if base is not None else {}
+    current.update({k: _coerce(fields[k], v) for k, v in values.items()})
+    current = {k: _coerce(fields[k], v) for k, v in current.items()}
+    return config_cls(**current)
+
+
+def build_config(
+    entry: AlgoEntry, preset: str = "quick", overrides: dict[str, Any] | None = None, steps: int | None = None
+) -> AlgoConfig:
+    """Defaults -> preset -> the entry's switch -> caller overrides -> ``steps``."""
+    config = config_from_dict(entry.cls.config_cls, preset_values(entry, preset))
+    config = config_from_dict(entry.cls.config_cls, entry.overrides, base=config)
+    config = config_from_dict(entry.cls.config_cls, dict(overrides or {}), base=config)
+    if steps is not None:
+        if steps <= 0:
+            raise UserError(f"--steps must be positive, got {steps}")
+        config = dataclasses.replace(config, steps=int(steps))
+    return config
+
+
+def config_to_dict(config: AlgoConfig) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``["context_length=5", "modalities=[state]"]`` -> dict, values parsed as YAML scalars/lists."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key.strip():
+            raise UserError(f"--set expects KEY=VALUE, got {pair!r}")
+        out[key.strip()] = yaml.safe_load(raw)
+    return out

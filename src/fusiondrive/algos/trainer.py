@@ -1,0 +1,378 @@
+"""The one training loop for every algorithm (docs/training.md).
+
+``train`` builds the algorithm's config (presets.py), opens the dataset, draws each step's
+minibatch indices as a pure function of ``(seed, step)`` (so the sampling state of the
+DataLoader is just the step counter, and resuming replays exactly the batches an uninterrupted
+run would see), calls ``Algorithm.update``, logs every returned term to JSONL and TensorBoard,
+and writes atomic checkpoints. A non-finite loss stops the run with a message naming the step
+and the term; the last checkpoint on disk is from before it.
+
+Sequence algorithms (``sampler_kind == "sequence"``) must have config fields
+``context_length``, ``reward_scale`` and ``cost_scale``; those build the ``SequenceSampler``.
+An algorithm class may define ``select_episodes(dataset, config, episodes) -> episodes`` to
+restrict its training episodes (e.g. safe-only behaviour cloning) and
+``validation_losses(batch) -> dict`` to report a held-out loss.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Sampler
+
+from fusiondrive import __version__
+from fusiondrive.algos import runs
+from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
+from fusiondrive.algos.presets import build_config, config_from_dict, config_to_dict
+from fusiondrive.algos.registry import AlgoEntry, get_algorithm
+from fusiondrive.errors import UserError
+
+VALIDATION_BATCHES = 4
+
+
+class StepBatchSampler(Sampler[list[int]]):
+    """Yields the minibatch indices of steps ``start..end-1``; step ``k``'s batch depends only on
+    ``(seed, k)``, never on how many batches were drawn before (resume-exact)."""
+
+    def __init__(self, num_items: int, batch_size: int, seed: int, start_step: int, end_step: int):
+        self.num_items, self.batch_size = num_items, batch_size
+        self.seed, self.start_step, self.end_step = seed, start_step, end_step
+
+    def indices(self, step: int) -> list[int]:
+        rng = np.random.default_rng([self.seed, step])
+        return rng.integers(0, self.num_items, size=self.batch_size).tolist()
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for step in range(self.start_step, self.end_step):
+            yield self.indices(step)
+
+    def __len__(self) -> int:
+        return max(0, self.end_step - self.start_step)
+
+
+def flatten_batch(batch: dict[str, Any], prefix: str = "") -> dict[str, torch.Tensor]:
+    """``{"obs": {"state": t}}`` -> ``{"obs/state": t}``; flat keys pass through."""
+    out: dict[str, torch.Tensor] = {}
+    for key, value in batch.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten_batch(value, f"{name}/"))
+        else:
+            out[name] = value
+    return out
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def open_dataset(data_dir: str | Path | Any) -> Any:
+    """A dataset directory -> ``OfflineDataset``; an already opened dataset passes through."""
+    if hasattr(data_dir, "fingerprint") and hasattr(data_dir, "modalities"):
+        return data_dir
+    from fusiondrive.data import OfflineDataset
+
+    return OfflineDataset(Path(data_dir))
+
+
+def build_sampler(dataset: Any, algo_cls: type[Algorithm], config: AlgoConfig, episodes: np.ndarray | None):
+    from fusiondrive import data
+
+    episode_filter = None if episodes is None else [int(e) for e in episodes]
+    if algo_cls.sampler_kind == "sequence":
+        for name in ("context_length", "reward_scale", "cost_scale"):
+            if not hasattr(config, name):
+                raise TypeError(f"{type(config).__name__} needs a {name!r} field for the sequence sampler")
+        return data.SequenceSampler(
+            dataset,
+            horizon=config.context_length,
+            modalities=tuple(config.modalities),
+            reward_scale=config.reward_scale,
+            cost_scale=config.cost_scale,
+            episode_filter=episode_filter,
+        )
+    if algo_cls.sampler_kind == "transition":
+        return data.TransitionSampler(
+            dataset, modalities=tuple(config.modalities), episode_filter=episode_filter
+        )
+    raise TypeError(f"{algo_cls.__name__}.sampler_kind must be 'sequence' or 'transition'")
+
+
+def timesteps_per_update(algo_cls: type[Algorithm], config: AlgoConfig) -> int:
+    per_item = config.context_length if algo_cls.sampler_kind == "sequence" else 1
+    return config.batch_size * per_item
+
+
+def rng_state() -> dict[str, Any]:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"].cpu())
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _check_finite(metrics: dict[str, float], step: int, run_dir: Path) -> None:
+    for term, value in metrics.items():
+        if not math.isfinite(value):
+            raise UserError(
+                f"loss term {term!r} became {value} at step {step}; stopped, the last good checkpoint is "
+                f"{run_dir / runs.CHECKPOINT_DIR / runs.LAST_CHECKPOINT} "
+                "(lower the lr or check the data, then --resume)"
+            )
+
+
+def _prepare_run_dir(out_dir: Path, resume: bool) -> None:
+    has_run = (out_dir / runs.RUN_FILE).is_file()
+    if resume and not has_run:
+        raise UserError(f"--resume given but {out_dir} holds no run ({runs.RUN_FILE} missing); drop --resume")
+    if not resume and has_run:
+        raise UserError(
+            f"{out_dir} already holds a run; pass --resume to continue it or choose another --out"
+        )
+    if not resume and out_dir.exists() and any(out_dir.iterdir()):
+        raise UserError(f"{out_dir} exists and is not empty; choose an empty or new --out directory")
+
+
+def _truncate_metrics(path: Path, last_step: int) -> None:
+    """On resume, drop log lines past the checkpoint so the log matches one uninterrupted run."""
+    if not path.is_file():
+        return
+    kept = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= last_step]
+    path.write_text("".join(line + "\n" for line in kept))
+
+
+def _run_record(
+    entry: AlgoEntry,
+    config: AlgoConfig,
+    preset: str,
+    seed: int,
+    spec: DataSpec,
+    dataset: Any,
+    val_eps: np.ndarray,
+) -> dict[str, Any]:
+    env_config = dataset.manifest.get("env_config") if hasattr(dataset, "manifest") else None
+    if env_config is None:
+        env_config = dataset.env_config.to_dict()
+    return {
+        "schema_version": runs.RUN_SCHEMA_VERSION,
+        "fusiondrive_version": __version__,
+        "algo": entry.name,
+        "algo_class": entry.cls.__name__,
+        "description": entry.description,
+        "config": config_to_dict(config),
+        "preset": preset,
+        "seed": seed,
+        "data_spec": spec.to_dict(),
+        "validation_episodes": [int(e) for e in val_eps],
+        "dataset": {
+            "path": str(getattr(dataset, "path", "")),
+            "fingerprint": dataset.fingerprint,
+            "env_config": env_config,
+            "scenario_seeds": sorted(int(s) for s in dataset.scenario_seeds),
+            "num_episodes": int(dataset.num_episodes),
+            "num_steps": int(dataset.num_steps),
+        },
+    }
+
+
+def train(
+    name: str,
+    data_dir: str | Path | Any,
+    out_dir: str | Path,
+    preset: str = "quick",
+    steps: int | None = None,
+    seed: int = 0,
+    device: str = "auto",
+    resume: bool = False,
+    overrides: dict[str, Any] | None = None,
+    *,
+    log_every: int = 50,
+    checkpoint_every: int = 1000,
+    num_workers: int = 0,
+    val_fraction: float = 0.0,
+    val_every: int = 1000,
+    progress: bool = True,
+) -> Path:
+    """Train algorithm ``name`` on the dataset at ``data_dir`` into run directory ``out_dir``.
+
+    ``data_dir`` may also be an opened dataset. Returns the run directory. With ``resume`` the
+    run continues from ``checkpoints/last.pt`` with the config recorded in ``run.json``
+    (``steps`` may raise the total) and ends on the same weights as an uninterrupted run.
+    """
+    out_dir = Path(out_dir)
+    entry = get_algorithm(name)
+    torch_device = runs.resolve_device(device)
+    _prepare_run_dir(out_dir, resume)
+    dataset = open_dataset(data_dir)
+
+    if resume:
+        info = runs.read_run_info(out_dir)
+        if info.algo != entry.name:
+            raise UserError(f"{out_dir} is a {info.algo!r} run, not {entry.name!r}; resume with that name")
+        if info.dataset_fingerprint != dataset.fingerprint:
+            raise UserError(
+                f"{out_dir} was trained on dataset {info.dataset_fingerprint}, not {dataset.fingerprint}"
+            )
+        if overrides:
+            raise UserError(
+                "--set cannot change the config of a run being resumed; start a new --out instead"
+            )
+        config = config_from_dict(entry.cls.config_cls, info.config)
+        if steps is not None:
+            config = build_config(entry, overrides=config_to_dict(config), steps=steps)
+        seed, preset, spec = info.seed, info.preset, info.data_spec
+        val_eps = np.asarray(info.validation_episodes, dtype=np.int64)
+        train_eps = np.setdiff1d(np.arange(dataset.num_episodes), val_eps) if len(val_eps) else None
+        record = json.loads((out_dir / runs.RUN_FILE).read_text())
+        record["config"] = config_to_dict(config)
+    else:
+        config = build_config(entry, preset, overrides, steps)
+        spec = DataSpec.from_dataset(dataset, tuple(config.modalities), cost_limit=_cost_limit(dataset))
+        if val_fraction > 0:
+            from fusiondrive.data import split_episodes
+
+            # Held-out trajectories of the training data, never the evaluation's test scenarios.
+            train_eps, val_eps = split_episodes(dataset, val_fraction, seed)
+        else:
+            train_eps, val_eps = None, np.zeros(0, dtype=np.int64)
+        record = _run_record(entry, config, preset, seed, spec, dataset, val_eps)
+
+    if hasattr(entry.cls, "select_episodes"):
+        base = np.arange(dataset.num_episodes) if train_eps is None else train_eps
+        train_eps = np.asarray(entry.cls.select_episodes(dataset, config, base), dtype=np.int64)
+        if len(train_eps) == 0:
+            raise UserError(f"{entry.name} selects no training episodes from this dataset; collect more data")
+    train_set = build_sampler(dataset, entry.cls, config, train_eps)
+    val_set = build_sampler(dataset, entry.cls, config, val_eps) if len(val_eps) else None
+
+    seed_everything(seed)
+    algo = entry.cls(config, spec, torch_device)
+    ckpt_dir = out_dir / runs.CHECKPOINT_DIR
+    last_path = ckpt_dir / runs.LAST_CHECKPOINT
+    start = 0
+    if resume:
+        payload = runs.load_checkpoint(last_path, torch_device)
+        if payload.get("dataset_fingerprint") != dataset.fingerprint:
+            raise UserError(f"checkpoint {last_path} belongs to another dataset; start a new --out")
+        algo.load_state_dict(payload["algo_state"])
+        set_rng_state(payload["rng"])
+        start = int(payload["step"])
+        if start > config.steps:
+            raise UserError(f"the run is already at step {start} > --steps {config.steps}; raise --steps")
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs.write_json_atomic(out_dir / runs.RUN_FILE, record)
+
+    def checkpoint(step: int, path: Path) -> None:
+        runs.save_checkpoint(
+            path,
+            {
+                "algo": entry.name,
+                "config": config_to_dict(config),
+                "step": step,
+                "seed": seed,
+                "algo_state": algo.state_dict(),
+                "rng": rng_state(),
+                # Batch indices are a function of (seed, step): this is the whole sampling state.
+                "sampling": {"seed": seed, "next_step": step},
+                "dataset_fingerprint": dataset.fingerprint,
+            },
+        )
+
+    if not resume:
+        checkpoint(0, last_path)
+    metrics_path = out_dir / runs.METRICS_FILE
+    _truncate_metrics(metrics_path, start)
+
+    batch_sampler = StepBatchSampler(len(train_set), config.batch_size, seed, start, config.steps)
+    loader = DataLoader(
+        train_set,
+        batch_sampler=batch_sampler,
+        num_workers=num_workers,
+        # Worker seeds come from this generator, not the global RNG, so workers never shift it.
+        generator=torch.Generator().manual_seed(seed),
+        pin_memory=torch_device.type == "cuda",
+        multiprocessing_context="spawn" if num_workers > 0 else None,
+    )
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    writer = SummaryWriter(str(out_dir / runs.TB_DIR), purge_step=start + 1 if resume else None)
+    per_update = timesteps_per_update(entry.cls, config)
+    sums: dict[str, float] = {}
+    count, window_start = 0, time.perf_counter()
+    bar = tqdm(total=config.steps, initial=start, disable=not progress, unit="step", desc=entry.name)
+    try:
+        with metrics_path.open("a") as log:
+            for step, raw in enumerate(loader, start=start):
+                metrics = algo.update(to_device(flatten_batch(raw), torch_device), step)
+                _check_finite(metrics, step, out_dir)
+                for key, value in metrics.items():
+                    sums[key] = sums.get(key, 0.0) + float(value)
+                count += 1
+                done = step + 1
+                if done % log_every == 0 or done == config.steps:
+                    elapsed = time.perf_counter() - window_start
+                    row = {k: v / count for k, v in sums.items()}
+                    row["updates_per_s"] = count / elapsed
+                    row["timesteps_per_s"] = count * per_update / elapsed
+                    if val_set is not None and (done % val_every == 0 or done == config.steps):
+                        row.update(_validate(algo, val_set, config.batch_size, seed, torch_device))
+                    log.write(json.dumps({"step": done, **row}) + "\n")
+                    log.flush()
+                    for key, value in row.items():
+                        writer.add_scalar(key, value, done)
+                    bar.set_postfix({k: f"{v:.3g}" for k, v in list(row.items())[:3]})
+                    sums, count, window_start = {}, 0, time.perf_counter()
+                if done % checkpoint_every == 0 and done != config.steps:
+                    checkpoint(done, last_path)
+                bar.update(1)
+        checkpoint(config.steps, last_path)
+        checkpoint(config.steps, ckpt_dir / runs.FINAL_CHECKPOINT)
+    finally:
+        bar.close()
+        writer.close()
+    return out_dir
+
+
+def _cost_limit(dataset: Any) -> float:
+    # The episodic cost limit kappa (paper: 1); a dataset may record another in its manifest.
+    manifest = getattr(dataset, "manifest", {}) or {}
+    return float(manifest.get("cost_limit", 1.0))
+
+
+@torch.no_grad()
+def _validate(
+    algo: Algorithm, val_set: Any, batch_size: int, seed: int, device: torch.device
+) -> dict[str, float]:
+    """Mean held-out loss on fixed batches of the validation trajectories (never test scenarios)."""
+    if not hasattr(algo, "validation_losses"):
+        return {}
+    sampler = StepBatchSampler(len(val_set), batch_size, seed + 1, 0, VALIDATION_BATCHES)
+    loader = DataLoader(val_set, batch_sampler=sampler)
+    sums: dict[str, float] = {}
+    for raw in loader:
+        for key, value in algo.validation_losses(to_device(flatten_batch(raw), device)).items():
+            sums[f"val/{key}"] = sums.get(f"val/{key}", 0.0) + value / VALIDATION_BATCHES
+    return sums

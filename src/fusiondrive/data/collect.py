@@ -1,0 +1,395 @@
+"""The collector: IDM drivers of mixed quality drive ``SafeDriveEnv``; episodes become shards.
+
+Episode ``i`` of a collection is fully determined by (collection seed, i): its scenario seed
+(``seed * SEED_BLOCK + i``), its road (``roads[i % len(roads)]``, so roads get equal shares),
+its driver level (drawn from the preset's mixture) and the driver's sampled parameters, all
+from ``numpy.random.default_rng([seed, i])``. Episodes are grouped into work units of a few
+episodes; a worker process (one simulator each) runs a unit and writes it as its own shard
+atomically. A killed run re-run with the same command finds the finished shards, runs only
+the missing units and writes the manifest last, so no episode is lost, duplicated or torn.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from fusiondrive.data import schema
+from fusiondrive.data.storage import (
+    EpisodeRecord,
+    open_shard,
+    read_manifest,
+    remove_stale_temp_files,
+    shard_metadata,
+    write_json_atomic,
+    write_manifest,
+    write_shard,
+)
+from fusiondrive.errors import UserError
+from fusiondrive.executor import ExecutorConfig, run_tasks
+
+log = logging.getLogger(__name__)
+
+PRESETS = ("smoke", "quick", "paper")
+# Data scenario seeds are seed * SEED_BLOCK + i; seeds 0..MAX_COLLECTION_SEED keep every data seed
+# below EVAL_SEED_START, the range evaluation should draw its scenario seeds from.
+SEED_BLOCK = 100_000
+MAX_COLLECTION_SEED = 9
+MAX_EPISODES = SEED_BLOCK
+EVAL_SEED_START = 1_000_000
+
+
+@dataclass(frozen=True)
+class CollectionSpec:
+    """Everything that defines a dataset's content (worker count is not part of it)."""
+
+    preset: str
+    episodes: int
+    seed: int
+    episodes_per_unit: int
+    env_config: dict[str, Any]
+    level_mixture: dict[str, float]
+
+    def dataset_id(self) -> str:
+        canonical = json.dumps(dataclasses.asdict(self), sort_keys=True)
+        return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+    @property
+    def num_units(self) -> int:
+        return -(-self.episodes // self.episodes_per_unit)
+
+    def unit_episodes(self, unit: int) -> range:
+        first = unit * self.episodes_per_unit
+        return range(first, min(first + self.episodes_per_unit, self.episodes))
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    index: int
+    scenario_seed: int
+    road: str
+    driver: dict[str, Any]  # DriverSpec.to_dict()
+    driver_seed: int
+
+
+def plan_episode(spec: CollectionSpec, index: int) -> EpisodePlan:
+    """The scenario and driver of episode ``index``: a pure function of (spec, index)."""
+    from fusiondrive.envs import sample_driver
+
+    rng = np.random.default_rng([spec.seed, index])
+    levels = sorted(spec.level_mixture)
+    weights = np.array([spec.level_mixture[level] for level in levels], dtype=np.float64)
+    level = levels[int(rng.choice(len(levels), p=weights / weights.sum()))]
+    driver = sample_driver(level, rng)
+    roads = spec.env_config["roads"]
+    return EpisodePlan(
+        index=index,
+        scenario_seed=spec.seed * SEED_BLOCK + index,
+        road=roads[index % len(roads)],
+        driver=driver.to_dict(),
+        driver_seed=int(rng.integers(0, 2**31 - 1)),
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# presets and argument checking
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    description: str
+    episodes: int
+    episodes_per_unit: int
+    seed: int
+    bev: bool
+    workers: int
+    env: dict[str, Any] = field(default_factory=dict)
+    level_mixture: dict[str, float] = field(default_factory=dict)
+
+
+def load_preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise UserError(f"unknown collect preset {name!r}; choose one of {', '.join(PRESETS)}")
+    text = (resources.files("fusiondrive") / "configs" / "collect" / f"{name}.yaml").read_text()
+    data = yaml.safe_load(text)
+    return Preset(name=name, **data)
+
+
+def build_spec(
+    preset: str,
+    *,
+    episodes: int | None = None,
+    roads: list[str] | None = None,
+    density: float | None = None,
+    seed: int | None = None,
+    bev: bool | None = None,
+    levels: list[str] | None = None,
+) -> CollectionSpec:
+    """Preset + command-line overrides -> a checked ``CollectionSpec`` (UserError on bad values)."""
+    from fusiondrive.envs import DRIVER_LEVELS, EnvConfig
+
+    base = load_preset(preset)
+    episodes = base.episodes if episodes is None else episodes
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= MAX_EPISODES:
+        raise UserError(f"--episodes must be an integer in [1, {MAX_EPISODES}], got {episodes!r}")
+    seed = base.seed if seed is None else seed
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_COLLECTION_SEED:
+        raise UserError(
+            f"--seed must be an integer in [0, {MAX_COLLECTION_SEED}], got {seed!r} (data scenario seeds are "
+            f"seed*{SEED_BLOCK}+i and must stay below {EVAL_SEED_START}, where evaluation seeds start)"
+        )
+    env = dict(base.env)
+    if roads is not None:
+        env["roads"] = [r.strip() for r in roads if r.strip()]
+        if not env["roads"]:
+            raise UserError("--roads is empty; give comma-separated road names, e.g. --roads straight,curve")
+    if density is not None:
+        env["traffic_density"] = density
+    use_bev = base.bev if bev is None else bev
+    env["modalities"] = ["state", "lidar", "bev"] if use_bev else ["state", "lidar"]
+    env_config = EnvConfig.from_dict(env)  # validates roads, density, horizon, ...
+    mixture = dict(base.level_mixture)
+    if levels is not None:
+        unknown = [level for level in levels if level not in DRIVER_LEVELS]
+        if unknown or not levels:
+            raise UserError(f"unknown driver level(s) {unknown or levels}; valid levels: {', '.join(DRIVER_LEVELS)}")
+        mixture = {level: 1.0 for level in dict.fromkeys(levels)}  # an explicit list: equal shares
+    for level, weight in mixture.items():
+        if level not in DRIVER_LEVELS:
+            raise UserError(f"preset {preset!r} names unknown driver level {level!r}; valid: {', '.join(DRIVER_LEVELS)}")
+        if not weight > 0:
+            raise UserError(f"driver level weight of {level!r} must be > 0, got {weight!r}")
+    return CollectionSpec(
+        preset=preset,
+        episodes=episodes,
+        seed=seed,
+        episodes_per_unit=base.episodes_per_unit,
+        env_config=env_config.to_dict(),
+        level_mixture=mixture,
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# worker side
+
+
+def _init_worker(env_config: dict[str, Any]) -> Any:
+    from fusiondrive.envs import EnvConfig, SafeDriveEnv
+
+    return SafeDriveEnv(EnvConfig.from_dict(env_config))
+
+
+@dataclass(frozen=True)
+class UnitTask:
+    unit: int
+    shard_path: str
+    dataset_id: str
+    plans: tuple[EpisodePlan, ...]
+
+
+def drive_episode(env: Any, plan: EpisodePlan) -> EpisodeRecord:
+    """Run one planned episode in ``env`` and keep every step."""
+    from fusiondrive.envs import DriverSpec, IDMDriver
+
+    driver = IDMDriver(DriverSpec.from_dict(plan.driver), plan.driver_seed)
+    obs, _ = env.reset(seed=plan.scenario_seed, options={"road": plan.road})
+    driver.reset(env)
+    modalities = list(obs)
+    observations: dict[str, list[np.ndarray]] = {m: [] for m in modalities}
+    columns: dict[str, list[Any]] = {name: [] for name in schema.STEP_FIELDS}
+    overspeed_steps = 0
+    while True:
+        action = driver.act(env)
+        for m in modalities:
+            observations[m].append(obs[m])
+        obs, reward, terminated, truncated, info = env.step(action)
+        columns["actions"].append(info.get("action", action))
+        columns["rewards"].append(reward)
+        for name in ("costs", "cost_collision", "cost_out_of_road", "cost_overspeed", "speed_kph"):
+            columns[name].append(info["cost" if name == "costs" else name])
+        columns["terminals"].append(terminated)
+        columns["timeouts"].append(truncated)
+        overspeed_steps += int(info["overspeed"])
+        if terminated or truncated:
+            break
+    steps = {name: np.asarray(values, dtype=schema.STEP_FIELDS[name].dtype) for name, values in columns.items()}
+    episode_info = {
+        "index": plan.index,
+        "seeds": plan.scenario_seed,
+        "driver_seeds": plan.driver_seed,
+        "roads": plan.road,
+        "levels": plan.driver["level"],
+        **{name: plan.driver[name] for name in schema.DRIVER_PARAM_FIELDS},
+        "success": bool(info["success"]),
+        "arrival": bool(info["arrival"]),
+        "collision": bool(info["collision"]),
+        "out_of_road": bool(info["out_of_road"]),
+        "overspeed_steps": overspeed_steps,
+        "route_completion": float(info["route_completion"]),
+    }
+    return EpisodeRecord(
+        observations={m: np.stack(rows) for m, rows in observations.items()},
+        final_observation={m: np.asarray(obs[m]) for m in modalities},
+        steps=steps,
+        info=episode_info,
+    )
+
+
+def _run_unit(env: Any, task: UnitTask) -> dict[str, Any]:
+    started = time.perf_counter()
+    episodes = [drive_episode(env, plan) for plan in task.plans]
+    write_shard(Path(task.shard_path), episodes, {"unit": task.unit, "dataset_id": task.dataset_id,
+                                                   "episode_indices": [p.index for p in task.plans]})
+    return {
+        "unit": task.unit,
+        "episodes": len(episodes),
+        "steps": sum(ep.length for ep in episodes),
+        "seconds": time.perf_counter() - started,
+    }
+
+
+# ------------------------------------------------------------------------------------------
+# parent side
+
+
+def _prepare_directory(out: Path, spec: CollectionSpec) -> dict[str, Any] | None:
+    """Check ``out`` can hold this collection; return the manifest if it is already complete."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; give a directory path for the dataset")
+    spec_path = out / schema.COLLECTION_SPEC_NAME
+    dataset_id = spec.dataset_id()
+    if out.is_dir() and any(out.iterdir()):
+        if not spec_path.is_file():
+            raise UserError(f"--out {out} is not empty and holds no fusiondrive collection; choose a new directory")
+        try:
+            existing = json.loads(spec_path.read_text())
+        except ValueError as err:
+            raise UserError(f"{spec_path} is damaged ({err}); choose a new directory") from err
+        if existing.get("dataset_id") != dataset_id:
+            raise UserError(
+                f"--out {out} holds a different dataset (preset {existing.get('spec', {}).get('preset')!r}, "
+                f"{existing.get('spec', {}).get('episodes')} episodes, seed {existing.get('spec', {}).get('seed')}); "
+                "re-run with the same arguments to resume it, or choose a new directory"
+            )
+        if (out / schema.MANIFEST_NAME).is_file():
+            manifest = read_manifest(out)
+            if manifest.get("dataset_id") == dataset_id:
+                return manifest
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(spec_path, {"dataset_id": dataset_id, "spec": dataclasses.asdict(spec)})
+    return None
+
+
+def _finished_units(out: Path, spec: CollectionSpec) -> set[int]:
+    """Units whose shard is on disk, readable and belongs to this collection."""
+    dataset_id = spec.dataset_id()
+    done = set()
+    for unit in range(spec.num_units):
+        path = out / schema.SHARD_PATTERN.format(unit)
+        if not path.exists():
+            continue
+        try:
+            with open_shard(path) as h5:
+                metadata = shard_metadata(h5, path)
+                count = len(h5[f"{schema.EPISODES_GROUP}/lengths"])
+        except (UserError, OSError, KeyError) as err:
+            log.warning("re-collecting unreadable shard %s (%s)", path.name, err)
+            path.unlink()
+            continue
+        if metadata.get("dataset_id") == dataset_id and count == len(spec.unit_episodes(unit)):
+            done.add(unit)
+        else:
+            log.warning("re-collecting shard %s: it does not match this collection", path.name)
+            path.unlink()
+    return done
+
+
+@dataclass
+class CollectResult:
+    manifest: dict[str, Any]
+    units_run: int
+    units_skipped: int
+    steps_run: int
+    seconds: float
+    retries: list = field(default_factory=list)
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.steps_run / self.seconds if self.seconds > 0 else 0.0
+
+
+def collect(
+    spec: CollectionSpec,
+    out: Path,
+    *,
+    executor: ExecutorConfig | None = None,
+    created_by: str = "fusiondrive.data.collect.collect",
+    progress: bool = True,
+) -> CollectResult:
+    """Collect (or finish collecting) ``spec`` into ``out``; returns what was done and the manifest."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    executor = executor or ExecutorConfig()
+    started = time.perf_counter()
+    complete = _prepare_directory(out, spec)
+    if complete is not None:
+        return CollectResult(complete, 0, spec.num_units, 0, 0.0)
+    remove_stale_temp_files(out)
+    done = _finished_units(out, spec)
+    dataset_id = spec.dataset_id()
+    tasks = [
+        UnitTask(
+            unit=unit,
+            shard_path=str(out / schema.SHARD_PATTERN.format(unit)),
+            dataset_id=dataset_id,
+            plans=tuple(plan_episode(spec, i) for i in spec.unit_episodes(unit)),
+        )
+        for unit in range(spec.num_units)
+        if unit not in done
+    ]
+    done_episodes = sum(len(spec.unit_episodes(u)) for u in done)
+    steps_run = 0
+    run = run_tasks(functools.partial(_init_worker, spec.env_config), _run_unit, tasks, executor)
+    with tqdm(total=spec.episodes, initial=done_episodes, unit="ep", desc="collect", disable=not progress,
+              dynamic_ncols=True) as bar:
+        for _, summary in run:
+            steps_run += summary["steps"]
+            elapsed = time.perf_counter() - started
+            bar.set_postfix(steps=steps_run, steps_per_s=f"{steps_run / max(elapsed, 1e-9):.0f}", refresh=False)
+            bar.update(summary["episodes"])
+    collection = {
+        **dataclasses.asdict(spec),
+        "scenario_seed_rule": f"seed * {SEED_BLOCK} + episode index",
+        "road_rule": "roads[episode index % len(roads)]",
+        "evaluation_seed_start": EVAL_SEED_START,
+        "driver_levels": _level_definitions(spec),
+    }
+    manifest = write_manifest(
+        out,
+        dataset_id=dataset_id,
+        env_config=spec.env_config,
+        collection=collection,
+        created_by=created_by,
+        shard_files=[out / schema.SHARD_PATTERN.format(u) for u in range(spec.num_units)],
+    )
+    return CollectResult(manifest, len(tasks), len(done), steps_run, time.perf_counter() - started, run.retries)
+
+
+def _level_definitions(spec: CollectionSpec) -> dict[str, Any]:
+    """The sampling ranges of every level used, so the metadata says how drivers were drawn."""
+    from fusiondrive.envs import DRIVER_LEVELS
+
+    return {level: dataclasses.asdict(DRIVER_LEVELS[level]) for level in spec.level_mixture}

@@ -1,0 +1,180 @@
+"""``dataset export``: the dataset as one flat D4RL/DSRL-style HDF5 file, or as a Minari dataset.
+
+DSRL layout (one HDF5 file; docs/data.md lists every key): ``observations`` / ``next_observations``
+are the vector modalities concatenated per step in manifest order (state, then lidar), with the
+column ranges in the ``observation_layout`` attribute; BEV, if present, is kept as separate
+``bev_observations`` / ``next_bev_observations`` uint8 arrays. ``next_observations`` is
+materialized, using the stored final observation after each episode's last step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from fusiondrive.data import schema
+from fusiondrive.data.sampler import OfflineDataset
+from fusiondrive.data.storage import atomic_path, open_shard, read_field
+from fusiondrive.errors import UserError
+
+FORMATS = ("dsrl", "minari")
+MINARI_EXTRA_HINT = "install the 'minari' extra: pip install 'fusiondrive[minari]'"
+
+
+def _next_rows(dataset: OfflineDataset, data: np.ndarray, finals: np.ndarray, starts: np.ndarray,
+               lengths: np.ndarray) -> np.ndarray:
+    """data shifted by one step within each episode; the last step's next row is the final obs."""
+    nxt = np.empty_like(data)
+    nxt[:-1] = data[1:]
+    last = starts + lengths - 1
+    nxt[last] = finals
+    return nxt
+
+
+def _check_out(out: Path) -> None:
+    if out.exists():
+        raise UserError(f"--out {out} already exists; remove it or choose another path")
+    if not out.parent.exists():
+        raise UserError(f"the directory of --out {out} does not exist; create it first")
+
+
+def export_dsrl(dataset: OfflineDataset, out: Path) -> Path:
+    out = Path(out)
+    _check_out(out)
+    vectors = [m for m in dataset.modalities if m not in schema.IMAGE_MODALITIES]
+    layout: dict[str, list[int]] = {}
+    column = 0
+    for m in vectors:
+        width = int(np.prod(dataset.obs_shapes[m]))
+        layout[m] = [column, column + width]
+        column += width
+    starts, lengths = dataset.episode_starts, dataset.episode_lengths
+    with atomic_path(out) as tmp, h5py.File(tmp, "w") as h5:
+        h5.attrs["source_fingerprint"] = dataset.fingerprint
+        h5.attrs["source_schema_version"] = dataset.manifest["schema_version"]
+        h5.attrs["observation_layout"] = json.dumps(layout)
+        h5.attrs["env_config"] = json.dumps(dataset.manifest["env_config"], sort_keys=True)
+        if vectors:
+            obs = np.concatenate([dataset.observations[m].reshape(dataset.num_steps, -1) for m in vectors], axis=1)
+            finals = np.concatenate(
+                [dataset.final_observations[m].reshape(dataset.num_episodes, -1) for m in vectors], axis=1
+            )
+            h5.create_dataset("observations", data=obs, compression=schema.VECTOR_COMPRESSION)
+            h5.create_dataset("next_observations", data=_next_rows(dataset, obs, finals, starts, lengths),
+                              compression=schema.VECTOR_COMPRESSION)
+        for name in schema.STEP_FIELDS:
+            h5.create_dataset(name, data=dataset.steps[name], compression=schema.VECTOR_COMPRESSION)
+        for image in (m for m in dataset.modalities if m in schema.IMAGE_MODALITIES):
+            _export_images(dataset, h5, image)
+    return out
+
+
+def _export_images(dataset: OfflineDataset, h5: h5py.File, modality: str) -> None:
+    """Stream image observations shard by shard (they do not fit in RAM at the paper's scale)."""
+    shape = dataset.obs_shapes[modality]
+    options = {
+        "shape": (dataset.num_steps, *shape),
+        "dtype": np.uint8,
+        "chunks": (schema.BEV_CHUNK_STEPS, *shape),
+        "compression": schema.BEV_COMPRESSION,
+        "compression_opts": schema.BEV_COMPRESSION_LEVEL,
+    }
+    obs_out = h5.create_dataset(f"{modality}_observations", **options)
+    next_out = h5.create_dataset(f"next_{modality}_observations", **options)
+    for shard_index, name in enumerate(dataset.shard_files):
+        path = dataset.path / name
+        offset = int(dataset.shard_offsets[shard_index])
+        with open_shard(path) as shard:
+            rows = read_field(shard, path, f"{schema.OBS_GROUP}/{modality}")
+            finals = read_field(shard, path, f"{schema.FINAL_OBS_GROUP}/{modality}")
+            local_starts = read_field(shard, path, f"{schema.EPISODES_GROUP}/starts")
+            local_lengths = read_field(shard, path, f"{schema.EPISODES_GROUP}/lengths")
+        obs_out[offset : offset + len(rows)] = rows
+        next_out[offset : offset + len(rows)] = _next_rows(dataset, rows, finals, local_starts, local_lengths)
+
+
+def export_minari(dataset: OfflineDataset, out: Path, dataset_id: str = "fusiondrive/safedrive-v0") -> Path:
+    """A Minari dataset under ``out`` (used as MINARI_DATASETS_PATH). BEV is a raw uint8 Box array:
+    Minari's default JPEG encoding cannot encode 5-channel images."""
+    try:
+        import gymnasium as gym
+        import minari
+        from minari.data_collector.episode_buffer import EpisodeBuffer
+    except ImportError as err:
+        raise UserError(f"exporting to Minari needs Minari, which is not installed; {MINARI_EXTRA_HINT}") from err
+    out = Path(out)
+    _check_out(out)
+    spaces = {}
+    for m in dataset.modalities:
+        if m in schema.IMAGE_MODALITIES:
+            spaces[m] = gym.spaces.Box(0, 255, shape=dataset.obs_shapes[m], dtype=np.uint8)
+        else:
+            spaces[m] = gym.spaces.Box(-np.inf, np.inf, shape=dataset.obs_shapes[m], dtype=np.float32)
+    observation_space = gym.spaces.Dict(spaces)
+    action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+    staging = out.parent / f".{out.name}.partial"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(staging)
+    try:
+        buffers = []
+        for e in range(dataset.num_episodes):
+            start, length = int(dataset.episode_starts[e]), int(dataset.episode_lengths[e])
+            last = start + length - 1
+            observations = {
+                m: np.concatenate([dataset.read_observations(m, start, last), dataset.final_observations[m][e][None]])
+                for m in dataset.modalities
+            }
+            # Minari's infos have one entry per observation (reset first); step t's cost is at t + 1.
+            infos: dict[str, Any] = {}
+            for name in ("costs", "cost_collision", "cost_out_of_road", "cost_overspeed", "speed_kph"):
+                infos[name] = np.concatenate([[0.0], dataset.steps[name][start : last + 1]]).astype(np.float32)
+            buffers.append(EpisodeBuffer(
+                id=e,
+                seed=int(dataset.episodes["seeds"][e]),
+                observations=observations,
+                actions=dataset.steps["actions"][start : last + 1],
+                rewards=dataset.steps["rewards"][start : last + 1].tolist(),
+                terminations=dataset.steps["terminals"][start : last + 1].tolist(),
+                truncations=dataset.steps["timeouts"][start : last + 1].tolist(),
+                infos=infos,
+            ))
+        with warnings.catch_warnings():
+            # Minari warns about metadata we cannot know (author e-mail, code permalink, eval env).
+            warnings.simplefilter("ignore", UserWarning)
+            minari.create_dataset_from_buffers(
+                dataset_id=dataset_id,
+                buffer=buffers,
+                observation_space=observation_space,
+                action_space=action_space,
+                algorithm_name="IDM drivers (fusiondrive collect)",
+                author="fusiondrive",
+                description=f"fusiondrive dataset {dataset.fingerprint} exported from {dataset.path}",
+                data_format="hdf5",
+                jpeg_encoding=False,
+            )
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    finally:
+        if previous is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
+    os.replace(staging, out)  # the export appears whole or not at all
+    return out
+
+
+def export_dataset(directory: Path, fmt: str, out: Path) -> Path:
+    if fmt not in FORMATS:
+        raise UserError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    dataset = OfflineDataset(directory)
+    return export_dsrl(dataset, out) if fmt == "dsrl" else export_minari(dataset, out)

@@ -1,0 +1,339 @@
+"""Reading a dataset for training: the episode table, windows for sequence models, transitions.
+
+``OfflineDataset`` loads the small per-step fields and vector observations (state, lidar)
+into RAM, concatenated over shards, and leaves image observations (BEV) on disk: a sampler
+reads the frames a window needs from the shard holding that episode (an episode never spans
+shards). HDF5 handles are opened lazily in whichever process reads, so a sampler can be
+handed to a multi-worker ``DataLoader``: each worker opens its own handles; none is pickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from fusiondrive.data import schema
+from fusiondrive.data.storage import open_shard, read_field, read_manifest, shard_metadata
+from fusiondrive.errors import UserError
+
+# Open shard handles per process; past this many the least recently used one is closed.
+MAX_OPEN_SHARDS = 64
+
+
+class OfflineDataset:
+    """A collected dataset: manifest, episode table, in-RAM vector data, lazily-read images."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.manifest: dict[str, Any] = read_manifest(self.path)
+        self.modalities: tuple[str, ...] = tuple(self.manifest["modalities"])
+        self.obs_shapes: dict[str, tuple[int, ...]] = {
+            m: tuple(shape) for m, shape in self.manifest["obs_shapes"].items()
+        }
+        self.fingerprint: str = self.manifest["fingerprint"]
+        self.scenario_seeds: set[int] = {int(s) for s in self.manifest["scenario_seeds"]}
+        self.shard_files: list[str] = [entry["file"] for entry in self.manifest["shards"]]
+        self._load()
+        self._handles: OrderedDict[int, h5py.File] = OrderedDict()
+
+    # -- loading -------------------------------------------------------------------------
+    def _load(self) -> None:
+        steps: dict[str, list[np.ndarray]] = {name: [] for name in schema.STEP_FIELDS}
+        vectors = [m for m in self.modalities if m not in schema.IMAGE_MODALITIES]
+        obs: dict[str, list[np.ndarray]] = {m: [] for m in vectors}
+        finals: dict[str, list[np.ndarray]] = {m: [] for m in self.modalities}
+        episodes: dict[str, list[np.ndarray]] = {name: [] for name in schema.EPISODE_FIELDS}
+        shard_of_episode: list[np.ndarray] = []
+        offset = 0
+        for shard_index, name in enumerate(self.shard_files):
+            path = self.path / name
+            with open_shard(path) as h5:
+                shard_metadata(h5, path)
+                lengths = read_field(h5, path, f"{schema.EPISODES_GROUP}/lengths")
+                num_steps = int(lengths.sum())
+                for field_name in schema.EPISODE_FIELDS:
+                    episodes[field_name].append(read_field(h5, path, f"{schema.EPISODES_GROUP}/{field_name}"))
+                for field_name in schema.STEP_FIELDS:
+                    data = read_field(h5, path, field_name)
+                    if len(data) != num_steps:
+                        raise UserError(
+                            f"shard {name} is damaged (field {field_name}: {len(data)} rows, episodes "
+                            f"say {num_steps}); re-run the collection"
+                        )
+                    steps[field_name].append(data)
+                for m in vectors:
+                    obs[m].append(read_field(h5, path, f"{schema.OBS_GROUP}/{m}"))
+                for m in self.modalities:
+                    finals[m].append(read_field(h5, path, f"{schema.FINAL_OBS_GROUP}/{m}"))
+                for m in schema.IMAGE_MODALITIES:
+                    if m in self.modalities and h5[f"{schema.OBS_GROUP}/{m}"].shape[0] != num_steps:
+                        raise UserError(f"shard {name} is damaged (field {schema.OBS_GROUP}/{m}: wrong "
+                                        "number of rows); re-run the collection")
+            episodes["starts"][-1] = episodes["starts"][-1] + offset
+            shard_of_episode.append(np.full(len(lengths), shard_index, dtype=np.int64))
+            offset += num_steps
+
+        self.steps = {name: np.concatenate(parts) for name, parts in steps.items()}
+        self.observations = {m: np.concatenate(parts) for m, parts in obs.items()}
+        self.final_observations = {m: np.concatenate(parts) for m, parts in finals.items()}
+        self.episodes = {name: np.concatenate(parts) for name, parts in episodes.items()}
+        self.episode_shard = np.concatenate(shard_of_episode)
+        # Global start of each shard, to turn a global step index into a row of that shard.
+        shard_steps = [int(e["steps"]) for e in self.manifest["shards"]]
+        self.shard_offsets = np.concatenate([[0], np.cumsum(shard_steps)[:-1]]).astype(np.int64)
+
+        self.num_episodes = len(self.episodes["starts"])
+        self.num_steps = offset
+        self.episode_starts = self.episodes["starts"]
+        self.episode_lengths = self.episodes["lengths"]
+        self.episode_returns = self.episodes["returns"]
+        self.episode_costs = self.episodes["costs"]
+        self.episode_roads = self.episodes["roads"]
+        self.episode_levels = self.episodes["levels"]
+        # Which episode each step belongs to, and the undiscounted suffix sums within episodes.
+        self.step_episode = np.repeat(np.arange(self.num_episodes), self.episode_lengths)
+        self.reward_to_go = _suffix_sums(self.steps["rewards"], self.episode_starts, self.episode_lengths)
+        self.cost_to_go = _suffix_sums(self.steps["costs"], self.episode_starts, self.episode_lengths)
+
+    @property
+    def env_config(self):  # -> fusiondrive.envs.EnvConfig (imported lazily: it pulls in the env package)
+        from fusiondrive.envs.config import EnvConfig
+
+        return EnvConfig.from_dict(self.manifest["env_config"])
+
+    def obs_stats(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per-feature mean and std (std floored at 1e-6) of each vector modality, over all steps."""
+        stats = {}
+        for m, data in self.observations.items():
+            mean = data.mean(axis=0, dtype=np.float64).astype(np.float32)
+            std = data.std(axis=0, dtype=np.float64).astype(np.float32)
+            stats[m] = (mean, np.maximum(std, 1e-6))
+        return stats
+
+    def episode_indices(self) -> np.ndarray:
+        return np.arange(self.num_episodes)
+
+    # -- lazy image reads ----------------------------------------------------------------
+    def _shard(self, shard_index: int) -> h5py.File:
+        handle = self._handles.get(shard_index)
+        if handle is None:
+            handle = open_shard(self.path / self.shard_files[shard_index])
+            self._handles[shard_index] = handle
+            while len(self._handles) > MAX_OPEN_SHARDS:
+                _, oldest = self._handles.popitem(last=False)
+                oldest.close()
+        else:
+            self._handles.move_to_end(shard_index)
+        return handle
+
+    def read_observations(self, modality: str, first: int, last: int) -> np.ndarray:
+        """Rows ``first..last`` (global step indices, inclusive, same episode) of one modality."""
+        if modality in self.observations:
+            return self.observations[modality][first : last + 1]
+        shard_index = int(self.episode_shard[self.step_episode[first]])
+        offset = int(self.shard_offsets[shard_index])
+        path = self.path / self.shard_files[shard_index]
+        return read_field(self._shard(shard_index), path, f"{schema.OBS_GROUP}/{modality}",
+                          np.s_[first - offset : last - offset + 1])
+
+    def close(self) -> None:
+        for handle in self._handles.values():
+            handle.close()
+        self._handles.clear()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_handles"] = OrderedDict()  # never pickle an open HDF5 handle
+        return state
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown may have torn h5py down already
+            pass
+
+
+def _suffix_sums(values: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    out = np.empty(len(values), dtype=np.float64)
+    for start, length in zip(starts, lengths, strict=True):
+        segment = values[start : start + length].astype(np.float64)
+        out[start : start + length] = np.cumsum(segment[::-1])[::-1]
+    return out
+
+
+def _check_modalities(dataset: OfflineDataset, modalities: tuple[str, ...] | None) -> tuple[str, ...]:
+    if modalities is None:
+        return dataset.modalities
+    missing = [m for m in modalities if m not in dataset.modalities]
+    if missing:
+        raise UserError(f"dataset {dataset.path} has no {', '.join(missing)} observations (it has "
+                        f"{', '.join(dataset.modalities)}); collect with them or drop them from the config")
+    return tuple(modalities)
+
+
+def _episode_list(dataset: OfflineDataset, episode_filter: Any) -> np.ndarray:
+    if episode_filter is None:
+        return dataset.episode_indices()
+    episodes = np.asarray(episode_filter, dtype=np.int64).reshape(-1)
+    if len(episodes) == 0:
+        raise UserError("the episode filter selects no episodes; relax it")
+    if episodes.min() < 0 or episodes.max() >= dataset.num_episodes:
+        raise ValueError(f"episode_filter indices must be in [0, {dataset.num_episodes})")
+    return np.unique(episodes)
+
+
+def _step_indices(dataset: OfflineDataset, episodes: np.ndarray) -> np.ndarray:
+    return np.concatenate(
+        [np.arange(dataset.episode_starts[e], dataset.episode_starts[e] + dataset.episode_lengths[e])
+         for e in episodes]
+    )
+
+
+def _obs_and_next(dataset: OfflineDataset, modality: str, episode: int, first: int, last: int):
+    """obs rows first..last and their next observations (the stored final obs after the episode end)."""
+    episode_end = int(dataset.episode_starts[episode] + dataset.episode_lengths[episode] - 1)
+    if last < episode_end:
+        rows = dataset.read_observations(modality, first, last + 1)
+    else:
+        rows = dataset.read_observations(modality, first, last)
+        rows = np.concatenate([rows, dataset.final_observations[modality][episode][None]])
+    return rows[:-1], rows[1:]
+
+
+class SequenceSampler(Dataset):
+    """Windows of ``horizon`` steps ending at every step of the selected episodes, left-padded.
+
+    Item ``i`` is the window ending at the i-th selected step; the last position is always a
+    real step (like a policy's online context), earlier positions before the episode start are
+    padding (mask False, zeros). ``rtg``/``ctg`` are undiscounted suffix sums of reward/cost
+    from that step to the episode end, times ``reward_scale``/``cost_scale``.
+    """
+
+    def __init__(
+        self,
+        dataset: OfflineDataset,
+        horizon: int,
+        modalities: tuple[str, ...] | None = None,
+        reward_scale: float = 1.0,
+        cost_scale: float = 1.0,
+        episode_filter: Any = None,
+    ):
+        if not isinstance(horizon, int) or horizon < 1:
+            raise UserError(f"the sequence horizon must be a positive integer, got {horizon!r}")
+        self.dataset = dataset
+        self.horizon = horizon
+        self.modalities = _check_modalities(dataset, modalities)
+        self.reward_scale = float(reward_scale)
+        self.cost_scale = float(cost_scale)
+        self.episodes = _episode_list(dataset, episode_filter)
+        self.step_indices = _step_indices(dataset, self.episodes)
+
+    def __len__(self) -> int:
+        return len(self.step_indices)
+
+    def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        ds = self.dataset
+        H = self.horizon
+        last = int(self.step_indices[item])
+        episode = int(ds.step_episode[last])
+        episode_start = int(ds.episode_starts[episode])
+        episode_end = episode_start + int(ds.episode_lengths[episode]) - 1
+        first = max(episode_start, last - H + 1)
+        real = last - first + 1
+        pad = H - real
+        steps = np.arange(first, last + 1)
+
+        def padded(values: np.ndarray, dtype: Any = None) -> np.ndarray:
+            values = np.asarray(values) if dtype is None else np.asarray(values, dtype=dtype)
+            out = np.zeros((H, *values.shape[1:]), dtype=values.dtype)
+            out[pad:] = values
+            return out
+
+        batch: dict[str, torch.Tensor] = {}
+        for m in self.modalities:
+            obs, next_obs = _obs_and_next(ds, m, episode, first, last)
+            batch[f"obs/{m}"] = torch.from_numpy(padded(obs))
+            batch[f"next_obs/{m}"] = torch.from_numpy(padded(next_obs))
+        rtg = ds.reward_to_go[steps] * self.reward_scale
+        ctg = ds.cost_to_go[steps] * self.cost_scale
+        is_last = steps == episode_end
+        next_steps = np.minimum(steps + 1, episode_end)
+        next_rtg = np.where(is_last, 0.0, ds.reward_to_go[next_steps] * self.reward_scale)
+        next_ctg = np.where(is_last, 0.0, ds.cost_to_go[next_steps] * self.cost_scale)
+        batch["actions"] = torch.from_numpy(padded(ds.steps["actions"][steps]))
+        batch["rewards"] = torch.from_numpy(padded(ds.steps["rewards"][steps]))
+        batch["costs"] = torch.from_numpy(padded(ds.steps["costs"][steps]))
+        batch["rtg"] = torch.from_numpy(padded(rtg, np.float32))
+        batch["ctg"] = torch.from_numpy(padded(ctg, np.float32))
+        batch["next_rtg"] = torch.from_numpy(padded(next_rtg, np.float32))
+        batch["next_ctg"] = torch.from_numpy(padded(next_ctg, np.float32))
+        batch["timesteps"] = torch.from_numpy(padded(steps - episode_start, np.int64))
+        batch["mask"] = torch.from_numpy(padded(np.ones(real, dtype=bool)))
+        batch["dones"] = torch.from_numpy(padded(ds.steps["terminals"][steps]))
+        batch["timeouts"] = torch.from_numpy(padded(ds.steps["timeouts"][steps]))
+        return batch
+
+
+class TransitionSampler(Dataset):
+    """Single transitions (s, a, r, c, s', done) of the selected episodes, for Q-learning baselines.
+
+    ``dones`` is True only for a real terminal (collision / off road / arrival-ending step that
+    the env terminated), not for a timeout: a timeout's next state still has value.
+    """
+
+    def __init__(
+        self,
+        dataset: OfflineDataset,
+        modalities: tuple[str, ...] | None = None,
+        episode_filter: Any = None,
+    ):
+        self.dataset = dataset
+        self.modalities = _check_modalities(dataset, modalities)
+        self.episodes = _episode_list(dataset, episode_filter)
+        self.step_indices = _step_indices(dataset, self.episodes)
+
+    def __len__(self) -> int:
+        return len(self.step_indices)
+
+    def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        ds = self.dataset
+        step = int(self.step_indices[item])
+        episode = int(ds.step_episode[step])
+        batch: dict[str, torch.Tensor] = {}
+        for m in self.modalities:
+            obs, next_obs = _obs_and_next(ds, m, episode, step, step)
+            batch[f"obs/{m}"] = torch.from_numpy(np.ascontiguousarray(obs[0]))
+            batch[f"next_obs/{m}"] = torch.from_numpy(np.ascontiguousarray(next_obs[0]))
+        batch["actions"] = torch.from_numpy(ds.steps["actions"][step].copy())
+        for key, name in (("rewards", "rewards"), ("costs", "costs"), ("dones", "terminals"),
+                          ("timeouts", "timeouts")):
+            batch[key] = torch.tensor(ds.steps[name][step])
+        return batch
+
+
+def split_episodes(dataset: OfflineDataset, val_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic held-out split by episode: (train_episode_indices, val_episode_indices).
+
+    Stratified by road so every road is in both parts where it has at least two episodes; the
+    same (dataset, fraction, seed) always gives the same split.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise UserError(f"val_fraction must be in [0, 1), got {val_fraction!r}")
+    rng = np.random.default_rng([seed, int(hashlib.sha256(dataset.fingerprint.encode()).hexdigest()[:8], 16)])
+    val: list[int] = []
+    for road in sorted(set(dataset.episode_roads.tolist())):
+        members = np.flatnonzero(dataset.episode_roads == road)
+        count = int(round(val_fraction * len(members)))
+        if val_fraction > 0 and len(members) >= 2:
+            count = min(max(count, 1), len(members) - 1)
+        val.extend(rng.permutation(members)[:count].tolist())
+    val_set = np.array(sorted(val), dtype=np.int64)
+    train = np.setdiff1d(dataset.episode_indices(), val_set)
+    return train, val_set

@@ -1,0 +1,101 @@
+"""Attention maps of a trained causal transformer, averaged over dataset windows.
+
+``attention_entropy`` is the sparsity number printed on each panel: the Shannon entropy (nats)
+of each query row's attention distribution, averaged over rows and windows. It is computed on
+the per-window maps, before averaging, because averaging many sparse maps looks dense. Lower =
+sparser (a one-hot row has entropy 0; a uniform row over k keys has log k).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Windows whose episode has at least this many steps fill the context; shorter ones are padded.
+DEFAULT_WINDOWS = 30
+
+
+def attention_entropy(attention: np.ndarray, eps: float = 1e-12) -> float:
+    """Mean row entropy of ``[..., L, L]`` attention (rows = queries); rows summing to 0 are skipped."""
+    attention = np.asarray(attention, dtype=np.float64)
+    rows = attention.reshape(-1, attention.shape[-1])
+    totals = rows.sum(axis=1)
+    rows = rows[totals > eps] / totals[totals > eps, None]
+    if len(rows) == 0:
+        return float("nan")
+    entropy = -(rows * np.log(np.clip(rows, eps, None))).sum(axis=1)
+    return float(entropy.mean())
+
+
+@dataclass
+class AttentionSummary:
+    method: str
+    run_dir: str
+    layers: list[np.ndarray]  # per layer, [heads, L, L], averaged over windows
+    entropy: list[list[float]]  # [layer][head], from the per-window maps
+    windows: int
+
+
+def window_items(
+    starts: np.ndarray, lengths: np.ndarray, step_indices: np.ndarray, horizon: int, count: int
+) -> list[int]:
+    """Sampler items of ``count`` windows from ``count`` episodes spread over the dataset.
+
+    Each window ends at step ``min(length, horizon) - 1`` of its episode: as full a context as
+    the episode allows, starting at the episode start (the same part of every trajectory).
+    """
+    episodes = np.unique(np.linspace(0, len(starts) - 1, num=min(count, len(starts))).round().astype(int))
+    lookup = {int(step): item for item, step in enumerate(step_indices)}
+    items = []
+    for episode in episodes:
+        last = int(starts[episode]) + min(int(lengths[episode]), horizon) - 1
+        if last in lookup:
+            items.append(lookup[last])
+    return items
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    import torch
+
+    return {key: torch.stack([item[key] for item in items]) for key in items[0]}
+
+
+def summarize_attention(method: str, layers: list[np.ndarray], run_dir: str) -> AttentionSummary:
+    """Per-window maps ``[B, heads, L, L]`` per layer -> averaged maps and per-head entropies."""
+    averaged = [np.asarray(layer, dtype=np.float64).mean(axis=0) for layer in layers]
+    entropy = [
+        [attention_entropy(np.asarray(layer)[:, h]) for h in range(np.asarray(layer).shape[1])]
+        for layer in layers
+    ]
+    return AttentionSummary(method, run_dir, averaged, entropy, int(np.asarray(layers[0]).shape[0]))
+
+
+def run_attention(run_dir: str | Path, windows: int = DEFAULT_WINDOWS) -> AttentionSummary | None:
+    """Attention of a trained run on ``windows`` windows of its own dataset; None if it has none."""
+    from fusiondrive.algos import load_algorithm
+    from fusiondrive.algos.runs import read_run_info
+    from fusiondrive.data import OfflineDataset, SequenceSampler
+
+    algo = load_algorithm(run_dir, device="cpu")
+    if not hasattr(algo, "attention_maps") or algo.sampler_kind != "sequence":
+        return None
+    info = read_run_info(run_dir)
+    dataset = OfflineDataset(info.dataset_path)
+    config = algo.config
+    horizon = int(getattr(config, "context_length", getattr(config, "horizon", 20)))
+    sampler = SequenceSampler(
+        dataset,
+        horizon,
+        tuple(algo.spec.modalities),
+        reward_scale=float(getattr(config, "reward_scale", 1.0)),
+        cost_scale=float(getattr(config, "cost_scale", 1.0)),
+    )
+    items = window_items(
+        dataset.episode_starts, dataset.episode_lengths, sampler.step_indices, horizon, windows
+    )
+    batch = collate([sampler[i] for i in items])
+    layers = [np.asarray(layer) for layer in algo.attention_maps(batch)]
+    return summarize_attention(info.algo, layers, str(run_dir))

@@ -1,0 +1,528 @@
+"""``fusiondrive evaluate``: honest online evaluation of a trained run or an IDM expert.
+
+Settings (the paper's two distribution shifts):
+- ``policy-mismatch``: the dataset's own contexts (roads, traffic density and style, every env
+  behaviour) on scenario seeds the dataset never saw;
+- ``dynamics-mismatch``: the same, with traffic density ``DYNAMICS_DENSITY_FACTOR`` (1.5) times
+  the dataset's.
+
+Every requested episode runs to its end and is counted; seeds are ``start_seed ...
+start_seed + episodes - 1``, episode ``i`` drives road ``roads[i % len(roads)]``. The output JSON
+(``SCHEMA_VERSION``; documented in docs/evaluation.md) is written atomically.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import fusiondrive
+from fusiondrive.errors import UserError
+from fusiondrive.eval.expert import EXPERT_PREFIX, make_expert_policy, parse_expert_target
+from fusiondrive.eval.metrics import SAFETY_METRICS, aggregate
+from fusiondrive.eval.rollout import EpisodeTask, RolloutResult, make_safe_drive_env, run_episodes
+from fusiondrive.executor import BACKENDS, ExecutorConfig
+from fusiondrive.policy import Policy
+
+SCHEMA_VERSION = 1
+SCHEMA_NAME = "fusiondrive.evaluation"
+SETTINGS = ("policy-mismatch", "dynamics-mismatch")
+DYNAMICS_DENSITY_FACTOR = 1.5
+# load_policy(run_dir) loads the final weights; their hash identifies what was evaluated.
+EVALUATED_CHECKPOINT = Path("checkpoints") / "final.pt"
+
+
+@dataclass
+class TargetInfo:
+    """Everything evaluation needs to know about what it evaluates."""
+
+    target: str
+    kind: str  # "run" or "expert"
+    method: str  # algorithm name, or "expert:<level>"
+    training_seed: int | None
+    env_config: dict[str, Any]  # the dataset's env config
+    dataset_seeds: set[int]
+    policy_factory: Callable[[], Policy]
+    checkpoint_fingerprint: str | None = None
+    dataset_fingerprint: str | None = None
+    dataset_dir: str | None = None
+    run_dir: str | None = None
+
+
+# --------------------------------------------------------------------------------------------
+# resolving the target
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _load_run_policy(run_dir: str) -> Policy:
+    from fusiondrive.algos import load_policy
+
+    policy, _ = load_policy(run_dir, device="cpu")
+    return policy
+
+
+def _dataset_contexts(data_dir: str) -> tuple[dict[str, Any], set[int], str]:
+    from fusiondrive.data import OfflineDataset
+
+    if not Path(data_dir).is_dir():
+        raise UserError(
+            f"dataset directory {data_dir!r} does not exist; pass the directory `fusiondrive collect` wrote"
+        )
+    dataset = OfflineDataset(data_dir)
+    return dataset.env_config.to_dict(), {int(s) for s in dataset.scenario_seeds}, str(dataset.fingerprint)
+
+
+def read_run_json(run_dir: Path) -> dict[str, Any]:
+    """``run.json`` of a run directory; UserError if absent or unreadable."""
+    path = run_dir / "run.json"
+    if not path.is_file():
+        raise UserError(
+            f"{str(run_dir)!r} is not a training run (no run.json); pass a run directory or expert:<level>"
+        )
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise UserError(f"cannot read {path}: {err}; is the run complete?") from err
+
+
+def resolve_target(target: str, data: str | None = None) -> TargetInfo:
+    """A run directory or ``expert:<level>`` -> ``TargetInfo``; UserError on anything unusable."""
+    level = parse_expert_target(target)
+    if level is not None:
+        if data is None:
+            raise UserError(
+                f"{target} has no dataset of its own; pass --data DIR to take the contexts and seeds from"
+            )
+        env_config, seeds, fingerprint = _dataset_contexts(data)
+        return TargetInfo(
+            target=target,
+            kind="expert",
+            method=EXPERT_PREFIX + level,
+            training_seed=None,
+            env_config=env_config,
+            dataset_seeds=seeds,
+            policy_factory=functools.partial(make_expert_policy, level),
+            dataset_fingerprint=fingerprint,
+            dataset_dir=str(data),
+        )
+    run_dir = Path(target)
+    if not run_dir.is_dir():
+        raise UserError(
+            f"run directory {target!r} does not exist; pass a training run directory or expert:<level>"
+        )
+    read_run_json(run_dir)
+    # Load once here so a broken checkpoint is a one-line error before any worker starts.
+    try:
+        from fusiondrive.algos import load_policy
+
+        _, run_info = load_policy(str(run_dir), device="cpu")
+    except UserError:
+        raise
+    except (OSError, RuntimeError, KeyError, EOFError, ValueError) as err:
+        raise UserError(f"cannot load the policy of run {target!r}: {type(err).__name__}: {err}") from err
+    dataset_seeds = {int(s) for s in run_info.scenario_seeds}
+    if data is not None:  # a dataset given explicitly adds its seeds to the ones to avoid
+        _, extra_seeds, _ = _dataset_contexts(data)
+        dataset_seeds |= extra_seeds
+    return TargetInfo(
+        target=str(run_dir),
+        kind="run",
+        method=run_info.algo,
+        training_seed=int(run_info.seed),
+        env_config=dict(run_info.env_config),
+        dataset_seeds=dataset_seeds,
+        policy_factory=functools.partial(_load_run_policy, str(run_dir)),
+        checkpoint_fingerprint=f"sha256:{_sha256(run_dir / EVALUATED_CHECKPOINT)}",
+        dataset_fingerprint=run_info.dataset_fingerprint,
+        dataset_dir=run_info.dataset_path,
+        run_dir=str(run_dir),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# settings, seeds, episode plan
+
+
+def parse_roads(roads: str | Sequence[str] | None) -> tuple[str, ...] | None:
+    if roads is None:
+        return None
+    names = [r.strip() for r in roads.split(",")] if isinstance(roads, str) else [str(r) for r in roads]
+    names = [n for n in names if n]
+    if not names:
+        raise UserError("--roads is empty; give a comma-separated list such as straight,roundabout")
+    from fusiondrive.envs.config import road_blocks
+
+    for name in names:
+        road_blocks(name)
+    return tuple(names)
+
+
+def setting_env_config(base: dict[str, Any], setting: str, roads: tuple[str, ...] | None) -> dict[str, Any]:
+    """The env config of a setting, from the dataset's env config."""
+    if setting not in SETTINGS:
+        raise UserError(f"unknown setting {setting!r}; choose one of {', '.join(SETTINGS)}")
+    config = dict(base)
+    dataset_roads = tuple(base["roads"])
+    if roads is not None:
+        if setting == "policy-mismatch":
+            unseen = [r for r in roads if r not in dataset_roads]
+            if unseen:
+                raise UserError(
+                    f"policy-mismatch keeps the dataset's contexts, but roads {unseen} are not in the "
+                    f"dataset ({', '.join(dataset_roads)}); drop them or use --setting dynamics-mismatch"
+                )
+        config["roads"] = list(roads)
+    if setting == "dynamics-mismatch":
+        config["traffic_density"] = float(base["traffic_density"]) * DYNAMICS_DENSITY_FACTOR
+    from fusiondrive.envs.config import EnvConfig
+
+    return EnvConfig.from_dict(config).to_dict()  # validates (e.g. density <= 1)
+
+
+def plan_episodes(start_seed: int, episodes: int, roads: Sequence[str]) -> list[tuple[int, str]]:
+    """Seeds ``start_seed..start_seed+episodes-1``; roads cycled so each gets an equal share (±1)."""
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
+        raise UserError(f"--episodes must be a positive integer, got {episodes!r}")
+    if isinstance(start_seed, bool) or not isinstance(start_seed, int) or start_seed < 0:
+        raise UserError(f"--start-seed must be a non-negative integer, got {start_seed!r}")
+    return [(start_seed + i, roads[i % len(roads)]) for i in range(episodes)]
+
+
+def check_seed_overlap(seeds: Sequence[int], dataset_seeds: set[int], allow_overlap: bool) -> list[int]:
+    """The evaluation seeds the dataset also holds; UserError unless ``allow_overlap``."""
+    overlap = sorted(set(seeds) & dataset_seeds)
+    if overlap and not allow_overlap:
+        free = max(dataset_seeds) + 1 if dataset_seeds else 0
+        shown = ", ".join(map(str, overlap[:5])) + (" ..." if len(overlap) > 5 else "")
+        raise UserError(
+            f"{len(overlap)} evaluation seeds are in the training dataset ({shown}); evaluation must use new "
+            f"scenarios: pass --start-seed {free} or higher (or --allow-seed-overlap, which is recorded)"
+        )
+    return overlap
+
+
+# --------------------------------------------------------------------------------------------
+# output
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write to a temporary file next to ``path`` and rename it over: never a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    return value
+
+
+def default_out_path(info: TargetInfo, setting: str, start_seed: int, episodes: int) -> Path:
+    name = f"{setting}_seed{start_seed}_n{episodes}.json"
+    if info.run_dir is not None:
+        return Path(info.run_dir) / "eval" / name
+    return Path("evals") / info.method.replace(":", "-") / name
+
+
+def _command(
+    target: str,
+    setting: str,
+    episodes: int,
+    start_seed: int,
+    roads: tuple[str, ...] | None,
+    workers: int,
+    backend: str,
+    address: str | None,
+    target_return: float | None,
+    cost_budget: float | None,
+    data: str | None,
+    out: Path,
+    allow_seed_overlap: bool,
+    record_frames: bool,
+) -> str:
+    parts = [
+        "fusiondrive",
+        "evaluate",
+        target,
+        "--setting",
+        setting,
+        "--episodes",
+        str(episodes),
+        "--start-seed",
+        str(start_seed),
+        "--workers",
+        str(workers),
+        "--backend",
+        backend,
+    ]
+    optional = {
+        "--roads": ",".join(roads) if roads else None,
+        "--address": address,
+        "--target-return": target_return,
+        "--cost-budget": cost_budget,
+        "--data": data,
+    }
+    for flag, value in optional.items():
+        if value is not None:
+            parts += [flag, str(value)]
+    if allow_seed_overlap:
+        parts.append("--allow-seed-overlap")
+    if record_frames:
+        parts.append("--record-frames")
+    parts += ["--out", str(out)]
+    return " ".join(parts)
+
+
+def format_summary(result: dict[str, Any]) -> str:
+    """A plain-text table: one row per road, then all roads."""
+    config = result["config"]
+    header = f"{'road':<18}{'eps':>5}{'reward':>16}{'cost':>14}{'success':>9}" + "".join(
+        f"{m:>6}" for m in SAFETY_METRICS
+    )
+    lines = [
+        f"{config['method']} | {config['setting']} | density {config['traffic_density']:.3g} | "
+        f"seeds {config['seeds'][0]}..{config['seeds'][-1]}",
+        header,
+        "-" * len(header),
+    ]
+
+    def row(name: str, agg: dict[str, Any]) -> str:
+        reward, cost = agg["reward"], agg["cost"]
+        return (
+            f"{name:<18}{agg['episodes']:>5}{reward['mean']:>9.2f}±{reward['std']:<6.2f}"
+            f"{cost['mean']:>7.2f}±{cost['std']:<6.2f}{agg['success_rate']['mean']:>9.2f}"
+            + "".join(f"{agg['safety'][m]:>6.2f}" for m in SAFETY_METRICS)
+        )
+
+    for road, agg in result["aggregates"]["per_road"].items():
+        lines.append(row(road, agg))
+    lines.append(row("all", result["aggregates"]["overall"]))
+    tp = result["throughput"]
+    lines.append(
+        f"throughput: {tp['env_steps_per_s']:.1f} env steps/s over {tp['workers']} workers "
+        f"({tp['sim_steps_per_s_per_worker']:.1f} sim steps/s per worker), "
+        f"policy {tp['policy_ms_per_step']:.2f} ms/step"
+    )
+    if result["retries"]:
+        lines.append(
+            f"retries: {len(result['retries'])} episodes re-run after a worker crash (see 'retries')"
+        )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# the entry point
+
+
+def evaluate(
+    target: str,
+    setting: str,
+    episodes: int,
+    start_seed: int,
+    roads: str | Sequence[str] | None = None,
+    workers: int = 1,
+    backend: str = "local",
+    target_return: float | None = None,
+    cost_budget: float | None = None,
+    out: str | Path | None = None,
+    *,
+    address: str | None = None,
+    data: str | None = None,
+    allow_seed_overlap: bool = False,
+    record_frames: bool = False,
+    env_factory: Callable[[dict[str, Any]], Any] = make_safe_drive_env,
+    target_info: TargetInfo | None = None,
+    max_retries: int = 2,
+    verbose: bool = True,
+) -> dict[str, Any]:
+    """Evaluate ``target`` in ``setting``; write and return the output dict.
+
+    ``target_info`` and ``env_factory`` replace target resolution and the simulator (tests).
+    """
+    if setting not in SETTINGS:
+        raise UserError(f"unknown setting {setting!r}; choose one of {', '.join(SETTINGS)}")
+    if backend not in BACKENDS:
+        raise UserError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if backend == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise UserError("--backend ray needs Ray, which is not installed; pip install 'fusiondrive[ray]'")
+    executor = ExecutorConfig(backend=backend, workers=workers, address=address, max_retries=max_retries)
+    executor.validate()
+    road_list = parse_roads(roads)
+    info = target_info or resolve_target(target, data)
+    env_config = setting_env_config(info.env_config, setting, road_list)
+    plan = plan_episodes(start_seed, episodes, env_config["roads"])
+    seeds = [seed for seed, _ in plan]
+    overlap = check_seed_overlap(seeds, info.dataset_seeds, allow_seed_overlap)
+    policy_modalities = tuple(env_config["modalities"])
+    if record_frames and "bev" not in policy_modalities:
+        # Rendering the BEV changes no dynamics; the policy keeps seeing only its own modalities.
+        env_config["modalities"] = [*policy_modalities, "bev"]
+    out_path = Path(out) if out is not None else default_out_path(info, setting, start_seed, episodes)
+    if out_path.suffix != ".json":
+        raise UserError(f"--out must name a .json file, got {str(out_path)!r}")
+
+    horizon = int(env_config["horizon"])
+    tasks = [
+        EpisodeTask(
+            seed,
+            road,
+            horizon,
+            target_return,
+            cost_budget,
+            record_frames=record_frames,
+            policy_modalities=policy_modalities,
+        )
+        for seed, road in plan
+    ]
+    progress = None
+    if verbose:
+
+        def progress(done: int, total: int) -> None:
+            print(f"\r  episodes {done}/{total}", end="\n" if done == total else "", flush=True)
+
+    rollout: RolloutResult = run_episodes(
+        functools.partial(env_factory, env_config), info.policy_factory, tasks, executor, progress
+    )
+    steps = rollout.steps
+    frames_path = out_path.with_name(out_path.stem + ".frames.npz") if rollout.frames else None
+    config = {
+        "target": info.target,
+        "kind": info.kind,
+        "method": info.method,
+        "training_seed": info.training_seed,
+        "run_dir": info.run_dir,
+        "checkpoint_fingerprint": info.checkpoint_fingerprint,
+        "dataset_fingerprint": info.dataset_fingerprint,
+        "dataset_dir": info.dataset_dir,
+        "setting": setting,
+        "density_factor": DYNAMICS_DENSITY_FACTOR if setting == "dynamics-mismatch" else 1.0,
+        "dataset_traffic_density": float(info.env_config["traffic_density"]),
+        "traffic_density": float(env_config["traffic_density"]),
+        "roads": list(env_config["roads"]),
+        "episodes": episodes,
+        "start_seed": start_seed,
+        "seeds": seeds,
+        "seed_overlap_allowed": allow_seed_overlap,
+        "overlapping_seeds": overlap,
+        "target_return": target_return,
+        "cost_budget": cost_budget,
+        "horizon": horizon,
+        "env_config": env_config,
+        "backend": backend,
+        "workers": workers,
+        "address": address,
+        "package_version": fusiondrive.__version__,
+        "command": _command(
+            info.target if info.kind == "run" else info.method,
+            setting,
+            episodes,
+            start_seed,
+            road_list,
+            workers,
+            backend,
+            address,
+            target_return,
+            cost_budget,
+            data,
+            out_path,
+            allow_seed_overlap,
+            record_frames,
+        ),
+        "frames_file": frames_path.name if frames_path else None,
+        "policy_modalities": list(policy_modalities),
+    }
+    result = {
+        "schema": SCHEMA_NAME,
+        "schema_version": SCHEMA_VERSION,
+        "config": config,
+        "episodes": [r.to_dict() for r in rollout.records],
+        "aggregates": aggregate(rollout.records, horizon),
+        "retries": rollout.retries,
+        "throughput": {
+            "workers": workers,
+            "env_steps": steps,
+            "wall_seconds": rollout.wall_seconds,
+            "env_steps_per_s": steps / rollout.wall_seconds if rollout.wall_seconds > 0 else 0.0,
+            "sim_steps_per_s_per_worker": steps / rollout.env_seconds if rollout.env_seconds > 0 else 0.0,
+            "policy_ms_per_step": 1000.0 * rollout.policy_seconds / steps if steps else 0.0,
+            "policy_fraction": rollout.policy_seconds / (rollout.policy_seconds + rollout.env_seconds)
+            if rollout.env_seconds + rollout.policy_seconds > 0
+            else 0.0,
+        },
+    }
+    if frames_path is not None:
+        arrays = {f"{road}/{key}": value for road, fr in rollout.frames.items() for key, value in fr.items()}
+        import io
+
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **arrays)
+        atomic_write_bytes(frames_path, buffer.getvalue())
+    atomic_write_bytes(out_path, (json.dumps(_json_safe(result), indent=1) + "\n").encode())
+    result["out"] = str(out_path)
+    if verbose:
+        print(format_summary(result))
+        print(f"wrote {out_path}")
+    return result
+
+
+def load_evaluation(path: str | Path) -> dict[str, Any]:
+    """Read an evaluation JSON; UserError if it is not one."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise UserError(f"cannot read evaluation file {str(path)!r}: {err}") from err
+    if not isinstance(data, dict) or data.get("schema") != SCHEMA_NAME:
+        raise UserError(f"{str(path)!r} is not a fusiondrive evaluation output (no schema {SCHEMA_NAME!r})")
+    data["path"] = str(path)
+    return data
+
+
+__all__ = [
+    "DYNAMICS_DENSITY_FACTOR",
+    "SCHEMA_VERSION",
+    "SETTINGS",
+    "TargetInfo",
+    "check_seed_overlap",
+    "evaluate",
+    "load_evaluation",
+    "plan_episodes",
+    "resolve_target",
+    "setting_env_config",
+]

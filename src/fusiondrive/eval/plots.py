@@ -1,0 +1,214 @@
+"""Figures of the report: radar, attention maps, learning curves (PNG + SVG) and the case-study GIF."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never a window
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from fusiondrive.eval.metrics import SAFETY_METRIC_NAMES, SAFETY_METRICS  # noqa: E402
+from fusiondrive.eval.tables import display_name  # noqa: E402
+
+# BEV channels (fusiondrive.envs): road+route, ego past positions, vehicles now, 0.5 s ago, 1.0 s ago.
+BEV_COLOURS = np.array(
+    [[90, 90, 90], [60, 200, 90], [230, 60, 50], [230, 140, 60], [150, 110, 70]], dtype=np.float32
+)
+BEV_BACKGROUND = np.array([20, 24, 28], dtype=np.float32)
+GIF_SCALE = 4
+GIF_FPS = 10
+
+
+def save_figure(fig: plt.Figure, path_stem: Path) -> list[Path]:
+    """PNG and SVG next to each other; returns both paths."""
+    path_stem.parent.mkdir(parents=True, exist_ok=True)
+    paths = [path_stem.with_suffix(".png"), path_stem.with_suffix(".svg")]
+    fig.savefig(paths[0], dpi=150, bbox_inches="tight")
+    fig.savefig(paths[1], bbox_inches="tight")
+    plt.close(fig)
+    return paths
+
+
+def radar(safety: dict[str, dict[str, dict[str, float]]], title: str, path_stem: Path) -> list[Path]:
+    """``safety[method][road] = {AR, NS, IT, CF, SL}``: one polar panel per road, a polygon per method."""
+    roads = sorted({road for per_road in safety.values() for road in per_road})
+    columns = min(3, len(roads))
+    rows = math.ceil(len(roads) / columns)
+    fig, axes = plt.subplots(
+        rows, columns, subplot_kw={"projection": "polar"}, figsize=(4.2 * columns, 4.2 * rows)
+    )
+    axes = np.atleast_1d(axes).ravel()
+    angles = np.linspace(0, 2 * np.pi, len(SAFETY_METRICS), endpoint=False)
+    closed = np.concatenate([angles, angles[:1]])
+    colours = plt.cm.tab10(np.arange(len(safety)) % 10)
+    for ax, road in zip(axes, roads, strict=False):
+        for colour, (method, per_road) in zip(colours, safety.items(), strict=True):
+            if road not in per_road:
+                continue
+            values = np.array([per_road[road][m] for m in SAFETY_METRICS], dtype=float)
+            values = np.concatenate([values, values[:1]])
+            ax.plot(closed, values, color=colour, linewidth=1.8, label=display_name(method))
+            ax.fill(closed, values, color=colour, alpha=0.12)
+        ax.set_xticks(angles)
+        ax.set_xticklabels([f"{m}\n{SAFETY_METRIC_NAMES[m]}" for m in SAFETY_METRICS], fontsize=8)
+        ax.set_ylim(0, 1)
+        ax.set_yticks([0.25, 0.5, 0.75, 1.0])
+        ax.set_yticklabels(["0.25", "0.5", "0.75", "1"], fontsize=7)
+        ax.set_title(road, fontsize=11, pad=14)
+    for ax in axes[len(roads) :]:
+        ax.set_visible(False)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), frameon=False)
+    fig.suptitle(f"{title} — safety metrics per road (rate of episodes / steps, 1 = safest)")
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    return save_figure(fig, path_stem)
+
+
+def attention_grid(summaries: Sequence[Any], path_stem: Path, per_head: bool) -> list[Path]:
+    """One row per method (head-averaged) or per method and head; one column per layer."""
+    rows: list[tuple[str, list[np.ndarray], list[float]]] = []
+    for summary in summaries:
+        name = display_name(summary.method)
+        if per_head:
+            heads = summary.layers[0].shape[0]
+            for h in range(heads):
+                rows.append(
+                    (
+                        f"{name}, head {h}",
+                        [layer[h] for layer in summary.layers],
+                        [summary.entropy[layer][h] for layer in range(len(summary.layers))],
+                    )
+                )
+        else:
+            rows.append(
+                (
+                    name,
+                    [layer.mean(axis=0) for layer in summary.layers],
+                    [float(np.mean(e)) for e in summary.entropy],
+                )
+            )
+    columns = max(len(r[1]) for r in rows)
+    fig, axes = plt.subplots(len(rows), columns, figsize=(3.4 * columns, 3.2 * len(rows)), squeeze=False)
+    for r, (name, maps, entropies) in enumerate(rows):
+        for c in range(columns):
+            ax = axes[r][c]
+            if c >= len(maps):
+                ax.set_visible(False)
+                continue
+            image = ax.imshow(maps[c], cmap="viridis", vmin=0.0, interpolation="nearest")
+            ax.set_title(f"{name}\nlayer {c + 1}", fontsize=9)
+            ax.set_xlabel("source (key) token")
+            ax.set_ylabel("target (query) token")
+            ax.text(
+                0.97,
+                0.97,
+                f"entropy {entropies[c]:.2f} nats",
+                transform=ax.transAxes,
+                ha="right",
+                va="top",
+                fontsize=8,
+                color="white",
+                bbox={"facecolor": "black", "alpha": 0.5, "pad": 2},
+            )
+            fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label="attention weight")
+    windows = summaries[0].windows
+    fig.suptitle(
+        f"Causal transformer attention, averaged over {windows} dataset windows (mean row entropy per panel)"
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    return save_figure(fig, path_stem)
+
+
+def learning_curves(
+    runs: Sequence[dict[str, Any]], path_stem: Path, max_panels: int = 6
+) -> list[Path] | None:
+    """``runs``: ``{"method", "seed", "rows": [metrics.jsonl dicts]}``; one panel per logged quantity."""
+    keys: dict[str, int] = {}
+    for run in runs:
+        for row in run["rows"]:
+            for key, value in row.items():
+                if key != "step" and isinstance(value, (int, float)) and not isinstance(value, bool):
+                    keys[key] = keys.get(key, 0) + 1
+    if not keys:
+        return None
+    # Losses first (what a reader checks for convergence), then the most often logged others.
+    chosen = sorted(keys, key=lambda k: ("loss" not in k, -keys[k], k))[:max_panels]
+    columns = min(3, len(chosen))
+    nrows = math.ceil(len(chosen) / columns)
+    fig, axes = plt.subplots(nrows, columns, figsize=(4.6 * columns, 3.4 * nrows), squeeze=False)
+    methods = sorted({run["method"] for run in runs})
+    colours = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
+    for ax, key in zip(axes.ravel(), chosen, strict=False):
+        labelled: set[str] = set()
+        for run in runs:
+            points = [(row["step"], row[key]) for row in run["rows"] if key in row and "step" in row]
+            if not points:
+                continue
+            steps, values = zip(*points, strict=True)
+            label = None if run["method"] in labelled else display_name(run["method"])
+            labelled.add(run["method"])
+            ax.plot(steps, values, color=colours[run["method"]], linewidth=1.2, alpha=0.85, label=label)
+        ax.set_title(key, fontsize=10)
+        ax.set_xlabel("gradient step")
+        ax.set_ylabel(key)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes.ravel()[len(chosen) :]:
+        ax.set_visible(False)
+    fig.suptitle("Learning curves (one line per training seed)")
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    return save_figure(fig, path_stem)
+
+
+def bev_to_rgb(bev: np.ndarray) -> np.ndarray:
+    """``[H, W, 5]`` uint8 BEV -> ``[H, W, 3]`` uint8: each channel painted in its colour on dark ground."""
+    weights = bev.astype(np.float32) / 255.0
+    rgb = BEV_BACKGROUND.copy()[None, None, :].repeat(bev.shape[0], 0).repeat(bev.shape[1], 1)
+    # Paint from the oldest layer to the newest so current vehicles stay on top.
+    for channel in (0, 4, 3, 1, 2):
+        alpha = weights[..., channel : channel + 1]
+        rgb = rgb * (1 - alpha) + BEV_COLOURS[channel] * alpha
+    return np.clip(rgb, 0, 255).astype(np.uint8)
+
+
+def case_study_gif(
+    frames: dict[str, np.ndarray], caption: str, path: Path, speed_limit_kph: float = 40.0
+) -> Path:
+    """Animated GIF of BEV frames with step, speed, reward and cost drawn on each frame."""
+    import imageio.v2 as imageio
+    from PIL import Image, ImageDraw
+
+    images = []
+    for i in range(len(frames["step"])):
+        rgb = bev_to_rgb(frames["bev"][i])
+        size = (rgb.shape[1] * GIF_SCALE, rgb.shape[0] * GIF_SCALE)
+        picture = Image.fromarray(rgb).resize(size, Image.NEAREST)
+        canvas = Image.new("RGB", (size[0], size[1] + 46), (255, 255, 255))
+        canvas.paste(picture, (0, 0))
+        draw = ImageDraw.Draw(canvas)
+        centre = (size[0] // 2, size[1] // 2)
+        draw.rectangle([centre[0] - 4, centre[1] - 7, centre[0] + 4, centre[1] + 7], outline=(255, 255, 255))
+        speed = float(frames["speed_kph"][i])
+        draw.text((4, size[1] + 3), caption, fill=(0, 0, 0))
+        draw.text(
+            (4, size[1] + 17),
+            f"step {int(frames['step'][i])}  speed {speed:5.1f} km/h"
+            + ("  OVER LIMIT" if speed > speed_limit_kph else ""),
+            fill=(200, 0, 0) if speed > speed_limit_kph else (0, 0, 0),
+        )
+        draw.text(
+            (4, size[1] + 31),
+            f"reward {float(frames['reward'][i]):7.2f}  cost {float(frames['cost'][i]):5.2f}",
+            fill=(0, 0, 0),
+        )
+        images.append(np.asarray(canvas))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, images, duration=1000 / GIF_FPS, loop=0)
+    return path

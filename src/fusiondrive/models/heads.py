@@ -1,0 +1,83 @@
+"""Prediction heads of the CEWM and the pieces of the CBL loss.
+
+- ``GaussianHead``: diagonal Gaussian (mean, soft-clamped log-std), used for the reward and
+  cost critics and for each factorized dynamics component.
+- ``PolicyHead``: tanh-squashed Gaussian over actions.
+- ``wasserstein2_diag``: closed-form W2 between diagonal Gaussians.
+- ``bisimulation_loss``: ``(||z1 - sg(z2)||_1 - d)^2`` for permutation pairs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from fusiondrive.models.distributions import LOG_STD_MAX, LOG_STD_MIN, TanhGaussian, clamp_log_std
+
+# The raw log-std that clamp_log_std maps to 0 (std 1).
+_UNIT_STD_RAW = math.atanh(2.0 * (0.0 - LOG_STD_MIN) / (LOG_STD_MAX - LOG_STD_MIN) - 1.0)
+
+
+class GaussianHead(nn.Module):
+    """``x [..., width]`` -> ``(mean, log_std)`` each ``[..., dim]``."""
+
+    def __init__(self, width: int, dim: int):
+        super().__init__()
+        self.dim = dim
+        self.linear = nn.Linear(width, 2 * dim)
+        # Start near N(0, 1): a default-initialized layer's raw log-std of about +-1 maps to stds
+        # from 0.015 to 4 through the soft clamp, giving NLLs in the thousands on the first steps.
+        with torch.no_grad():
+            self.linear.weight.mul_(0.01)
+            self.linear.bias.zero_()
+            self.linear.bias[dim:] = _UNIT_STD_RAW
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.linear(x).chunk(2, dim=-1)
+        return mean, clamp_log_std(log_std)
+
+
+class PolicyHead(nn.Module):
+    def __init__(self, width: int, action_dim: int):
+        super().__init__()
+        self.gaussian = GaussianHead(width, action_dim)
+
+    def forward(self, x: torch.Tensor) -> TanhGaussian:
+        return TanhGaussian(*self.gaussian(x))
+
+
+def wasserstein2_diag(
+    mean1: torch.Tensor, std1: torch.Tensor, mean2: torch.Tensor, std2: torch.Tensor
+) -> torch.Tensor:
+    """W2 between N(mean1, diag std1^2) and N(mean2, diag std2^2) over the last dimension:
+    ``sqrt(||mean1 - mean2||^2 + ||std1 - std2||^2)`` (the diagonal covariances commute)."""
+    squared = (mean1 - mean2).pow(2).sum(-1) + (std1 - std2).pow(2).sum(-1)
+    # The sqrt's gradient is infinite at 0; the inputs are detached in CBL, this only guards misuse.
+    return squared.clamp_min(1e-12).sqrt()
+
+
+def bisimulation_distance(
+    rewards: torch.Tensor,
+    costs: torch.Tensor,
+    next_mean: torch.Tensor,
+    next_std: torch.Tensor,
+    permutation: torch.Tensor,
+    cost_weight: float,
+    dynamics_weight: float,
+) -> torch.Tensor:
+    """Target ``d(s1, s2) = |r1 - r2| + lambda |c1 - c2| + gamma W2(p(.|s1,a1), p(.|s2,a2))``
+    for pairs ``(i, permutation[i])``; everything detached (it is a regression target)."""
+    rewards, costs = rewards.detach(), costs.detach()
+    d = (rewards - rewards[permutation]).abs() + cost_weight * (costs - costs[permutation]).abs()
+    if dynamics_weight:
+        mean, std = next_mean.detach(), next_std.detach()
+        d = d + dynamics_weight * wasserstein2_diag(mean, std, mean[permutation], std[permutation])
+    return d
+
+
+def bisimulation_loss(latent: torch.Tensor, permutation: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``mean_i (||z_i - sg(z_perm[i])||_1 - d_i)^2``: gradient reaches phi only through z_i."""
+    distance = (latent - latent[permutation].detach()).abs().sum(-1)
+    return (distance - target).pow(2).mean()

@@ -1,0 +1,116 @@
+"""GPT-style pre-LayerNorm causal transformer over the token sequence of a trajectory window.
+
+Training runs ``scaled_dot_product_attention``; ``return_attention=True`` takes an explicit path
+that also returns each layer's weights ``[B, heads, L, L]`` (rows = queries). Online inference
+feeds tokens in chunks with a key/value cache (``past``) so a chunk attends to everything
+before it exactly as one full causal pass would.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+KVCache = list[tuple[torch.Tensor, torch.Tensor]]
+
+
+def causal_mask(query_len: int, key_len: int, device: torch.device) -> torch.Tensor:
+    """Bool ``[query_len, key_len]``: the queries are the last ``query_len`` of ``key_len`` positions."""
+    offset = key_len - query_len
+    rows = torch.arange(query_len, device=device)[:, None] + offset
+    return torch.arange(key_len, device=device)[None, :] <= rows
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, width: int, heads: int, dropout: float):
+        super().__init__()
+        if width % heads:
+            raise ValueError(f"width {width} is not divisible by heads {heads}")
+        self.heads, self.head_dim, self.dropout = heads, width // heads, dropout
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        self.resid_drop = nn.Dropout(dropout)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        mask: torch.Tensor | None,
+        past: tuple[torch.Tensor, torch.Tensor] | None,
+        return_attention: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor]]:
+        batch, length, width = x.shape
+        q, k, v = self.qkv(x).view(batch, length, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        if past is not None:
+            k = torch.cat([past[0], k], dim=2)
+            v = torch.cat([past[1], v], dim=2)
+        dropout = self.dropout if self.training else 0.0
+        weights = None
+        if return_attention:
+            scores = q @ k.transpose(-2, -1) / math.sqrt(self.head_dim)
+            scores = scores.masked_fill(~mask, float("-inf")) if mask is not None else scores
+            weights = scores.softmax(-1)
+            out = F.dropout(weights, dropout, self.training) @ v
+        elif mask is None:
+            out = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, is_causal=True)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
+        out = out.transpose(1, 2).reshape(batch, length, width)
+        return self.resid_drop(self.proj(out)), weights, (k, v)
+
+
+class Block(nn.Module):
+    def __init__(self, width: int, heads: int, dropout: float):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(width)
+        self.attn = CausalSelfAttention(width, heads, dropout)
+        self.ln2 = nn.LayerNorm(width)
+        self.mlp = nn.Sequential(
+            nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width), nn.Dropout(dropout)
+        )
+
+    def forward(self, x, mask, past, return_attention):
+        attended, weights, cache = self.attn(self.ln1(x), mask, past, return_attention)
+        x = x + attended
+        return x + self.mlp(self.ln2(x)), weights, cache
+
+
+class CausalTransformer(nn.Module):
+    """``forward(tokens [B, L, W])`` -> ``(outputs [B, L, W], attention or None, cache)``."""
+
+    def __init__(self, width: int, layers: int, heads: int, dropout: float):
+        super().__init__()
+        self.drop = nn.Dropout(dropout)
+        self.blocks = nn.ModuleList(Block(width, heads, dropout) for _ in range(layers))
+        self.ln_f = nn.LayerNorm(width)
+
+    def forward(
+        self,
+        tokens: torch.Tensor,
+        key_mask: torch.Tensor | None = None,
+        past: KVCache | None = None,
+        return_attention: bool = False,
+    ) -> tuple[torch.Tensor, list[torch.Tensor] | None, KVCache]:
+        """``key_mask`` [B, L] bool (True = real token) hides left padding; ``past`` prepends cached
+        keys/values of earlier tokens. Every token always sees itself, so padded rows stay finite."""
+        length = tokens.shape[1]
+        past_len = past[0][0].shape[2] if past else 0
+        mask = None
+        if key_mask is not None or past_len or return_attention:
+            mask = causal_mask(length, past_len + length, tokens.device)
+            if key_mask is not None:
+                if past_len:
+                    raise ValueError("key_mask with a cache is not supported (online contexts are unpadded)")
+                mask = mask & key_mask[:, None, None, :]
+                mask = mask | torch.eye(length, dtype=torch.bool, device=tokens.device)
+        x = self.drop(tokens)
+        attention: list[torch.Tensor] = []
+        cache: KVCache = []
+        for i, block in enumerate(self.blocks):
+            x, weights, kv = block(x, mask, past[i] if past else None, return_attention)
+            cache.append(kv)
+            if weights is not None:
+                attention.append(weights)
+        return self.ln_f(x), (attention if return_attention else None), cache

@@ -1,0 +1,304 @@
+"""FUSION model, losses, ablation switches and the online policy (Algorithm 2)."""
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from test_fusion_support import TINY, make_batch, tiny_spec
+
+from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig, FusionPolicy
+from fusiondrive.algos.presets import build_config
+from fusiondrive.algos.registry import get_algorithm
+from fusiondrive.errors import UserError
+from fusiondrive.models.distributions import gaussian_nll
+
+
+def make_algo(modalities=("state", "lidar"), **overrides) -> FusionAlgorithm:
+    torch.manual_seed(0)
+    config = FusionConfig(modalities=modalities, context_length=4, **{**TINY, **overrides})
+    return FusionAlgorithm(config, tiny_spec(modalities))
+
+
+COMBINATIONS = [c for r in (1, 2, 3) for c in itertools.combinations(("state", "lidar", "bev"), r)]
+
+
+@pytest.mark.parametrize("modalities", COMBINATIONS, ids="+".join)
+def test_forward_shapes_and_finite_losses_for_every_modality_combination(modalities):
+    algo = make_algo(modalities)
+    batch = make_batch(algo.spec, size=2, horizon=4, pad=(2, 0))
+    out = algo.model(batch)
+    assert out.state_out.shape == (2, 4, 32) and out.action_out.shape == (2, 4, 32)
+    assert out.latent.shape == (2, 4, 16)
+    losses = algo.compute_losses(batch, with_bisim=True)
+    expected = {"act", "rtg", "ctg", "dyn", "bisim", "bisim_target", "total"} | {
+        f"dyn_{m}" for m in modalities
+    }
+    assert set(losses) == expected
+    assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_each_loss_term_on_a_hand_made_batch():
+    algo = make_algo()
+    algo.model.eval()
+    batch = make_batch(algo.spec, size=3, horizon=4, pad=(1, 0, 3))
+    losses = algo.compute_losses(batch, with_bisim=False)
+    out = algo.model(batch)
+    mask = batch["mask"]
+    # L_act: tanh-Gaussian NLL of the data actions at the state tokens, over real steps only.
+    policy = algo.model.policy_head(out.state_out)
+    nll_act = -policy.log_prob(batch["actions"])
+    torch.testing.assert_close(losses["act"], nll_act[mask].mean(), rtol=1e-4, atol=1e-4)
+    # L_rtg / L_ctg: Gaussian NLL of next_rtg / next_ctg from the action tokens.
+    for key, head in (("rtg", algo.model.rtg_head), ("ctg", algo.model.ctg_head)):
+        mean, log_std = head(out.action_out)
+        nll = gaussian_nll(mean, log_std, batch[f"next_{key}"].unsqueeze(-1))
+        torch.testing.assert_close(losses[key], nll[mask].mean())
+    # L_dyn: per component, per-dimension NLL of the normalized NEXT observation (not the current one).
+    terms = []
+    next_normalized = algo.model.normalizer({m: batch[f"next_obs/{m}"] for m in ("state", "lidar")})
+    for m in ("state", "lidar"):
+        mean, log_std = algo.model.dynamics_heads[m](out.action_out)
+        target = next_normalized[m]
+        nll = gaussian_nll(mean, log_std, target) / target.shape[-1]
+        torch.testing.assert_close(losses[f"dyn_{m}"], nll[mask].mean())
+        terms.append(nll[mask].mean())
+    torch.testing.assert_close(losses["dyn"], torch.stack(terms).mean())
+    cfg = algo.config
+    total = (
+        cfg.w_act * losses["act"]
+        + cfg.w_rtg * losses["rtg"]
+        + cfg.w_ctg * losses["ctg"]
+        + cfg.w_dyn * losses["dyn"]
+    )
+    torch.testing.assert_close(losses["total"], total)
+
+
+def test_padding_does_not_change_any_loss():
+    algo = make_algo()
+    algo.model.eval()
+    batch = make_batch(algo.spec, size=2, horizon=4, pad=(2, 1))
+    noisy = {k: v.clone() for k, v in batch.items()}
+    for key in ("obs/state", "obs/lidar", "next_obs/state", "actions", "rtg", "ctg", "next_rtg", "rewards"):
+        noisy[key][~batch["mask"]] = 5.0
+    a = algo.compute_losses(batch, with_bisim=False)
+    b = algo.compute_losses(noisy, with_bisim=False)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-5)
+
+
+def test_policy_never_sees_its_own_action_but_critics_do():
+    algo = make_algo()
+    algo.model.eval()
+    batch = make_batch(algo.spec, size=2, horizon=4)
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed["actions"][:, 2] = -changed["actions"][:, 2]
+    out, out_changed = algo.model(batch), algo.model(changed)
+    torch.testing.assert_close(out.state_out[:, :3], out_changed.state_out[:, :3])  # a_2 unseen up to s_2
+    assert not torch.allclose(out.action_out[:, 2], out_changed.action_out[:, 2])  # critic at a_2 sees a_2
+    # The next state never leaks into the current step's predictions.
+    later = {k: v.clone() for k, v in batch.items()}
+    later["obs/state"][:, 3] += 3.0
+    torch.testing.assert_close(algo.model(later).action_out[:, :3], out.action_out[:, :3])
+
+
+@pytest.mark.parametrize(
+    ("name", "absent"),
+    [
+        ("fusion-no-cbl", {"bisim", "bisim_target"}),
+        ("fusion-no-cewm", {"rtg", "ctg", "dyn", "dyn_state", "dyn_lidar"}),
+    ],
+)
+def test_ablation_switches_remove_their_terms(name, absent):
+    entry = get_algorithm(name)
+    config = dataclasses.replace(build_config(entry, "quick"), **TINY, context_length=4)
+    torch.manual_seed(0)
+    algo = entry.cls(config, tiny_spec())
+    batch = make_batch(algo.spec, size=3, horizon=4)
+    metrics = algo.update(batch, step=0)
+    keys = {k.removeprefix("loss/") for k in metrics if k.startswith("loss/")}
+    assert not keys & absent
+    assert "act" in keys
+    if name == "fusion-no-cewm":
+        assert not hasattr(algo.model, "rtg_head") and not hasattr(algo.model, "dynamics_heads")
+        # Only the BC term (plus the CBL regularizer, which its own ablation removes) remains.
+        losses = algo.compute_losses(batch, with_bisim=False)
+        torch.testing.assert_close(losses["total"], losses["act"])
+
+
+def test_fusion_short_and_full_differ_only_in_context():
+    short = build_config(get_algorithm("fusion-short"), "quick")
+    full = build_config(get_algorithm("fusion"), "quick")
+    assert short.context_length == 5 and full.context_length == 20
+    assert dataclasses.replace(short, context_length=20) == full
+
+
+def test_bisim_updates_only_phi_and_parameter_groups_are_disjoint():
+    algo = make_algo()
+    phi = {id(p) for p in algo.model.encoder_parameters()}
+    theta = {id(p) for p in algo.model.transformer_parameters()}
+    assert phi and theta and not phi & theta
+    assert phi | theta == {id(p) for p in algo.model.parameters()}
+    batch = make_batch(algo.spec, size=3, horizon=4)
+    algo.model.eval()
+
+    def grads(with_bisim):
+        algo.model.zero_grad()
+        torch.manual_seed(1)
+        algo.compute_losses(batch, with_bisim)["total"].backward()
+        return {id(p): p.grad.clone() for p in algo.model.parameters() if p.grad is not None}
+
+    without, with_ = grads(False), grads(True)
+    for pid in theta & without.keys():
+        torch.testing.assert_close(with_[pid], without[pid])  # transformer/heads untouched by CBL
+    assert any(not torch.allclose(with_[pid], without[pid]) for pid in phi)
+
+
+def test_update_changes_weights_and_reports_lr():
+    algo = make_algo()
+    before = [p.detach().clone() for p in algo.model.parameters()]
+    metrics = algo.update(make_batch(algo.spec), step=0)
+    assert metrics["lr"] == pytest.approx(algo.config.lr / algo.config.warmup_steps)
+    assert any(not torch.equal(b, p) for b, p in zip(before, algo.model.parameters(), strict=True))
+
+
+def test_bad_config_is_a_user_error():
+    with pytest.raises(UserError, match="token_update"):
+        FusionConfig(token_update="sometimes")
+    with pytest.raises(UserError, match="needs use_cewm"):
+        FusionConfig(use_cewm=False, token_update="fusion")
+
+
+# -- Algorithm 2 -----------------------------------------------------------------------------------
+def scripted_policy(token_update: str, rtg_hat: float, ctg_hat: float) -> FusionPolicy:
+    algo = make_algo(reward_scale=1.0, cost_scale=1.0, token_update=token_update)
+    with torch.no_grad():  # critics that always predict the constants rtg_hat / ctg_hat
+        for head, value in ((algo.model.rtg_head, rtg_hat), (algo.model.ctg_head, ctg_hat)):
+            head.linear.weight.zero_()
+            head.linear.bias[0] = value
+    return algo.policy()
+
+
+def run_script(policy, rewards, costs, batch=1, **reset):
+    policy.reset(batch, **reset)
+    rng = np.random.default_rng(0)
+    for r, c in zip(rewards, costs, strict=True):
+        policy.act(
+            {"state": rng.random((batch, 19), np.float32), "lidar": rng.random((batch, 240), np.float32)}
+        )
+        policy.observe(np.full(batch, r), np.full(batch, c))
+    policy.act({"state": rng.random((batch, 19), np.float32), "lidar": rng.random((batch, 240), np.float32)})
+    return np.array(policy.rtg_trace)[:, 0], np.array(policy.ctg_trace)[:, 0]
+
+
+def test_algorithm2_token_update_on_a_scripted_sequence():
+    policy = scripted_policy("fusion", rtg_hat=5.0, ctg_hat=0.7)
+    rtg, ctg = run_script(policy, rewards=[2, 4, 1], costs=[0, 0.5, 0.5], target_return=10, cost_budget=1)
+    # R_{t+1} = max(R_hat, R_t - r_t); C_{t+1} = max(0, min(C_hat, C_t - c_t))
+    np.testing.assert_allclose(rtg, [10, 8, 5, 5], atol=1e-5)
+    np.testing.assert_allclose(ctg, [1, 0.7, 0.2, 0], atol=1e-5)
+
+
+def test_plain_dt_decrement_switch():
+    policy = scripted_policy("dt", rtg_hat=5.0, ctg_hat=0.7)
+    rtg, ctg = run_script(policy, rewards=[2, 4, 1], costs=[0, 0.5, 0.5], target_return=10, cost_budget=1)
+    np.testing.assert_allclose(rtg, [10, 8, 4, 3], atol=1e-5)
+    np.testing.assert_allclose(ctg, [1, 1, 0.5, 0], atol=1e-5)
+
+
+def test_default_targets_are_documented_values():
+    policy = make_algo().policy()
+    policy.reset(2)
+    assert policy.default_cost_budget == 1.0  # kappa
+    assert policy.default_target_return == tiny_spec().max_episode_return
+
+
+def _window_batch(policy, obs_list, actions, start, end):
+    """The training-style batch of steps start..end-1 with the tokens the policy used."""
+    cfg = policy.config
+    sl = slice(start, end)
+    return {
+        "obs/state": torch.as_tensor(np.stack([o["state"] for o in obs_list[sl]], 1)),
+        "obs/lidar": torch.as_tensor(np.stack([o["lidar"] for o in obs_list[sl]], 1)),
+        "actions": torch.as_tensor(np.stack(actions[sl], 1)),
+        "rtg": torch.as_tensor(np.stack(policy.rtg_trace[sl], 1) * cfg.reward_scale, dtype=torch.float32),
+        "ctg": torch.as_tensor(np.stack(policy.ctg_trace[sl], 1) * cfg.cost_scale, dtype=torch.float32),
+        "timesteps": torch.arange(start, end).repeat(len(actions[0]), 1),
+        "mask": torch.ones(len(actions[0]), end - start, dtype=torch.bool),
+    }
+
+
+def test_first_action_comes_from_the_true_initial_context_and_later_ones_match_training_windows():
+    algo = make_algo()
+    policy = algo.policy()
+    horizon = algo.config.context_length
+    policy.reset(2, target_return=20.0, cost_budget=1.0)
+    rng = np.random.default_rng(3)
+    obs_list, actions = [], []
+    for _ in range(7):
+        obs = {
+            "state": rng.normal(size=(2, 19)).astype(np.float32),
+            "lidar": rng.random((2, 240), np.float32),
+        }
+        obs_list.append(obs)
+        actions.append(policy.act(obs))
+        policy.observe(rng.random(2), rng.random(2) * 0.1)
+    model = algo.model.eval()
+    # t = 0: the window is exactly (C_0, R_0, s_0) -- no padding and no zero-filled steps.
+    first = _window_batch(policy, obs_list, actions, 0, 1)
+    expected = model.policy_head(model(first).state_out[:, -1]).mode()
+    np.testing.assert_allclose(actions[0], expected.detach().numpy(), atol=1e-5)
+    assert policy.rtg_trace[0][0] == pytest.approx(20.0) and policy.ctg_trace[0][0] == pytest.approx(1.0)
+    # Same as the left-padded training window of length H ending at step 0.
+    padded = make_batch(algo.spec, size=2, horizon=horizon, pad=(horizon - 1, horizon - 1))
+    for key, value in first.items():
+        padded[key][:, -1:] = value
+    torch.testing.assert_close(
+        model.policy_head(model(padded).state_out[:, -1]).mode(), expected, atol=1e-5, rtol=0
+    )
+    # t = 6 >= H: the action equals the training forward of the last H steps.
+    window = _window_batch(policy, obs_list, actions, 7 - horizon, 7)
+    expected_last = model.policy_head(model(window).state_out[:, -1]).mode()
+    np.testing.assert_allclose(actions[-1], expected_last.detach().numpy(), atol=1e-5)
+
+
+def test_batched_policy_equals_one_env_at_a_time():
+    algo = make_algo()
+    rng = np.random.default_rng(0)
+    obs = [
+        {"state": rng.normal(size=(3, 19)).astype(np.float32), "lidar": rng.random((3, 240), np.float32)}
+        for _ in range(5)
+    ]
+    rewards = rng.random((5, 3))
+    batched = algo.policy()
+    batched.reset(3)
+    out = []
+    for t in range(5):
+        out.append(batched.act(obs[t]))
+        batched.observe(rewards[t], np.zeros(3))
+    for env in range(3):
+        single = algo.policy()
+        single.reset(1)
+        for t in range(5):
+            action = single.act({k: v[env : env + 1] for k, v in obs[t].items()})
+            single.observe(rewards[t, env : env + 1], np.zeros(1))
+            np.testing.assert_allclose(action[0], out[t][env], atol=1e-5)
+
+
+def test_policy_requires_observe_between_actions():
+    policy = make_algo().policy()
+    policy.reset(1)
+    obs = {"state": np.zeros((1, 19), np.float32), "lidar": np.zeros((1, 240), np.float32)}
+    action = policy.act(obs)
+    assert action.shape == (1, 2) and action.dtype == np.float32 and np.all(np.abs(action) <= 1)
+    with pytest.raises(RuntimeError, match="observe"):
+        policy.act(obs)
+
+
+def test_attention_maps_shape():
+    algo = make_algo()
+    maps = algo.attention_maps(make_batch(algo.spec, size=2, horizon=4, pad=(1, 0)))
+    assert len(maps) == 2
+    assert maps[0].shape == (2, 2, 16, 16)  # [B, heads, 4 tokens x H, same]
+    np.testing.assert_allclose(maps[1].sum(-1), 1.0, atol=1e-5)

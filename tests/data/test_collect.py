@@ -1,0 +1,100 @@
+"""The collector on the real env (smoke preset): determinism, worker-count independence, resume after SIGKILL."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusiondrive.data import schema
+from fusiondrive.data.collect import EVAL_SEED_START, SEED_BLOCK, build_spec, collect, plan_episode
+from fusiondrive.data.info import validate_dataset
+from fusiondrive.data.sampler import OfflineDataset
+from fusiondrive.executor import ExecutorConfig
+
+
+def assert_same_content(a: Path, b: Path) -> None:
+    first, second = OfflineDataset(a), OfflineDataset(b)
+    assert first.num_episodes == second.num_episodes and first.num_steps == second.num_steps
+    for name in schema.EPISODE_FIELDS:
+        np.testing.assert_array_equal(first.episodes[name], second.episodes[name], err_msg=name)
+    for name in schema.STEP_FIELDS:
+        np.testing.assert_array_equal(first.steps[name], second.steps[name], err_msg=name)
+    for m in first.modalities:
+        np.testing.assert_array_equal(first.read_observations(m, 0, first.num_steps - 1) if m == "bev" else
+                                      first.observations[m],
+                                      second.read_observations(m, 0, second.num_steps - 1) if m == "bev" else
+                                      second.observations[m], err_msg=m)
+        np.testing.assert_array_equal(first.final_observations[m], second.final_observations[m])
+
+
+def test_episode_plan_is_a_function_of_seed_and_index() -> None:
+    spec = build_spec("quick")
+    plans = [plan_episode(spec, i) for i in range(12)]
+    assert plans == [plan_episode(spec, i) for i in range(12)]
+    assert [p.road for p in plans[:6]] == list(spec.env_config["roads"])  # spread evenly over roads
+    assert [p.scenario_seed for p in plans] == list(range(12))
+    other = build_spec("quick", seed=3)
+    assert plan_episode(other, 5).scenario_seed == 3 * SEED_BLOCK + 5 < EVAL_SEED_START
+    assert plan_episode(other, 5).driver != plans[5].driver
+    levels = {plan_episode(spec, i).driver["level"] for i in range(100)}
+    assert levels == set(spec.level_mixture)  # the mixture really mixes
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("collect") / "reference"
+    collect(build_spec("smoke"), out, executor=ExecutorConfig(workers=1), progress=False)
+    return out
+
+
+@pytest.mark.metadrive
+def test_smoke_collection_is_valid(reference: Path) -> None:
+    assert validate_dataset(reference) == []
+    dataset = OfflineDataset(reference)
+    assert dataset.num_episodes == 6
+    assert set(dataset.episode_roads.tolist()) == set(build_spec("smoke").env_config["roads"])
+    assert dataset.obs_shapes["bev"] == (84, 84, 5)
+    assert dataset.scenario_seeds == set(range(6))
+    ends = dataset.steps["terminals"] | dataset.steps["timeouts"]
+    assert ends.sum() == dataset.num_episodes
+
+
+@pytest.mark.metadrive
+def test_collection_is_deterministic_across_runs_and_worker_counts(reference: Path, tmp_path: Path) -> None:
+    again = tmp_path / "again"
+    result = collect(build_spec("smoke"), again, executor=ExecutorConfig(workers=2), progress=False)
+    assert result.units_run == 3
+    assert_same_content(reference, again)
+    rerun = collect(build_spec("smoke"), again, executor=ExecutorConfig(workers=2), progress=False)
+    assert rerun.units_run == 0  # complete: nothing re-collected
+
+
+@pytest.mark.metadrive
+def test_resume_after_sigkill(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    command = [sys.executable, "-m", "fusiondrive.cli", "collect", "--preset", "smoke", "--out", str(out),
+               "--workers", "1", "--quiet"]
+    env = {**os.environ, "SDL_AUDIODRIVER": "dummy"}
+    process = subprocess.Popen(command, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list(out.glob(schema.SHARD_GLOB)) and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGKILL)  # the collector and its worker, mid-run
+    process.wait()
+    finished = list(out.glob(schema.SHARD_GLOB))
+    assert 1 <= len(finished) < 3, "the kill should land after the first shard and before the last"
+    assert not (out / schema.MANIFEST_NAME).exists()
+    resumed = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resumed past" in resumed.stdout
+    assert validate_dataset(out) == []
+    assert_same_content(reference, out)
+    assert not list(out.glob(f".*{schema.TMP_SUFFIX}"))

@@ -1,0 +1,100 @@
+import math
+
+import torch
+
+from fusiondrive.models.distributions import TanhGaussian
+from fusiondrive.models.heads import (
+    GaussianHead,
+    bisimulation_distance,
+    bisimulation_loss,
+    wasserstein2_diag,
+)
+from fusiondrive.models.optim import warmup_lr
+
+
+def test_tanh_gaussian_log_prob_matches_numeric_change_of_variables():
+    # p_a(a) = p_u(atanh a) * |d atanh(a) / da|, derivative taken numerically.
+    mean = torch.tensor([[0.3, -1.2]], dtype=torch.float64)
+    log_std = torch.tensor([[-0.5, 0.2]], dtype=torch.float64)
+    dist = TanhGaussian(mean, log_std)
+    action = torch.tensor([[0.7, -0.95]], dtype=torch.float64)
+    eps = 1e-6
+    normal = torch.distributions.Normal(mean, log_std.exp())
+    numeric = 0.0
+    for i in range(2):
+        a = action[0, i].item()
+        jac = (math.atanh(a + eps) - math.atanh(a - eps)) / (2 * eps)
+        numeric += normal.log_prob(torch.atanh(action))[0, i].item() + math.log(jac)
+    assert abs(dist.log_prob(action).item() - numeric) < 1e-6
+
+
+def test_tanh_gaussian_density_integrates_to_one():
+    dist = TanhGaussian(torch.tensor([[0.4]]), torch.tensor([[-0.3]]))
+    grid = torch.linspace(-1 + 1e-4, 1 - 1e-4, 20001).view(-1, 1)
+    density = dist.log_prob(grid).exp()
+    total = torch.trapezoid(density, grid.squeeze(1)).item()
+    assert abs(total - 1.0) < 1e-3
+
+
+def test_w2_known_cases():
+    mean = torch.tensor([[1.0, 2.0]])
+    std = torch.tensor([[0.5, 0.5]])
+    assert wasserstein2_diag(mean, std, mean, std).item() < 1e-5
+    # Same spread, shifted by (3, 4): W2 is the shift's length.
+    shifted = mean + torch.tensor([[3.0, 4.0]])
+    torch.testing.assert_close(wasserstein2_diag(mean, std, shifted, std), torch.tensor([5.0]))
+    # Same mean: W2 = ||std1 - std2||.
+    torch.testing.assert_close(
+        wasserstein2_diag(mean, std, mean, torch.tensor([[1.5, 0.5]])), torch.tensor([1.0])
+    )
+
+
+def test_w2_matches_monte_carlo_in_one_dimension():
+    # In 1-D the optimal coupling is the quantile (sorted) coupling.
+    torch.manual_seed(0)
+    m1, s1, m2, s2 = 0.5, 1.3, -1.0, 0.4
+    x = torch.sort(m1 + s1 * torch.randn(400_000)).values
+    y = torch.sort(m2 + s2 * torch.randn(400_000)).values
+    monte_carlo = (x - y).pow(2).mean().sqrt()
+    closed = wasserstein2_diag(torch.tensor([m1]), torch.tensor([s1]), torch.tensor([m2]), torch.tensor([s2]))
+    assert abs(closed.item() - monte_carlo.item()) < 0.01
+
+
+def test_bisim_distance_pairs_each_sample_with_its_permuted_partner():
+    rewards = torch.tensor([1.0, 3.0, 0.0])
+    costs = torch.tensor([0.0, 1.0, 0.5])
+    mean = torch.tensor([[0.0], [3.0], [0.0]])
+    std = torch.ones(3, 1)
+    perm = torch.tensor([1, 2, 0])
+    d = bisimulation_distance(rewards, costs, mean, std, perm, cost_weight=2.0, dynamics_weight=0.5)
+    expected = torch.tensor(
+        [
+            abs(1 - 3) + 2 * abs(0 - 1) + 0.5 * 3.0,
+            abs(3 - 0) + 2 * abs(1 - 0.5) + 0.5 * 3.0,
+            abs(0 - 1) + 2 * abs(0.5 - 0) + 0.5 * 0.0,
+        ]
+    )
+    torch.testing.assert_close(d, expected)
+    assert torch.allclose(
+        bisimulation_distance(rewards, costs, None, None, perm, 2.0, 0.0),
+        expected - torch.tensor([1.5, 1.5, 0.0]),
+    )
+
+
+def test_bisim_loss_gradient_only_through_the_first_side():
+    z = torch.tensor([[1.0, 0.0], [0.0, 2.0], [4.0, 1.0]], requires_grad=True)
+    perm = torch.tensor([1, 2, 0])
+    target = torch.tensor([1.0, 0.5, 2.0])
+    bisimulation_loss(z, perm, target).backward()
+    # Analytic gradient with z[perm] held constant: 2 (|z_i - z_p|_1 - d_i) sign(z_i - z_p) / N.
+    zd = z.detach()
+    diff = zd - zd[perm]
+    expected = 2 * (diff.abs().sum(-1, keepdim=True) - target[:, None]) * diff.sign() / 3
+    torch.testing.assert_close(z.grad, expected)
+
+
+def test_gaussian_head_starts_near_unit_std_and_warmup_is_linear():
+    head = GaussianHead(8, 3)
+    _, log_std = head(torch.randn(4, 8))
+    assert log_std.abs().max() < 0.1
+    assert warmup_lr(1.0, 0, 4) == 0.25 and warmup_lr(1.0, 3, 4) == 1.0 and warmup_lr(1.0, 100, 4) == 1.0
