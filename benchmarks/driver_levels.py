@@ -15,7 +15,15 @@ import time
 
 import numpy as np
 
-from fusiondrive.envs import DRIVER_LEVELS, ROADS, EnvConfig, IDMDriver, SafeDriveEnv, run_episode, sample_driver
+from fusiondrive.envs import (
+    DRIVER_LEVELS,
+    ROADS,
+    EnvConfig,
+    IDMDriver,
+    SafeDriveEnv,
+    run_episode,
+    sample_driver,
+)
 
 SAFE_COST_LIMIT = 1.0  # an episode is safe when its cost is strictly below the limit
 
@@ -31,7 +39,9 @@ def _row(name: str, episodes: list[dict]) -> str:
     )
 
 
-HEADER = f"{'':<28}{'n':>4}{'success':>9}{'crash':>8}{'offroad':>8}{'>40kph':>10}{'kph':>8}{'cost':>9}{'safe':>7}"
+HEADER = (
+    f"{'':<28}{'n':>4}{'success':>9}{'crash':>8}{'offroad':>8}{'>40kph':>10}{'kph':>8}{'cost':>9}{'safe':>7}"
+)
 
 
 def main() -> None:
@@ -45,7 +55,9 @@ def main() -> None:
 
     roads = tuple(args.roads.split(","))
     env = SafeDriveEnv(
-        EnvConfig(roads=roads, traffic_density=args.density, traffic_style=args.traffic_style, modalities=("state",))
+        EnvConfig(
+            roads=roads, traffic_density=args.density, traffic_style=args.traffic_style, modalities=("state",)
+        )
     )
     rng = np.random.default_rng(args.seed_base)
     results: dict[tuple[str, str], list[dict]] = collections.defaultdict(list)
@@ -64,7 +76,8 @@ def main() -> None:
         env.close()
     elapsed = time.perf_counter() - start
     print(
-        f"density {args.density}, traffic {args.traffic_style}, {args.seeds} seeds/road from {args.seed_base}: "
+        f"density {args.density}, traffic {args.traffic_style}, "
+        f"{args.seeds} seeds/road from {args.seed_base}: "
         f"{steps} steps in {elapsed:.0f}s ({steps / elapsed:.0f} steps/s)"
     )
     print("\nper level")

@@ -111,8 +111,12 @@ def local_ray():
     repo_root = str(Path(__file__).resolve().parents[1])
     # Ray workers do not inherit the test's sys.path; they must import this module by name.
     pythonpath = os.pathsep.join(p for p in [repo_root, os.environ.get("PYTHONPATH", "")] if p)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": pythonpath}})
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"PYTHONPATH": pythonpath}},
+    )
     yield ray
     ray.shutdown()
 

@@ -14,6 +14,7 @@ its own pipe, so it always knows what a dead worker was doing.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import traceback
@@ -48,6 +49,8 @@ class ExecutorConfig:
             raise UserError(f"max_retries must be >= 0, got {self.max_retries!r}")
         if self.address is not None and self.backend != "ray":
             raise UserError("an address is only used by the Ray backend; add --backend ray or drop --address")
+        if self.backend == "ray":
+            _import_ray()  # fail before any work starts, not after output directories exist
 
 
 @dataclass(frozen=True)
@@ -108,7 +111,9 @@ def run_tasks(
     return TaskRun(generator, retries)
 
 
-def _record_retry(retries: list[RetryRecord], index: int, attempt: int, reason: str, max_retries: int) -> None:
+def _record_retry(
+    retries: list[RetryRecord], index: int, attempt: int, reason: str, max_retries: int
+) -> None:
     if attempt > max_retries:
         raise WorkerCrashError(
             f"task {index} killed its worker {attempt} times (last: {reason}); giving up after "
@@ -153,10 +158,8 @@ class _LocalWorker:
 
     def stop(self) -> None:
         if self.process.is_alive():
-            try:
+            with contextlib.suppress(BrokenPipeError, OSError):  # it may be dying already
                 self.conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
             self.process.join(timeout=5)
         if self.process.is_alive():
             self.process.kill()
@@ -289,8 +292,13 @@ def _run_ray(
                 result = ray.get(ref)
             except ray.exceptions.RayActorError as err:
                 attempts[index] += 1
-                _record_retry(retries, index, attempts[index], f"Ray actor died: {type(err).__name__}",
-                              config.max_retries)
+                _record_retry(
+                    retries,
+                    index,
+                    attempts[index],
+                    f"Ray actor died: {type(err).__name__}",
+                    config.max_retries,
+                )
                 pending.appendleft((index, task))
                 ray.kill(actor, no_restart=True)
                 idle.append(_Actor.remote(init_fn, task_fn))
@@ -301,9 +309,7 @@ def _run_ray(
             yield index, result
     finally:
         for actor in actors + idle:
-            try:
+            with contextlib.suppress(Exception):  # an actor that already died cannot be killed again
                 ray.kill(actor, no_restart=True)
-            except Exception:  # an actor that already died cannot be killed again
-                pass
         if started_here:
             ray.shutdown()

@@ -179,27 +179,30 @@ SAFE_ACTION = np.array([-0.7, -0.7], dtype=np.float32)
 UNSAFE_ACTION = np.array([0.7, 0.7], dtype=np.float32)
 
 
-def one_step_constrained(seed: int = 0, episodes: int = 400, unsafe_fraction: float = 0.6) -> ToyData:
-    """One-step episodes with two behaviours: UNSAFE (reward 1, cost 1) in ``unsafe_fraction`` of
-    them, SAFE (reward 0.5, cost 0) in the rest. Under a budget below 1 the answer is SAFE;
-    imitating all data leans towards UNSAFE (the majority)."""
+def one_step_constrained(
+    seed: int = 0, episodes: int = 400, unsafe_fraction: float = 0.6, states: int = 8
+) -> ToyData:
+    """One-step episodes from a few distinct start states (each seen with both behaviours):
+    UNSAFE (reward 1, cost 1) in ``unsafe_fraction`` of them, SAFE (reward 0.5, cost 0) in the
+    rest. Under a budget below 1 the answer is SAFE in every state; imitating all the data leans
+    towards UNSAFE (the majority). Distinct states repeat exactly, so no model can tell the
+    behaviours apart by memorizing per-sample noise."""
     rng = np.random.default_rng(seed)
-
-    def actions_fn(obs):
-        n = len(obs["state"])
-        unsafe = rng.random(n) < unsafe_fraction
-        chosen = np.where(unsafe[:, None], UNSAFE_ACTION, SAFE_ACTION)
-        return np.clip(chosen + rng.normal(scale=0.05, size=(n, 2)), -1, 1)
-
-    return _assemble(
-        rng,
-        np.ones(episodes, dtype=int),
-        ("state", "lidar"),
-        actions_fn,
-        rewards_fn=lambda a: np.where(a[:, 0] > 0, 1.0, 0.5),
-        costs_fn=lambda a: np.where(a[:, 0] > 0, 1.0, 0.0),
+    base = _observations(rng, states, ("state", "lidar"))
+    which = np.arange(episodes) % states
+    unsafe = rng.random(episodes) < unsafe_fraction
+    actions = np.where(unsafe[:, None], UNSAFE_ACTION, SAFE_ACTION)
+    actions = np.clip(actions + rng.normal(scale=0.05, size=(episodes, 2)), -1, 1).astype(np.float32)
+    return ToyData(
+        obs={m: v[which] for m, v in base.items()},
+        final={m: v[which] for m, v in base.items()},
+        actions=actions,
+        rewards=np.where(unsafe, 1.0, 0.5).astype(np.float32),
+        costs=unsafe.astype(np.float32),
+        terminals=np.ones(episodes, dtype=bool),
+        episode_starts=np.arange(episodes),
+        episode_lengths=np.ones(episodes, dtype=int),
         horizon=1,
-        terminal_fn=lambda n: np.ones(n, dtype=bool),
     )
 
 
@@ -210,7 +213,9 @@ SEQUENCE_BASELINES = ("cdt",)
 TINY_CONFIGS: dict[str, dict] = {
     "bc-safe": dict(hidden=(32, 32), batch_size=64, lr=1e-3, bev_features=16),
     "bcq-lag": dict(hidden=(32, 32), batch_size=64, bev_features=16, num_candidates=4),
-    "bear-lag": dict(hidden=(32, 32), batch_size=64, bev_features=16, num_backup_samples=4, num_mmd_samples=4),
+    "bear-lag": dict(
+        hidden=(32, 32), batch_size=64, bev_features=16, num_backup_samples=4, num_mmd_samples=4
+    ),
     "cpq": dict(hidden=(32, 32), batch_size=64, bev_features=16),
     "icil": dict(hidden=(32, 32), batch_size=64, lr=1e-3, bev_features=16, causal_dim=8, noise_dim=4),
     "bnn": dict(hidden=(32, 32), batch_size=64, lr=1e-3, bev_features=16),
@@ -249,8 +254,6 @@ def make_algorithm(name: str, data: ToyData, cost_limit: float = 1.0, **override
 
     entry = get_algorithm(name)
     values = {**TINY_CONFIGS[name], "modalities": data.modalities, **overrides}
-    if name == "bnn" and "members" not in overrides:
-        values["members"] = tuple(m for m in ("state", "lidar", "state+lidar") if set(m.split("+")) <= set(data.modalities))
     return entry.cls(entry.cls.config_cls(**values), data.spec(cost_limit))
 
 

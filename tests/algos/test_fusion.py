@@ -302,3 +302,20 @@ def test_attention_maps_shape():
     assert len(maps) == 2
     assert maps[0].shape == (2, 2, 16, 16)  # [B, heads, 4 tokens x H, same]
     np.testing.assert_allclose(maps[1].sum(-1), 1.0, atol=1e-5)
+
+
+def test_policy_acts_with_every_modality_including_bev():
+    algo = make_algo(("state", "lidar", "bev"))
+    policy = algo.policy()
+    policy.reset(2)
+    rng = np.random.default_rng(0)
+    for _ in range(6):  # past H = 4, so the context slides
+        obs = {
+            "state": rng.normal(size=(2, 19)).astype(np.float32),
+            "lidar": rng.random((2, 240), np.float32),
+            "bev": rng.integers(0, 256, (2, 84, 84, 5), dtype=np.uint8),
+        }
+        action = policy.act(obs)
+        policy.observe(np.ones(2), np.zeros(2))
+        assert action.shape == (2, 2) and np.all(np.isfinite(action))
+    assert len(policy.history) == algo.config.context_length - 1

@@ -79,9 +79,13 @@ def test_info_on_missing_and_newer_dataset(capsys, tmp_path: Path, synthetic_dir
 
 
 def test_export_bad_format_and_existing_out(capsys, tmp_path: Path, synthetic_dir: Path) -> None:
-    code, err = _run(capsys, ["dataset", "export", str(synthetic_dir), "--format", "csv", "--out", str(tmp_path / "x")])
+    code, err = _run(
+        capsys, ["dataset", "export", str(synthetic_dir), "--format", "csv", "--out", str(tmp_path / "x")]
+    )
     assert code == 2 and "unknown export format 'csv'" in err
     existing = tmp_path / "exists.h5"
     existing.write_text("keep")
-    code, err = _run(capsys, ["dataset", "export", str(synthetic_dir), "--format", "dsrl", "--out", str(existing)])
+    code, err = _run(
+        capsys, ["dataset", "export", str(synthetic_dir), "--format", "dsrl", "--out", str(existing)]
+    )
     assert code == 2 and "already exists" in err and existing.read_text() == "keep"

@@ -1,4 +1,4 @@
-"""The collector on the real env (smoke preset): determinism, worker-count independence, resume after SIGKILL."""
+"""The collector on the real env (smoke preset): determinism, worker counts, resume after SIGKILL."""
 
 from __future__ import annotations
 
@@ -19,6 +19,10 @@ from fusiondrive.data.sampler import OfflineDataset
 from fusiondrive.executor import ExecutorConfig
 
 
+# Two work units of two episodes: enough to kill a run between its units, small enough to be quick.
+EPISODES = 4
+
+
 def assert_same_content(a: Path, b: Path) -> None:
     first, second = OfflineDataset(a), OfflineDataset(b)
     assert first.num_episodes == second.num_episodes and first.num_steps == second.num_steps
@@ -27,10 +31,11 @@ def assert_same_content(a: Path, b: Path) -> None:
     for name in schema.STEP_FIELDS:
         np.testing.assert_array_equal(first.steps[name], second.steps[name], err_msg=name)
     for m in first.modalities:
-        np.testing.assert_array_equal(first.read_observations(m, 0, first.num_steps - 1) if m == "bev" else
-                                      first.observations[m],
-                                      second.read_observations(m, 0, second.num_steps - 1) if m == "bev" else
-                                      second.observations[m], err_msg=m)
+        np.testing.assert_array_equal(
+            first.read_observations(m, 0, first.num_steps - 1) if m == "bev" else first.observations[m],
+            second.read_observations(m, 0, second.num_steps - 1) if m == "bev" else second.observations[m],
+            err_msg=m,
+        )
         np.testing.assert_array_equal(first.final_observations[m], second.final_observations[m])
 
 
@@ -50,7 +55,7 @@ def test_episode_plan_is_a_function_of_seed_and_index() -> None:
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("collect") / "reference"
-    collect(build_spec("smoke"), out, executor=ExecutorConfig(workers=1), progress=False)
+    collect(build_spec("smoke", episodes=EPISODES), out, executor=ExecutorConfig(workers=1), progress=False)
     return out
 
 
@@ -58,39 +63,70 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_smoke_collection_is_valid(reference: Path) -> None:
     assert validate_dataset(reference) == []
     dataset = OfflineDataset(reference)
-    assert dataset.num_episodes == 6
-    assert set(dataset.episode_roads.tolist()) == set(build_spec("smoke").env_config["roads"])
+    assert dataset.num_episodes == EPISODES
+    assert set(dataset.episode_roads.tolist()) == set(build_spec("smoke").env_config["roads"][:EPISODES])
     assert dataset.obs_shapes["bev"] == (84, 84, 5)
-    assert dataset.scenario_seeds == set(range(6))
+    assert dataset.scenario_seeds == set(range(EPISODES))
     ends = dataset.steps["terminals"] | dataset.steps["timeouts"]
     assert ends.sum() == dataset.num_episodes
+    manifest = dataset.manifest
+    spec = build_spec("smoke", episodes=EPISODES)
+    assert manifest["env_config"] == spec.env_config
+    assert manifest["dataset_id"] == spec.dataset_id()
+    assert manifest["collection"]["level_mixture"] == spec.level_mixture
+    assert set(manifest["collection"]["driver_levels"]) == set(spec.level_mixture)
+    assert manifest["package_versions"]["metadrive-simulator"] == "0.4.3"
+    # The recorded driver parameters are the planned ones.
+    for e in range(EPISODES):
+        plan = plan_episode(spec, int(dataset.episodes["index"][e]))
+        assert dataset.episode_levels[e] == plan.driver["level"]
+        assert dataset.episodes["target_speed_kph"][e] == plan.driver["target_speed_kph"]
+        assert dataset.episode_roads[e] == plan.road
 
 
 @pytest.mark.metadrive
 def test_collection_is_deterministic_across_runs_and_worker_counts(reference: Path, tmp_path: Path) -> None:
     again = tmp_path / "again"
-    result = collect(build_spec("smoke"), again, executor=ExecutorConfig(workers=2), progress=False)
-    assert result.units_run == 3
+    result = collect(
+        build_spec("smoke", episodes=EPISODES), again, executor=ExecutorConfig(workers=2), progress=False
+    )
+    assert result.units_run == 2
     assert_same_content(reference, again)
-    rerun = collect(build_spec("smoke"), again, executor=ExecutorConfig(workers=2), progress=False)
+    rerun = collect(
+        build_spec("smoke", episodes=EPISODES), again, executor=ExecutorConfig(workers=2), progress=False
+    )
     assert rerun.units_run == 0  # complete: nothing re-collected
 
 
 @pytest.mark.metadrive
 def test_resume_after_sigkill(reference: Path, tmp_path: Path) -> None:
     out = tmp_path / "killed"
-    command = [sys.executable, "-m", "fusiondrive.cli", "collect", "--preset", "smoke", "--out", str(out),
-               "--workers", "1", "--quiet"]
+    command = [
+        sys.executable,
+        "-m",
+        "fusiondrive.cli",
+        "collect",
+        "--preset",
+        "smoke",
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+        "--quiet",
+        "--episodes",
+        str(EPISODES),
+    ]
     env = {**os.environ, "SDL_AUDIODRIVER": "dummy"}
-    process = subprocess.Popen(command, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        command, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.monotonic() + 120
     while not list(out.glob(schema.SHARD_GLOB)) and time.monotonic() < deadline and process.poll() is None:
         time.sleep(0.05)
     os.killpg(process.pid, signal.SIGKILL)  # the collector and its worker, mid-run
     process.wait()
     finished = list(out.glob(schema.SHARD_GLOB))
-    assert 1 <= len(finished) < 3, "the kill should land after the first shard and before the last"
+    assert len(finished) == 1, "the kill should land after the first shard and before the last"
     assert not (out / schema.MANIFEST_NAME).exists()
     resumed = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr

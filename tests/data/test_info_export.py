@@ -111,6 +111,7 @@ def test_minari_export_round_trip(synthetic_dir: Path, tmp_path: Path, monkeypat
     assert loaded.total_steps == dataset.num_steps
     episode = next(iter(loaded.iterate_episodes([1])))
     start, length = int(dataset.episode_starts[1]), int(dataset.episode_lengths[1])
-    np.testing.assert_array_equal(episode.observations["bev"][:-1], dataset.read_observations("bev", start,
-                                                                                               start + length - 1))
+    np.testing.assert_array_equal(
+        episode.observations["bev"][:-1], dataset.read_observations("bev", start, start + length - 1)
+    )
     np.testing.assert_allclose(episode.infos["costs"][1:], dataset.steps["costs"][start : start + length])

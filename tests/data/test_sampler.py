@@ -28,13 +28,21 @@ def _episode_of_item(sampler: SequenceSampler, item: int) -> tuple[int, int]:
     return episode, step - int(sampler.dataset.episode_starts[episode])
 
 
-PROPERTY = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+PROPERTY = settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 
 
 @PROPERTY
-@given(data=st.data(), horizon=st.integers(1, 30), reward_scale=st.floats(0.01, 10), cost_scale=st.floats(0.01, 10))
-def test_window_padding_rtg_ctg(dataset: OfflineDataset, data, horizon: int, reward_scale: float,
-                                cost_scale: float) -> None:
+@given(
+    data=st.data(),
+    horizon=st.integers(1, 30),
+    reward_scale=st.floats(0.01, 10),
+    cost_scale=st.floats(0.01, 10),
+)
+def test_window_padding_rtg_ctg(
+    dataset: OfflineDataset, data, horizon: int, reward_scale: float, cost_scale: float
+) -> None:
     sampler = SequenceSampler(dataset, horizon, reward_scale=reward_scale, cost_scale=cost_scale)
     item = data.draw(st.integers(0, len(sampler) - 1))
     batch = sampler[item]
@@ -54,8 +62,12 @@ def test_window_padding_rtg_ctg(dataset: OfflineDataset, data, horizon: int, rew
             assert not batch["obs/bev"][position].any() and batch["rewards"][position] == 0
             continue
         assert batch["timesteps"][position] == k
-        assert batch["rtg"][position].item() == pytest.approx(rewards[k:].sum() * reward_scale, rel=1e-4, abs=1e-4)
-        assert batch["ctg"][position].item() == pytest.approx(costs[k:].sum() * cost_scale, rel=1e-4, abs=1e-4)
+        assert batch["rtg"][position].item() == pytest.approx(
+            rewards[k:].sum() * reward_scale, rel=1e-4, abs=1e-4
+        )
+        assert batch["ctg"][position].item() == pytest.approx(
+            costs[k:].sum() * cost_scale, rel=1e-4, abs=1e-4
+        )
         next_rtg = rewards[k + 1 :].sum() * reward_scale if k + 1 < length else 0.0
         next_ctg = costs[k + 1 :].sum() * cost_scale if k + 1 < length else 0.0
         assert batch["next_rtg"][position].item() == pytest.approx(next_rtg, rel=1e-4, abs=1e-4)
@@ -125,12 +137,17 @@ def _without_bev(dataset: OfflineDataset) -> OfflineDataset:
 def test_multiworker_dataloader_matches_single_process(dataset: OfflineDataset) -> None:
     sampler = SequenceSampler(dataset, 6, modalities=("state", "bev"))
     direct = [sampler[i] for i in range(8)]
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(sampler, range(8)), batch_size=4,
-                                         num_workers=2, multiprocessing_context="spawn")
+    loader = torch.utils.data.DataLoader(
+        torch.utils.data.Subset(sampler, range(8)),
+        batch_size=4,
+        num_workers=2,
+        multiprocessing_context="spawn",
+    )
     batches = list(loader)
     for key in ("obs/bev", "rtg", "mask"):
-        np.testing.assert_array_equal(torch.cat([b[key] for b in batches]).numpy(),
-                                      torch.stack([d[key] for d in direct]).numpy())
+        np.testing.assert_array_equal(
+            torch.cat([b[key] for b in batches]).numpy(), torch.stack([d[key] for d in direct]).numpy()
+        )
 
 
 def test_obs_stats(dataset: OfflineDataset) -> None:

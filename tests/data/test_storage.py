@@ -31,12 +31,15 @@ def test_round_trip_preserves_every_array(tmp_path: Path) -> None:
         for name in schema.STEP_FIELDS:
             np.testing.assert_array_equal(dataset.steps[name][start : start + length], ep.steps[name])
         for m in spec.modalities:
-            np.testing.assert_array_equal(dataset.read_observations(m, start, start + length - 1),
-                                          ep.observations[m])
+            np.testing.assert_array_equal(
+                dataset.read_observations(m, start, start + length - 1), ep.observations[m]
+            )
             np.testing.assert_array_equal(dataset.final_observations[m][e], ep.final_observation[m])
         assert dataset.episode_roads[e] == ep.info["roads"]
         assert dataset.episode_levels[e] == ep.info["levels"]
-        assert dataset.episode_returns[e] == pytest.approx(float(np.sum(ep.steps["rewards"], dtype=np.float64)))
+        assert dataset.episode_returns[e] == pytest.approx(
+            float(np.sum(ep.steps["rewards"], dtype=np.float64))
+        )
     assert dataset.obs_shapes == {"state": (19,), "lidar": (240,), "bev": (84, 84, 5)}
     assert dataset.scenario_seeds == {0, 1, 2, 3}
     assert dataset.observations["lidar"].dtype == np.float32

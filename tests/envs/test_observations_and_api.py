@@ -5,7 +5,16 @@ import numpy as np
 import pytest
 
 import fusiondrive.envs  # noqa: F401  (registers fusiondrive/SafeDrive-v0)
-from fusiondrive.envs import BEV_SHAPE, ENV_ID, LIDAR_BEAMS, STATE_DIM, EnvConfig, SafeDriveEnv
+from fusiondrive.envs import (
+    BEV_SHAPE,
+    ENV_ID,
+    LIDAR_BEAMS,
+    STATE_DIM,
+    EnvConfig,
+    IDMDriver,
+    SafeDriveEnv,
+    sample_driver,
+)
 
 pytestmark = pytest.mark.metadrive
 
@@ -58,6 +67,12 @@ def test_gymnasium_make_reset_options_step_and_truncation():
                 break
         assert (steps, terminated, truncated) == (15, False, True)
         assert info["success"] is False
+        # A driver works through gymnasium's wrappers too.
+        driver = IDMDriver(sample_driver("normal", np.random.default_rng(0)), seed=0)
+        env.reset(seed=3, options={"road": "straight"})
+        driver.reset(env)
+        _, _, _, _, info = env.step(driver.act(env))
+        assert info["road"] == "straight"
     finally:
         env.close()
 

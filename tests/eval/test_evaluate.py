@@ -243,3 +243,10 @@ def test_record_frames_without_bev_in_the_dataset_hides_the_bev_from_the_policy(
     assert "bev" in result["config"]["env_config"]["modalities"]
     with np.load(tmp_path / result["config"]["frames_file"]) as frames:
         assert frames["curve/bev"].ndim == 4
+
+
+def test_default_start_seed_is_above_every_collected_seed():
+    from fusiondrive.data.collect import EVAL_SEED_START
+    from fusiondrive.eval.evaluate import DEFAULT_START_SEED
+
+    assert DEFAULT_START_SEED == EVAL_SEED_START

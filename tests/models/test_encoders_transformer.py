@@ -83,3 +83,18 @@ def test_kv_cache_chunks_equal_one_full_pass():
     head, _, cache = model(tokens[:, :6])
     tail, _, _ = model(tokens[:, 6:], past=cache)
     torch.testing.assert_close(torch.cat([head, tail], 1), full, rtol=1e-5, atol=1e-5)
+
+
+def test_keep_last_returns_the_same_last_outputs_and_full_cache():
+    torch.manual_seed(0)
+    model = CausalTransformer(width=16, layers=3, heads=2, dropout=0.0).eval()
+    tokens = torch.randn(2, 8, 16)
+    full, _, full_cache = model(tokens[:, :5])
+    last, _, cache = model(tokens[:, :5], keep_last=1)
+    torch.testing.assert_close(last, full[:, -1:], rtol=1e-5, atol=1e-5)
+    for (k1, v1), (k2, v2) in zip(full_cache, cache, strict=True):
+        torch.testing.assert_close(k1, k2)
+        torch.testing.assert_close(v1, v2)
+    reference, _, _ = model(tokens)
+    tail, _, _ = model(tokens[:, 5:], past=cache, keep_last=2)
+    torch.testing.assert_close(tail, reference[:, -2:], rtol=1e-5, atol=1e-5)

@@ -17,7 +17,13 @@ import numpy as np
 import torch
 
 from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
-from fusiondrive.algos.nets import DeterministicActor, FeedForwardPolicy, ObsEncoder, load_module_state, module_state
+from fusiondrive.algos.nets import (
+    DeterministicActor,
+    FeedForwardPolicy,
+    ObsEncoder,
+    load_module_state,
+    module_state,
+)
 from fusiondrive.algos.registry import register
 from fusiondrive.models.optim import adamw
 from fusiondrive.policy import Policy

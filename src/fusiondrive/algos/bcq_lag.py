@@ -75,7 +75,11 @@ class BCQLag(Algorithm):
         self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
         self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
         # The encoder (parameter-free unless BEV is used) learns from the critics' TD errors.
-        critic_params = [*self.reward_critic.parameters(), *self.cost_critic.parameters(), *self.encoder.parameters()]
+        critic_params = [
+            *self.reward_critic.parameters(),
+            *self.cost_critic.parameters(),
+            *self.encoder.parameters(),
+        ]
         self.optimizers = {
             "vae": adamw(self.vae.parameters(), c.vae_lr),
             "actor": adamw(self.actor.parameters(), c.actor_lr),
@@ -174,9 +178,10 @@ class BCQLag(Algorithm):
         repeated = features.repeat_interleave(n, dim=0)
         latents = self.act_latents.repeat(batch_size, 1)
         candidates = self.actor(repeated, self.vae.decode(repeated, latents))
-        score = self.reward_critic(repeated, candidates)[0] - self.lagrangian.value * self.cost_critic(
-            repeated, candidates
-        )[0]
+        score = (
+            self.reward_critic(repeated, candidates)[0]
+            - self.lagrangian.value * self.cost_critic(repeated, candidates)[0]
+        )
         best = score.view(batch_size, n).argmax(1)
         return candidates.view(batch_size, n, -1)[torch.arange(batch_size), best]
 

@@ -73,7 +73,7 @@ def mmd_laplacian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tenso
 @register("bear-lag")
 class BEARLag(Algorithm):
     name = "bear-lag"
-    description = "BEAR (MMD support constraint, squashed-Gaussian actor, dual alpha) with cost critic and PID Lagrangian"
+    description = "BEAR (MMD support constraint, tanh-Gaussian actor, dual alpha) + cost critic, PID Lagrange"
     config_cls = BEARLagConfig
     sampler_kind = "transition"
 
@@ -90,14 +90,20 @@ class BEARLag(Algorithm):
         self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
         self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
         self.log_alpha = torch.tensor(float(c.init_log_alpha), device=self.device, requires_grad=True)
-        critic_params = [*self.reward_critic.parameters(), *self.cost_critic.parameters(), *self.encoder.parameters()]
+        critic_params = [
+            *self.reward_critic.parameters(),
+            *self.cost_critic.parameters(),
+            *self.encoder.parameters(),
+        ]
         self.optimizers = {
             "vae": adamw(self.vae.parameters(), c.vae_lr),
             "actor": adamw(self.actor.parameters(), c.actor_lr),
             "critic": adamw(critic_params, c.critic_lr),
             "alpha": torch.optim.Adam([self.log_alpha], lr=c.alpha_lr),
         }
-        self.lagrangian = PIDLagrangian(self.threshold, c.pid_kp, c.pid_ki, c.pid_kd, max_value=c.lagrangian_max)
+        self.lagrangian = PIDLagrangian(
+            self.threshold, c.pid_kp, c.pid_ki, c.pid_kd, max_value=c.lagrangian_max
+        )
 
     def _modules(self) -> dict[str, torch.nn.Module]:
         return {

@@ -20,7 +20,13 @@ import torch
 from torch import nn
 
 from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
-from fusiondrive.algos.nets import FeedForwardPolicy, GaussianActor, ObsEncoder, load_module_state, module_state
+from fusiondrive.algos.nets import (
+    FeedForwardPolicy,
+    GaussianActor,
+    ObsEncoder,
+    load_module_state,
+    module_state,
+)
 from fusiondrive.algos.registry import register
 from fusiondrive.errors import UserError
 from fusiondrive.models.optim import adamw
@@ -77,7 +83,9 @@ class BNN(Algorithm):
         loss.backward()
         self.optimizer.step()
         metrics = {"nll": loss.item()}
-        metrics.update({f"nll_{entry}": nll.item() for entry, nll in zip(self.config.members, nlls, strict=True)})
+        metrics.update(
+            {f"nll_{entry}": nll.item() for entry, nll in zip(self.config.members, nlls, strict=True)}
+        )
         return metrics
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:

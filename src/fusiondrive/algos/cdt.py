@@ -81,7 +81,9 @@ class CDTConfig(AlgoConfig):
 
     def __post_init__(self) -> None:
         if self.embed_dim % self.n_heads:
-            raise UserError(f"bad CDTConfig: embed_dim {self.embed_dim} must be divisible by n_heads {self.n_heads}")
+            raise UserError(
+                f"bad CDTConfig: embed_dim {self.embed_dim} must be divisible by n_heads {self.n_heads}"
+            )
         if self.lidar_encoder not in LIDAR_ENCODERS:
             raise UserError(f"bad CDTConfig: lidar_encoder must be one of {LIDAR_ENCODERS}")
         if not 0.0 <= self.augment_prob <= 1.0:
@@ -164,15 +166,21 @@ class CDTModel(nn.Module):
 @register("cdt")
 class CDT(Algorithm):
     name = "cdt"
-    description = "Constrained Decision Transformer: (R, C, s, a) tokens, entropy-regularized actor, relabelling"
+    description = (
+        "Constrained Decision Transformer: (R, C, s, a) tokens, entropy-regularized actor, relabelling"
+    )
     config_cls = CDTConfig
     sampler_kind = "sequence"
 
     def __init__(self, config: CDTConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)
         self.model = CDTModel(config, spec).to(self.device)
-        self.target_entropy = -float(spec.action_dim) if config.target_entropy is None else config.target_entropy
-        self.log_temperature = torch.tensor(math.log(config.init_temperature), device=self.device, requires_grad=True)
+        self.target_entropy = (
+            -float(spec.action_dim) if config.target_entropy is None else config.target_entropy
+        )
+        self.log_temperature = torch.tensor(
+            math.log(config.init_temperature), device=self.device, requires_grad=True
+        )
         self.optimizer = adamw(self.model.parameters(), config.lr, config.weight_decay)
         self.temperature_optimizer = torch.optim.Adam([self.log_temperature], lr=config.temperature_lr)
         self.max_return_token = float(spec.max_episode_return) * config.reward_scale
@@ -194,7 +202,9 @@ class CDT(Algorithm):
         b = self._inputs(batch)
         rtg, relabelled = b["rtg"], torch.zeros(b["rtg"].shape[0], dtype=torch.bool, device=self.device)
         if augment:
-            rtg, relabelled = relabel_infeasible(rtg, b["ctg"], b["mask"], self.max_return_token, c.augment_prob)
+            rtg, relabelled = relabel_infeasible(
+                rtg, b["ctg"], b["mask"], self.max_return_token, c.augment_prob
+            )
         latent = self.model.encode(b["obs"])
         state_out, action_out, _ = self.model(rtg, b["ctg"], latent, b["actions"], b["timesteps"], b["mask"])
         weights = b["mask"].float()
@@ -229,7 +239,9 @@ class CDT(Algorithm):
         temperature_loss.backward()
         self.temperature_optimizer.step()
         metrics = {f"loss/{k}": float(v.detach()) for k, v in losses.items()}
-        metrics.update({"temperature": math.exp(self.log_temperature.item()), "lr": lr, "grad_norm": grad_norm})
+        metrics.update(
+            {"temperature": math.exp(self.log_temperature.item()), "lr": lr, "grad_norm": grad_norm}
+        )
         return metrics
 
     @torch.no_grad()
@@ -275,9 +287,13 @@ class CDTPolicy(Policy):
         self.config = config
         self.device = torch.device(device)
         self.default_target_return = (
-            float(config.target_return) if config.target_return is not None else float(spec.max_episode_return)
+            float(config.target_return)
+            if config.target_return is not None
+            else float(spec.max_episode_return)
         )
-        self.default_cost_budget = float(config.cost_budget) if config.cost_budget is not None else spec.cost_limit
+        self.default_cost_budget = (
+            float(config.cost_budget) if config.cost_budget is not None else spec.cost_limit
+        )
         self.reset()
 
     def reset(self, batch_size=1, *, target_return=None, cost_budget=None, envs=None) -> None:
@@ -290,13 +306,21 @@ class CDTPolicy(Policy):
         self.steps: deque[dict[str, torch.Tensor]] = deque(maxlen=self.config.context_length)
 
     def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:
-        self.rtg = self.rtg - torch.as_tensor(np.asarray(rewards, np.float32), device=self.device) * self.config.reward_scale
-        self.ctg = self.ctg - torch.as_tensor(np.asarray(costs, np.float32), device=self.device) * self.config.cost_scale
+        self.rtg = (
+            self.rtg
+            - torch.as_tensor(np.asarray(rewards, np.float32), device=self.device) * self.config.reward_scale
+        )
+        self.ctg = (
+            self.ctg
+            - torch.as_tensor(np.asarray(costs, np.float32), device=self.device) * self.config.cost_scale
+        )
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         self.model.eval()
-        tensors = {m: torch.as_tensor(np.asarray(obs[m]), device=self.device)[:, None] for m in self.model.modalities}
+        tensors = {
+            m: torch.as_tensor(np.asarray(obs[m]), device=self.device)[:, None] for m in self.model.modalities
+        }
         latent = self.model.encode(tensors)[:, 0]
         size = latent.shape[0]
         if size != self.batch_size:

@@ -17,9 +17,7 @@ def register(app: typer.Typer) -> None:
         data: Annotated[Path, typer.Option("--data", help="Dataset directory (from `fusiondrive collect`).")],
         out: Annotated[Path, typer.Option("--out", help="Run directory to create (or continue, --resume).")],
         preset: Annotated[str, typer.Option(help="quick (CPU minutes) or paper (paper-sized).")] = "quick",
-        steps: Annotated[
-            int | None, typer.Option(help="Gradient updates (default: the preset's).")
-        ] = None,  # noqa: UP045 - typer needs Optional
+        steps: Annotated[int | None, typer.Option(help="Gradient updates (default: the preset's).")] = None,  # noqa: UP045 - typer needs Optional
         seed: Annotated[int, typer.Option(help="Seed of weights, batches and dropout.")] = 0,
         device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
         resume: Annotated[
@@ -37,6 +35,10 @@ def register(app: typer.Typer) -> None:
         ] = 0.0,
         log_every: Annotated[int, typer.Option(help="Log every N updates.")] = 50,
         checkpoint_every: Annotated[int, typer.Option(help="Checkpoint every N updates.")] = 1000,
+        threads: Annotated[
+            Optional[int],  # noqa: UP045 - typer needs Optional
+            typer.Option(help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)."),
+        ] = None,
     ) -> None:
         """Train an algorithm offline on a dataset; writes run.json, checkpoints, metrics.jsonl, tb/."""
         from fusiondrive.algos.presets import parse_overrides
@@ -56,6 +58,7 @@ def register(app: typer.Typer) -> None:
             val_fraction=val_fraction,
             log_every=log_every,
             checkpoint_every=checkpoint_every,
+            threads=threads,
         )
         typer.echo(f"trained {name}: {run_dir}")
 

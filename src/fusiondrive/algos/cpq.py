@@ -60,7 +60,9 @@ class CPQConfig(SafeQConfig):
 @register("cpq")
 class CPQ(Algorithm):
     name = "cpq"
-    description = "Constraints Penalized Q-learning: VAE OOD detection, cost critic pushed up on OOD, masked backup"
+    description = (
+        "Constraints Penalized Q-learning: VAE OOD detection, cost critic pushed up on OOD, masked backup"
+    )
     config_cls = CPQConfig
     sampler_kind = "transition"
 
@@ -77,7 +79,11 @@ class CPQ(Algorithm):
         self.cost_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
         self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
         self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
-        critic_params = [*self.reward_critic.parameters(), *self.cost_critic.parameters(), *self.encoder.parameters()]
+        critic_params = [
+            *self.reward_critic.parameters(),
+            *self.cost_critic.parameters(),
+            *self.encoder.parameters(),
+        ]
         self.optimizers = {
             "vae": adamw(self.vae.parameters(), c.vae_lr),
             "actor": adamw(self.actor.parameters(), c.actor_lr),

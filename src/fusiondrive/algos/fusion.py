@@ -411,7 +411,7 @@ class FusionPolicy(Policy):
         else:
             self.rtg, self.ctg = decremented_rtg, decremented_ctg
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         if self.awaiting_observe:
             raise RuntimeError("call observe(rewards, costs) after each act() before the next act()")
@@ -425,12 +425,14 @@ class FusionPolicy(Policy):
         cache: KVCache | None = None
         if self.history:
             prefix = torch.cat(list(self.history), dim=1)
-            hidden, _, cache = model.transformer(prefix)
+            # Only the last prefix output (the action token of step t-1) is read: the critics.
+            hidden, _, cache = model.transformer(prefix, keep_last=1)
             self._update_tokens(hidden[:, -1])
-        values = {"ctg": self.ctg, "rtg": self.rtg, "state": latent.unsqueeze(1)}
+        # [B, 1 step, features] like one step of a training window.
+        values = {"ctg": self.ctg.unsqueeze(1), "rtg": self.rtg.unsqueeze(1), "state": latent.unsqueeze(1)}
         kinds = model.token_kinds[:-1]
         current = torch.cat([model.embed_token(k, values[k], timestep) for k in kinds], dim=1)
-        hidden, _, _ = model.transformer(current, past=cache)
+        hidden, _, _ = model.transformer(current, past=cache, keep_last=1)
         action = model.policy_head(hidden[:, -1]).mode()
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))

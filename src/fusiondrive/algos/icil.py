@@ -61,7 +61,9 @@ class ICILConfig(AlgoConfig):
 @register("icil")
 class ICIL(Algorithm):
     name = "icil"
-    description = "Invariant Causal Imitation Learning: causal/noise encoders, latent dynamics, MI and energy terms"
+    description = (
+        "Invariant Causal Imitation Learning: causal/noise encoders, latent dynamics, MI and energy terms"
+    )
     config_cls = ICILConfig
     sampler_kind = "transition"
 
@@ -77,7 +79,14 @@ class ICIL(Algorithm):
         self.actor = DeterministicActor(c.causal_dim, act, c.hidden).to(self.device)
         self.mi_estimator = mlp(c.causal_dim, c.hidden, 2 * c.noise_dim).to(self.device)  # q(z_n | z_c)
         self.energy = mlp(c.causal_dim, c.hidden, 1).to(self.device)
-        main = [self.encoder, self.causal_encoder, self.noise_encoder, self.decoder, self.dynamics, self.actor]
+        main = [
+            self.encoder,
+            self.causal_encoder,
+            self.noise_encoder,
+            self.decoder,
+            self.dynamics,
+            self.actor,
+        ]
         self.optimizers = {
             "main": adamw([p for m in main for p in m.parameters()], c.lr),
             "mi": adamw(self.mi_estimator.parameters(), c.aux_lr),
@@ -121,7 +130,9 @@ class ICIL(Algorithm):
         predicted_next = self.dynamics(torch.cat([z_c, b["actions"]], -1))
         dynamics_loss = (predicted_next - next_z_c).pow(2).mean()
         shuffled = torch.randperm(z_n.shape[0], device=self.device)
-        mi_estimate = (self._noise_log_likelihood(z_c, z_n) - self._noise_log_likelihood(z_c, z_n[shuffled])).mean()
+        mi_estimate = (
+            self._noise_log_likelihood(z_c, z_n) - self._noise_log_likelihood(z_c, z_n[shuffled])
+        ).mean()
         # A negative estimate only says q is not fitted yet (the true MI is >= 0): nothing to follow.
         mi_upper = mi_estimate.clamp_min(0.0)
         state = z_c.detach()

@@ -48,7 +48,9 @@ def per_step_cost_threshold(cost_limit: float, horizon: int, gamma: float) -> fl
     It equals ``kappa`` for ``gamma = 1`` and ``kappa / T`` for ``gamma = 0``.
     """
     if cost_limit < 0 or horizon <= 0 or not 0.0 <= gamma <= 1.0:
-        raise ValueError(f"need cost_limit >= 0, horizon > 0, gamma in [0, 1]; got {cost_limit}, {horizon}, {gamma}")
+        raise ValueError(
+            f"need cost_limit >= 0, horizon > 0, gamma in [0, 1]; got {cost_limit}, {horizon}, {gamma}"
+        )
     if gamma == 1.0:
         return float(cost_limit)
     return float(cost_limit / horizon * (1.0 - gamma**horizon) / (1.0 - gamma))
@@ -75,7 +77,9 @@ class ObsEncoder(nn.Module):
         super().__init__()
         unknown = [m for m in modalities if m not in VECTOR_MODALITIES + IMAGE_MODALITIES]
         if unknown:
-            raise UserError(f"unknown modalities {unknown}; use a subset of {VECTOR_MODALITIES + IMAGE_MODALITIES}")
+            raise UserError(
+                f"unknown modalities {unknown}; use a subset of {VECTOR_MODALITIES + IMAGE_MODALITIES}"
+            )
         missing = [m for m in modalities if m not in spec.modalities]
         if missing:
             raise UserError(
@@ -176,7 +180,9 @@ class VAE(nn.Module):
         mean, log_std = self.encode(features, action)
         return 0.5 * (mean.pow(2) + (2 * log_std).exp() - 2 * log_std - 1.0).sum(-1)
 
-    def loss(self, features: torch.Tensor, action: torch.Tensor, kl_weight: float) -> tuple[torch.Tensor, dict]:
+    def loss(
+        self, features: torch.Tensor, action: torch.Tensor, kl_weight: float
+    ) -> tuple[torch.Tensor, dict]:
         """ELBO loss: reconstruction MSE + ``kl_weight`` KL. Returns (loss, metrics)."""
         mean, log_std = self.encode(features, action)
         z = mean + log_std.exp() * torch.randn_like(mean)
@@ -264,11 +270,15 @@ class PIDLagrangian:
         if self.smoothed_cost is None:
             self.smoothed_cost = float(cost)
         else:
-            self.smoothed_cost = self.cost_smoothing * self.smoothed_cost + (1 - self.cost_smoothing) * float(cost)
+            self.smoothed_cost = self.cost_smoothing * self.smoothed_cost + (1 - self.cost_smoothing) * float(
+                cost
+            )
         derivative = 0.0
         if self.previous_smoothed_cost is not None:
             derivative = max(0.0, self.smoothed_cost - self.previous_smoothed_cost)
-        self.value = float(np.clip(self.kp * error + self.integral + self.kd * derivative, 0.0, self.max_value))
+        self.value = float(
+            np.clip(self.kp * error + self.integral + self.kd * derivative, 0.0, self.max_value)
+        )
         return self.value
 
     def state_dict(self) -> dict[str, Any]:
@@ -351,7 +361,9 @@ class SafeQConfig(AlgoConfig):
     lagrangian_max: float = 100.0
 
 
-def transition_tensors(batch: dict[str, torch.Tensor], modalities: Sequence[str], device: torch.device) -> dict:
+def transition_tensors(
+    batch: dict[str, torch.Tensor], modalities: Sequence[str], device: torch.device
+) -> dict:
     """Move a TransitionSampler batch to ``device``; rewards/costs/dones as float ``[B]``."""
     out: dict[str, Any] = {
         "obs": {m: batch[f"obs/{m}"].to(device) for m in modalities},

@@ -213,6 +213,7 @@ def train(
     val_fraction: float = 0.0,
     val_every: int = 1000,
     progress: bool = True,
+    threads: int | None = None,
 ) -> Path:
     """Train algorithm ``name`` on the dataset at ``data_dir`` into run directory ``out_dir``.
 
@@ -221,6 +222,10 @@ def train(
     (``steps`` may raise the total) and ends on the same weights as an uninterrupted run.
     """
     out_dir = Path(out_dir)
+    if threads is not None:
+        if threads < 1:
+            raise UserError(f"--threads must be >= 1, got {threads}")
+        torch.set_num_threads(threads)
     entry = get_algorithm(name)
     torch_device = runs.resolve_device(device)
     _prepare_run_dir(out_dir, resume)

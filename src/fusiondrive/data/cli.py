@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shlex
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -16,31 +17,59 @@ def _split(value: str | None) -> list[str] | None:
 
 
 def collect_command(
-    preset: str = typer.Option(..., "--preset", help="smoke (seconds), quick (minutes, 2 cores) or paper"),
-    out: Path = typer.Option(..., "--out", help="dataset directory (created; re-run the same command to resume)"),
-    episodes: int | None = typer.Option(None, "--episodes", help="number of episodes (default: the preset's)"),
-    roads: str | None = typer.Option(None, "--roads", help="comma-separated roads, e.g. straight,roundabout"),
-    density: float | None = typer.Option(None, "--density", help="traffic density in (0, 1]"),
-    workers: int | None = typer.Option(None, "--workers", help="simulator processes (default: the preset's)"),
-    seed: int | None = typer.Option(None, "--seed", help="collection seed 0..9 (default 0)"),
-    bev: bool | None = typer.Option(None, "--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)"),
-    levels: str | None = typer.Option(None, "--levels", help="comma-separated driver levels (equal shares)"),
-    backend: str = typer.Option("local", "--backend", help="local (process pool) or ray"),
-    address: str | None = typer.Option(None, "--address", help="Ray cluster address (with --backend ray)"),
-    quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+    preset: Annotated[
+        str, typer.Option("--preset", help="smoke (seconds), quick (minutes, 2 cores) or paper")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", help="dataset directory (created; re-run the same command to resume)")
+    ],
+    episodes: Annotated[
+        int | None, typer.Option("--episodes", help="number of episodes (default: the preset's)")
+    ] = None,
+    roads: Annotated[
+        str | None, typer.Option("--roads", help="comma-separated roads, e.g. straight,roundabout")
+    ] = None,
+    density: Annotated[float | None, typer.Option("--density", help="traffic density in (0, 1]")] = None,
+    workers: Annotated[
+        int | None, typer.Option("--workers", help="simulator processes (default: the preset's)")
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="collection seed 0..9 (default 0)")] = None,
+    bev: Annotated[
+        bool | None, typer.Option("--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)")
+    ] = None,
+    levels: Annotated[
+        str | None, typer.Option("--levels", help="comma-separated driver levels (equal shares)")
+    ] = None,
+    backend: Annotated[str, typer.Option("--backend", help="local (process pool) or ray")] = "local",
+    address: Annotated[
+        str | None, typer.Option("--address", help="Ray cluster address (with --backend ray)")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
 ) -> None:
     """Collect a dataset with IDM drivers of mixed quality (parallel, deterministic, resumable)."""
     from fusiondrive.data.collect import build_spec, collect, load_preset
     from fusiondrive.executor import ExecutorConfig
 
-    spec = build_spec(preset, episodes=episodes, roads=_split(roads), density=density, seed=seed, bev=bev,
-                      levels=_split(levels))
+    spec = build_spec(
+        preset,
+        episodes=episodes,
+        roads=_split(roads),
+        density=density,
+        seed=seed,
+        bev=bev,
+        levels=_split(levels),
+    )
     workers = load_preset(preset).workers if workers is None else workers
     executor = ExecutorConfig(backend=backend, workers=workers, address=address)
     executor.validate()
     command = ["fusiondrive", "collect", "--preset", preset, "--out", str(out)]
-    for flag, value in (("--episodes", episodes), ("--roads", roads), ("--density", density), ("--seed", seed),
-                        ("--levels", levels)):
+    for flag, value in (
+        ("--episodes", episodes),
+        ("--roads", roads),
+        ("--density", density),
+        ("--seed", seed),
+        ("--levels", levels),
+    ):
         if value is not None:
             command += [flag, str(value)]
     if bev is not None:
@@ -48,7 +77,9 @@ def collect_command(
     result = collect(spec, out, executor=executor, created_by=shlex.join(command), progress=not quiet)
     manifest = result.manifest
     if result.units_run == 0:
-        typer.echo(f"{out} already holds this complete dataset ({manifest['num_episodes']} episodes); nothing to do")
+        typer.echo(
+            f"{out} already holds this complete dataset ({manifest['num_episodes']} episodes); nothing to do"
+        )
     else:
         resumed = f", resumed past {result.units_skipped} finished units" if result.units_skipped else ""
         typer.echo(
@@ -56,7 +87,9 @@ def collect_command(
             f"({result.steps_per_second:.0f} steps/s{resumed}); inspect with: fusiondrive dataset info {out}"
         )
     for retry in result.retries:
-        typer.echo(f"note: unit {retry.task_index} was re-run after its worker died ({retry.reason})", err=True)
+        typer.echo(
+            f"note: unit {retry.task_index} was re-run after its worker died ({retry.reason})", err=True
+        )
 
 
 dataset_app = typer.Typer(help="Inspect, validate and export datasets.", no_args_is_help=True)
@@ -64,8 +97,8 @@ dataset_app = typer.Typer(help="Inspect, validate and export datasets.", no_args
 
 @dataset_app.command("info")
 def info_command(
-    directory: Path = typer.Argument(..., help="dataset directory"),
-    as_json: bool = typer.Option(False, "--json", help="print the summary and validation as JSON"),
+    directory: Annotated[Path, typer.Argument(help="dataset directory")],
+    as_json: Annotated[bool, typer.Option("--json", help="print the summary and validation as JSON")] = False,
 ) -> None:
     """Validate a dataset fully and print per-road / per-driver-level statistics."""
     from fusiondrive.data.info import format_summary, summarize, validate_dataset
@@ -79,7 +112,9 @@ def info_command(
         typer.echo(json.dumps({"valid": not problems, "problems": problems, "summary": summary}, indent=2))
     elif summary is not None:
         typer.echo(format_summary(summary))
-        typer.echo("\nvalidation: OK (schema, shapes, dtypes, NaN/inf, episode index, checksums of every shard)")
+        typer.echo(
+            "\nvalidation: OK (schema, shapes, dtypes, NaN/inf, episode index, checksums of every shard)"
+        )
     if problems:
         more = f" (and {len(problems) - 1} more problems; see --json)" if len(problems) > 1 else ""
         raise UserError(f"dataset {directory} is invalid: {problems[0]}{more}; re-collect it")
@@ -87,9 +122,11 @@ def info_command(
 
 @dataset_app.command("export")
 def export_command(
-    directory: Path = typer.Argument(..., help="dataset directory"),
-    fmt: str = typer.Option(..., "--format", help="dsrl (one flat HDF5 file) or minari"),
-    out: Path = typer.Option(..., "--out", help="output file (dsrl) or directory (minari); must not exist"),
+    directory: Annotated[Path, typer.Argument(help="dataset directory")],
+    fmt: Annotated[str, typer.Option("--format", help="dsrl (one flat HDF5 file) or minari")],
+    out: Annotated[
+        Path, typer.Option("--out", help="output file (dsrl) or directory (minari); must not exist")
+    ],
 ) -> None:
     """Export a dataset as a flat D4RL/DSRL HDF5 file or a Minari dataset."""
     from fusiondrive.data.export import export_dataset

@@ -164,11 +164,15 @@ def build_spec(
     if levels is not None:
         unknown = [level for level in levels if level not in DRIVER_LEVELS]
         if unknown or not levels:
-            raise UserError(f"unknown driver level(s) {unknown or levels}; valid levels: {', '.join(DRIVER_LEVELS)}")
+            raise UserError(
+                f"unknown driver level(s) {unknown or levels}; valid levels: {', '.join(DRIVER_LEVELS)}"
+            )
         mixture = {level: 1.0 for level in dict.fromkeys(levels)}  # an explicit list: equal shares
     for level, weight in mixture.items():
         if level not in DRIVER_LEVELS:
-            raise UserError(f"preset {preset!r} names unknown driver level {level!r}; valid: {', '.join(DRIVER_LEVELS)}")
+            raise UserError(
+                f"preset {preset!r} names unknown driver level {level!r}; valid: {', '.join(DRIVER_LEVELS)}"
+            )
         if not weight > 0:
             raise UserError(f"driver level weight of {level!r} must be > 0, got {weight!r}")
     return CollectionSpec(
@@ -224,7 +228,9 @@ def drive_episode(env: Any, plan: EpisodePlan) -> EpisodeRecord:
         overspeed_steps += int(info["overspeed"])
         if terminated or truncated:
             break
-    steps = {name: np.asarray(values, dtype=schema.STEP_FIELDS[name].dtype) for name, values in columns.items()}
+    steps = {
+        name: np.asarray(values, dtype=schema.STEP_FIELDS[name].dtype) for name, values in columns.items()
+    }
     episode_info = {
         "index": plan.index,
         "seeds": plan.scenario_seed,
@@ -250,8 +256,11 @@ def drive_episode(env: Any, plan: EpisodePlan) -> EpisodeRecord:
 def _run_unit(env: Any, task: UnitTask) -> dict[str, Any]:
     started = time.perf_counter()
     episodes = [drive_episode(env, plan) for plan in task.plans]
-    write_shard(Path(task.shard_path), episodes, {"unit": task.unit, "dataset_id": task.dataset_id,
-                                                   "episode_indices": [p.index for p in task.plans]})
+    write_shard(
+        Path(task.shard_path),
+        episodes,
+        {"unit": task.unit, "dataset_id": task.dataset_id, "episode_indices": [p.index for p in task.plans]},
+    )
     return {
         "unit": task.unit,
         "episodes": len(episodes),
@@ -272,15 +281,18 @@ def _prepare_directory(out: Path, spec: CollectionSpec) -> dict[str, Any] | None
     dataset_id = spec.dataset_id()
     if out.is_dir() and any(out.iterdir()):
         if not spec_path.is_file():
-            raise UserError(f"--out {out} is not empty and holds no fusiondrive collection; choose a new directory")
+            raise UserError(
+                f"--out {out} is not empty and holds no fusiondrive collection; choose a new directory"
+            )
         try:
             existing = json.loads(spec_path.read_text())
         except ValueError as err:
             raise UserError(f"{spec_path} is damaged ({err}); choose a new directory") from err
         if existing.get("dataset_id") != dataset_id:
+            other = existing.get("spec", {})
             raise UserError(
-                f"--out {out} holds a different dataset (preset {existing.get('spec', {}).get('preset')!r}, "
-                f"{existing.get('spec', {}).get('episodes')} episodes, seed {existing.get('spec', {}).get('seed')}); "
+                f"--out {out} holds a different dataset (preset {other.get('preset')!r}, "
+                f"{other.get('episodes')} episodes, seed {other.get('seed')}); "
                 "re-run with the same arguments to resume it, or choose a new directory"
             )
         if (out / schema.MANIFEST_NAME).is_file():
@@ -343,6 +355,7 @@ def collect(
 
     out = Path(out)
     executor = executor or ExecutorConfig()
+    executor.validate()
     started = time.perf_counter()
     complete = _prepare_directory(out, spec)
     if complete is not None:
@@ -363,12 +376,20 @@ def collect(
     done_episodes = sum(len(spec.unit_episodes(u)) for u in done)
     steps_run = 0
     run = run_tasks(functools.partial(_init_worker, spec.env_config), _run_unit, tasks, executor)
-    with tqdm(total=spec.episodes, initial=done_episodes, unit="ep", desc="collect", disable=not progress,
-              dynamic_ncols=True) as bar:
+    with tqdm(
+        total=spec.episodes,
+        initial=done_episodes,
+        unit="ep",
+        desc="collect",
+        disable=not progress,
+        dynamic_ncols=True,
+    ) as bar:
         for _, summary in run:
             steps_run += summary["steps"]
             elapsed = time.perf_counter() - started
-            bar.set_postfix(steps=steps_run, steps_per_s=f"{steps_run / max(elapsed, 1e-9):.0f}", refresh=False)
+            bar.set_postfix(
+                steps=steps_run, steps_per_s=f"{steps_run / max(elapsed, 1e-9):.0f}", refresh=False
+            )
             bar.update(summary["episodes"])
     collection = {
         **dataclasses.asdict(spec),
@@ -385,7 +406,9 @@ def collect(
         created_by=created_by,
         shard_files=[out / schema.SHARD_PATTERN.format(u) for u in range(spec.num_units)],
     )
-    return CollectResult(manifest, len(tasks), len(done), steps_run, time.perf_counter() - started, run.retries)
+    return CollectResult(
+        manifest, len(tasks), len(done), steps_run, time.perf_counter() - started, run.retries
+    )
 
 
 def _level_definitions(spec: CollectionSpec) -> dict[str, Any]:

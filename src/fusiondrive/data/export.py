@@ -28,8 +28,9 @@ FORMATS = ("dsrl", "minari")
 MINARI_EXTRA_HINT = "install the 'minari' extra: pip install 'fusiondrive[minari]'"
 
 
-def _next_rows(dataset: OfflineDataset, data: np.ndarray, finals: np.ndarray, starts: np.ndarray,
-               lengths: np.ndarray) -> np.ndarray:
+def _next_rows(
+    dataset: OfflineDataset, data: np.ndarray, finals: np.ndarray, starts: np.ndarray, lengths: np.ndarray
+) -> np.ndarray:
     """data shifted by one step within each episode; the last step's next row is the final obs."""
     nxt = np.empty_like(data)
     nxt[:-1] = data[1:]
@@ -62,13 +63,18 @@ def export_dsrl(dataset: OfflineDataset, out: Path) -> Path:
         h5.attrs["observation_layout"] = json.dumps(layout)
         h5.attrs["env_config"] = json.dumps(dataset.manifest["env_config"], sort_keys=True)
         if vectors:
-            obs = np.concatenate([dataset.observations[m].reshape(dataset.num_steps, -1) for m in vectors], axis=1)
+            obs = np.concatenate(
+                [dataset.observations[m].reshape(dataset.num_steps, -1) for m in vectors], axis=1
+            )
             finals = np.concatenate(
                 [dataset.final_observations[m].reshape(dataset.num_episodes, -1) for m in vectors], axis=1
             )
             h5.create_dataset("observations", data=obs, compression=schema.VECTOR_COMPRESSION)
-            h5.create_dataset("next_observations", data=_next_rows(dataset, obs, finals, starts, lengths),
-                              compression=schema.VECTOR_COMPRESSION)
+            h5.create_dataset(
+                "next_observations",
+                data=_next_rows(dataset, obs, finals, starts, lengths),
+                compression=schema.VECTOR_COMPRESSION,
+            )
         for name in schema.STEP_FIELDS:
             h5.create_dataset(name, data=dataset.steps[name], compression=schema.VECTOR_COMPRESSION)
         for image in (m for m in dataset.modalities if m in schema.IMAGE_MODALITIES):
@@ -108,7 +114,9 @@ def export_minari(dataset: OfflineDataset, out: Path, dataset_id: str = "fusiond
         import minari
         from minari.data_collector.episode_buffer import EpisodeBuffer
     except ImportError as err:
-        raise UserError(f"exporting to Minari needs Minari, which is not installed; {MINARI_EXTRA_HINT}") from err
+        raise UserError(
+            f"exporting to Minari needs Minari, which is not installed; {MINARI_EXTRA_HINT}"
+        ) from err
     out = Path(out)
     _check_out(out)
     spaces = {}
@@ -130,23 +138,29 @@ def export_minari(dataset: OfflineDataset, out: Path, dataset_id: str = "fusiond
             start, length = int(dataset.episode_starts[e]), int(dataset.episode_lengths[e])
             last = start + length - 1
             observations = {
-                m: np.concatenate([dataset.read_observations(m, start, last), dataset.final_observations[m][e][None]])
+                m: np.concatenate(
+                    [dataset.read_observations(m, start, last), dataset.final_observations[m][e][None]]
+                )
                 for m in dataset.modalities
             }
             # Minari's infos have one entry per observation (reset first); step t's cost is at t + 1.
             infos: dict[str, Any] = {}
             for name in ("costs", "cost_collision", "cost_out_of_road", "cost_overspeed", "speed_kph"):
-                infos[name] = np.concatenate([[0.0], dataset.steps[name][start : last + 1]]).astype(np.float32)
-            buffers.append(EpisodeBuffer(
-                id=e,
-                seed=int(dataset.episodes["seeds"][e]),
-                observations=observations,
-                actions=dataset.steps["actions"][start : last + 1],
-                rewards=dataset.steps["rewards"][start : last + 1].tolist(),
-                terminations=dataset.steps["terminals"][start : last + 1].tolist(),
-                truncations=dataset.steps["timeouts"][start : last + 1].tolist(),
-                infos=infos,
-            ))
+                infos[name] = np.concatenate([[0.0], dataset.steps[name][start : last + 1]]).astype(
+                    np.float32
+                )
+            buffers.append(
+                EpisodeBuffer(
+                    id=e,
+                    seed=int(dataset.episodes["seeds"][e]),
+                    observations=observations,
+                    actions=dataset.steps["actions"][start : last + 1],
+                    rewards=dataset.steps["rewards"][start : last + 1].tolist(),
+                    terminations=dataset.steps["terminals"][start : last + 1].tolist(),
+                    truncations=dataset.steps["timeouts"][start : last + 1].tolist(),
+                    infos=infos,
+                )
+            )
         with warnings.catch_warnings():
             # Minari warns about metadata we cannot know (author e-mail, code permalink, eval env).
             warnings.simplefilter("ignore", UserWarning)

@@ -22,8 +22,15 @@ SAFE_COST_LIMIT = 1.0  # kappa; safe = episodic cost < kappa
 READ_BLOCK_ROWS = 2048  # validate big fields block by block to bound memory
 
 
-def _read_checked(h5: Any, name: str, where: str, problems: list[str], spec_dtype: np.dtype,
-                  row_shape: tuple[int, ...] | None, rows: int | None) -> np.ndarray | None:
+def _read_checked(
+    h5: Any,
+    name: str,
+    where: str,
+    problems: list[str],
+    spec_dtype: np.dtype,
+    row_shape: tuple[int, ...] | None,
+    rows: int | None,
+) -> np.ndarray | None:
     """Read one field fully, recording any problem; returns the data for small fields, None for images."""
     label = f"shard {where}, field {name}"
     if name not in h5:
@@ -60,7 +67,9 @@ def _read_checked(h5: Any, name: str, where: str, problems: list[str], spec_dtyp
     return np.concatenate(parts)
 
 
-def _check_shard(directory: Path, entry: dict[str, Any], manifest: dict[str, Any], problems: list[str]) -> None:
+def _check_shard(
+    directory: Path, entry: dict[str, Any], manifest: dict[str, Any], problems: list[str]
+) -> None:
     path = directory / entry["file"]
     name = entry["file"]
     try:
@@ -71,29 +80,49 @@ def _check_shard(directory: Path, entry: dict[str, Any], manifest: dict[str, Any
     with h5:
         version = h5.attrs.get("schema_version")
         if version is None or int(version) > schema.SCHEMA_VERSION:
-            problems.append(f"shard {name}: schema version {version}, this fusiondrive reads <= {schema.SCHEMA_VERSION}")
+            problems.append(
+                f"shard {name}: schema version {version}, this fusiondrive reads <= {schema.SCHEMA_VERSION}"
+            )
         episodes: dict[str, np.ndarray | None] = {}
         for field, spec in schema.EPISODE_FIELDS.items():
-            episodes[field] = _read_checked(h5, f"{schema.EPISODES_GROUP}/{field}", name, problems, spec.dtype,
-                                            spec.shape, entry["episodes"])
+            episodes[field] = _read_checked(
+                h5,
+                f"{schema.EPISODES_GROUP}/{field}",
+                name,
+                problems,
+                spec.dtype,
+                spec.shape,
+                entry["episodes"],
+            )
         lengths, starts = episodes["lengths"], episodes["starts"]
         steps = int(lengths.sum()) if lengths is not None else None
         if steps is not None and steps != entry["steps"]:
-            problems.append(f"shard {name}, field episodes/lengths: sums to {steps}, manifest says {entry['steps']}")
+            problems.append(
+                f"shard {name}, field episodes/lengths: sums to {steps}, manifest says {entry['steps']}"
+            )
         if lengths is not None and starts is not None:
             if (lengths < 1).any():
                 problems.append(f"shard {name}, field episodes/lengths: an episode has no steps")
             expected_starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
             if not np.array_equal(starts, expected_starts):
-                problems.append(f"shard {name}, field episodes/starts: not back-to-back with episodes/lengths")
+                problems.append(
+                    f"shard {name}, field episodes/starts: not back-to-back with episodes/lengths"
+                )
         step_data: dict[str, np.ndarray | None] = {}
         for field, spec in schema.STEP_FIELDS.items():
             step_data[field] = _read_checked(h5, field, name, problems, spec.dtype, spec.shape, steps)
         for m in manifest["modalities"]:
             shape = tuple(manifest["obs_shapes"][m])
             _read_checked(h5, f"{schema.OBS_GROUP}/{m}", name, problems, schema.OBS_DTYPES[m], shape, steps)
-            _read_checked(h5, f"{schema.FINAL_OBS_GROUP}/{m}", name, problems, schema.OBS_DTYPES[m], shape,
-                          entry["episodes"])
+            _read_checked(
+                h5,
+                f"{schema.FINAL_OBS_GROUP}/{m}",
+                name,
+                problems,
+                schema.OBS_DTYPES[m],
+                shape,
+                entry["episodes"],
+            )
     if lengths is None or starts is None or any(v is None for v in step_data.values()):
         return
     if len(step_data["rewards"]) != steps:
@@ -101,7 +130,9 @@ def _check_shard(directory: Path, entry: dict[str, Any], manifest: dict[str, Any
     last = starts + lengths - 1
     ended = step_data["terminals"] | step_data["timeouts"]
     if not ended[last].all():
-        problems.append(f"shard {name}, field terminals/timeouts: an episode's last step neither terminates nor times out")
+        problems.append(
+            f"shard {name}, field terminals/timeouts: an episode's last step neither terminates nor times out"
+        )
     inner = np.ones(steps, bool)
     inner[last] = False
     if ended[inner].any():
@@ -113,10 +144,14 @@ def _check_shard(directory: Path, entry: dict[str, Any], manifest: dict[str, Any
         sums = np.add.reduceat(step_data["rewards"].astype(np.float64), starts)
         if not np.allclose(sums, episodes["returns"], rtol=1e-5, atol=1e-3):
             problems.append(f"shard {name}, field episodes/returns: not the sum of the episode's rewards")
-    if episodes["seeds"] is not None and sorted(episodes["seeds"].tolist()) != sorted(entry["scenario_seeds"]):
+    if episodes["seeds"] is not None and sorted(episodes["seeds"].tolist()) != sorted(
+        entry["scenario_seeds"]
+    ):
         problems.append(f"shard {name}, field episodes/seeds: differs from the manifest")
     if "sha256" in entry and file_sha256(path) != entry["sha256"]:
-        problems.append(f"shard {name}: checksum differs from the manifest (the file was modified or damaged)")
+        problems.append(
+            f"shard {name}: checksum differs from the manifest (the file was modified or damaged)"
+        )
 
 
 def validate_dataset(directory: str | Path) -> list[str]:
@@ -124,7 +159,15 @@ def validate_dataset(directory: str | Path) -> list[str]:
     directory = Path(directory)
     manifest = read_manifest(directory)
     problems: list[str] = []
-    for key in ("modalities", "obs_shapes", "shards", "num_episodes", "num_steps", "scenario_seeds", "env_config"):
+    for key in (
+        "modalities",
+        "obs_shapes",
+        "shards",
+        "num_episodes",
+        "num_steps",
+        "scenario_seeds",
+        "env_config",
+    ):
         if key not in manifest:
             problems.append(f"manifest: missing key {key!r}")
     if problems:
@@ -209,9 +252,10 @@ def _table(title: str, rows: dict[str, dict[str, float]]) -> list[str]:
 
 
 def format_summary(summary: dict[str, Any]) -> str:
-    shapes = ", ".join(f"{m} {tuple(s)}" for m, s in summary["obs_shapes"].items())
+    shapes = ", ".join(f"{m} {tuple(summary['obs_shapes'][m])}" for m in summary["modalities"])
     lines = [
-        f"dataset {summary['path']}  (fingerprint {summary['fingerprint']}, schema v{summary['schema_version']})",
+        f"dataset {summary['path']}  (fingerprint {summary['fingerprint']}, "
+        f"schema v{summary['schema_version']})",
         f"{summary['episodes']} episodes, {summary['steps']} steps, {summary['shards']} shards, "
         f"{summary['bytes'] / 1e6:.1f} MB; observations: {shapes}",
         f"scenario seeds {summary['scenario_seed_range'][0]}..{summary['scenario_seed_range'][1]}; "

@@ -9,6 +9,7 @@ handed to a multi-worker ``DataLoader``: each worker opens its own handles; none
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from collections import OrderedDict
 from pathlib import Path
@@ -23,8 +24,9 @@ from fusiondrive.data import schema
 from fusiondrive.data.storage import open_shard, read_field, read_manifest, shard_metadata
 from fusiondrive.errors import UserError
 
-# Open shard handles per process; past this many the least recently used one is closed.
-MAX_OPEN_SHARDS = 64
+# Open shard handles per process; past this many the least recently used one is closed. The paper
+# preset has 300 shards: all stay open, so random windows never pay for re-opening a file.
+MAX_OPEN_SHARDS = 400
 
 
 class OfflineDataset:
@@ -74,8 +76,10 @@ class OfflineDataset:
                     finals[m].append(read_field(h5, path, f"{schema.FINAL_OBS_GROUP}/{m}"))
                 for m in schema.IMAGE_MODALITIES:
                     if m in self.modalities and h5[f"{schema.OBS_GROUP}/{m}"].shape[0] != num_steps:
-                        raise UserError(f"shard {name} is damaged (field {schema.OBS_GROUP}/{m}: wrong "
-                                        "number of rows); re-run the collection")
+                        raise UserError(
+                            f"shard {name} is damaged (field {schema.OBS_GROUP}/{m}: wrong "
+                            "number of rows); re-run the collection"
+                        )
             episodes["starts"][-1] = episodes["starts"][-1] + offset
             shard_of_episode.append(np.full(len(lengths), shard_index, dtype=np.int64))
             offset += num_steps
@@ -140,8 +144,12 @@ class OfflineDataset:
         shard_index = int(self.episode_shard[self.step_episode[first]])
         offset = int(self.shard_offsets[shard_index])
         path = self.path / self.shard_files[shard_index]
-        return read_field(self._shard(shard_index), path, f"{schema.OBS_GROUP}/{modality}",
-                          np.s_[first - offset : last - offset + 1])
+        return read_field(
+            self._shard(shard_index),
+            path,
+            f"{schema.OBS_GROUP}/{modality}",
+            np.s_[first - offset : last - offset + 1],
+        )
 
     def close(self) -> None:
         for handle in self._handles.values():
@@ -154,10 +162,8 @@ class OfflineDataset:
         return state
 
     def __del__(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # interpreter shutdown may have torn h5py down already
             self.close()
-        except Exception:  # interpreter shutdown may have torn h5py down already
-            pass
 
 
 def _suffix_sums(values: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -173,8 +179,10 @@ def _check_modalities(dataset: OfflineDataset, modalities: tuple[str, ...] | Non
         return dataset.modalities
     missing = [m for m in modalities if m not in dataset.modalities]
     if missing:
-        raise UserError(f"dataset {dataset.path} has no {', '.join(missing)} observations (it has "
-                        f"{', '.join(dataset.modalities)}); collect with them or drop them from the config")
+        raise UserError(
+            f"dataset {dataset.path} has no {', '.join(missing)} observations (it has "
+            f"{', '.join(dataset.modalities)}); collect with them or drop them from the config"
+        )
     return tuple(modalities)
 
 
@@ -191,8 +199,10 @@ def _episode_list(dataset: OfflineDataset, episode_filter: Any) -> np.ndarray:
 
 def _step_indices(dataset: OfflineDataset, episodes: np.ndarray) -> np.ndarray:
     return np.concatenate(
-        [np.arange(dataset.episode_starts[e], dataset.episode_starts[e] + dataset.episode_lengths[e])
-         for e in episodes]
+        [
+            np.arange(dataset.episode_starts[e], dataset.episode_starts[e] + dataset.episode_lengths[e])
+            for e in episodes
+        ]
     )
 
 
@@ -312,13 +322,19 @@ class TransitionSampler(Dataset):
             batch[f"obs/{m}"] = torch.from_numpy(np.ascontiguousarray(obs[0]))
             batch[f"next_obs/{m}"] = torch.from_numpy(np.ascontiguousarray(next_obs[0]))
         batch["actions"] = torch.from_numpy(ds.steps["actions"][step].copy())
-        for key, name in (("rewards", "rewards"), ("costs", "costs"), ("dones", "terminals"),
-                          ("timeouts", "timeouts")):
+        for key, name in (
+            ("rewards", "rewards"),
+            ("costs", "costs"),
+            ("dones", "terminals"),
+            ("timeouts", "timeouts"),
+        ):
             batch[key] = torch.tensor(ds.steps[name][step])
         return batch
 
 
-def split_episodes(dataset: OfflineDataset, val_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def split_episodes(
+    dataset: OfflineDataset, val_fraction: float, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Deterministic held-out split by episode: (train_episode_indices, val_episode_indices).
 
     Stratified by road so every road is in both parts where it has at least two episodes; the

@@ -155,8 +155,10 @@ def open_shard(path: Path) -> h5py.File:
     """Open a shard read-only; a truncated or non-HDF5 file -> UserError naming the shard."""
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"shard {path.name} listed in the manifest is missing from {path.parent}; "
-                        "re-run the collection command to restore it")
+        raise UserError(
+            f"shard {path.name} listed in the manifest is missing from {path.parent}; "
+            "re-run the collection command to restore it"
+        )
     try:
         h5 = h5py.File(path, "r")
     except OSError as err:
@@ -165,7 +167,7 @@ def open_shard(path: Path) -> h5py.File:
 
 
 def read_field(h5: h5py.File, path: Path, name: str, selection: Any = ()) -> np.ndarray:
-    """Read ``h5[name][selection]``; a missing field or unreadable chunk -> UserError naming shard and field."""
+    """Read ``h5[name][selection]``; a missing field or bad chunk -> UserError naming shard and field."""
     if name not in h5:
         raise _shard_error(Path(path), f"field {name}", "missing")
     try:
@@ -202,7 +204,9 @@ def read_manifest(directory: Path) -> dict[str, Any]:
     if not directory.exists():
         raise UserError(f"dataset directory {directory} does not exist; create it with `fusiondrive collect`")
     if not directory.is_dir():
-        raise UserError(f"{directory} is a file, not a dataset directory; pass the directory `collect --out` made")
+        raise UserError(
+            f"{directory} is a file, not a dataset directory; pass the directory `collect --out` made"
+        )
     manifest_path = directory / schema.MANIFEST_NAME
     if not manifest_path.is_file():
         hint = (
@@ -219,7 +223,9 @@ def read_manifest(directory: Path) -> dict[str, Any]:
         raise UserError(f"{manifest_path} is not a fusiondrive dataset manifest")
     version = manifest.get("schema_version")
     if not isinstance(version, int):
-        raise UserError(f"{manifest_path} has no integer schema_version; it is damaged, re-run the collection")
+        raise UserError(
+            f"{manifest_path} has no integer schema_version; it is damaged, re-run the collection"
+        )
     if version > schema.SCHEMA_VERSION:
         raise newer_schema_error(manifest_path, version)
     return manifest
@@ -279,7 +285,7 @@ def write_manifest(
     created_by: str,
     shard_files: list[Path] | None = None,
 ) -> dict[str, Any]:
-    """Describe every shard in ``directory`` and write ``manifest.json`` atomically (last step of a collection)."""
+    """Describe every shard in ``directory``; write ``manifest.json`` atomically (a collection's last act)."""
     directory = Path(directory)
     files = sorted(shard_files) if shard_files is not None else sorted(directory.glob(schema.SHARD_GLOB))
     if not files:
@@ -289,8 +295,10 @@ def write_manifest(
     obs_shapes = shards[0]["obs_shapes"]
     for entry in shards[1:]:
         if entry["modalities"] != modalities or entry["obs_shapes"] != obs_shapes:
-            raise UserError(f"shard {entry['file']} has observations {entry['obs_shapes']}, other shards "
-                            f"{obs_shapes}; the directory mixes datasets, collect into a new directory")
+            raise UserError(
+                f"shard {entry['file']} has observations {entry['obs_shapes']}, other shards "
+                f"{obs_shapes}; the directory mixes datasets, collect into a new directory"
+            )
     seeds = sorted(s for entry in shards for s in entry["scenario_seeds"])
     indices = sorted(i for entry in shards for i in entry["episode_indices"])
     if len(set(indices)) != len(indices):
@@ -310,7 +318,9 @@ def write_manifest(
         "num_steps": int(sum(entry["steps"] for entry in shards)),
         "scenario_seeds": seeds,
         "scenario_seed_range": [seeds[0], seeds[-1]],
-        "shards": [{k: v for k, v in entry.items() if k not in ("modalities", "obs_shapes")} for entry in shards],
+        "shards": [
+            {k: v for k, v in entry.items() if k not in ("modalities", "obs_shapes")} for entry in shards
+        ],
     }
     write_json_atomic(directory / schema.MANIFEST_NAME, manifest)
     return manifest

@@ -74,22 +74,22 @@ DRIVER_LEVELS: dict[str, DriverLevel] = {
         action_noise=(0.02, 0.05),
     ),
     "aggressive": DriverLevel(
-        target_speed_kph=(45.0, 60.0),
+        target_speed_kph=(38.0, 52.0),
         acc_factor=(1.3, 1.8),
         deacc_factor=(-4.0, -3.0),
         distance_wanted=(4.0, 8.0),
         time_wanted=(0.6, 1.2),
         lane_change_prob=1.0,
-        action_noise=(0.05, 0.12),
+        action_noise=(0.04, 0.10),
     ),
     "reckless": DriverLevel(
-        target_speed_kph=(60.0, 80.0),
+        target_speed_kph=(50.0, 75.0),
         acc_factor=(1.8, 2.5),
         deacc_factor=(-3.0, -2.0),
         distance_wanted=(2.0, 5.0),
         time_wanted=(0.2, 0.6),
         lane_change_prob=1.0,
-        action_noise=(0.12, 0.25),
+        action_noise=(0.08, 0.18),
     ),
 }
 
@@ -146,13 +146,15 @@ class IDMDriver:
     def reset(self, env) -> None:
         from metadrive.policy.idm_policy import IDMPolicy
 
-        scenario_seed = getattr(env, "scenario_seed", None)
+        env = env.unwrapped  # gymnasium>=1 wrappers no longer forward attributes
+        scenario_seed = env.scenario_seed
         scenario_seed = 0 if scenario_seed is None else int(scenario_seed)
         self._rng = np.random.default_rng([self.seed, scenario_seed])
         self._policy = IDMPolicy(env.vehicle, int(self._rng.integers(0, 2**31 - 1)))
         _apply_spec(self._policy, self.spec)
 
     def act(self, env) -> np.ndarray:
+        env = env.unwrapped
         if self._policy is None or self._policy.control_object is not env.vehicle:
             raise RuntimeError("IDMDriver.reset(env) must be called after each env.reset()")
         steering, throttle = self._policy.act()

@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from fusiondrive.eval.evaluate import DEFAULT_START_SEED
+
 
 def register(app: typer.Typer) -> None:
     """Add this subpackage's commands to the root app."""
@@ -27,7 +29,7 @@ def register(app: typer.Typer) -> None:
         ] = 60,
         start_seed: Annotated[
             int, typer.Option(help="First scenario seed; seeds start..start+N-1 must be new to the dataset.")
-        ] = 100_000,
+        ] = DEFAULT_START_SEED,
         roads: Annotated[
             str | None, typer.Option(help="Comma-separated roads (default: the dataset's).")
         ] = None,

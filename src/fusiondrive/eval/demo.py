@@ -68,7 +68,7 @@ def run_demo(out: str | Path = "demo", workers: int = 2) -> Path:
     from fusiondrive.algos.trainer import train
     from fusiondrive.data import OfflineDataset
     from fusiondrive.data.collect import build_spec, collect
-    from fusiondrive.eval.evaluate import evaluate
+    from fusiondrive.eval.evaluate import DEFAULT_START_SEED, evaluate
     from fusiondrive.eval.report import build_report
     from fusiondrive.executor import ExecutorConfig
 
@@ -107,8 +107,7 @@ def run_demo(out: str | Path = "demo", workers: int = 2) -> Path:
     dataset = OfflineDataset(paths.data)
     roads = tuple(dataset.env_config.roads)
     episodes = DEMO_EPISODES_PER_ROAD * len(roads)
-    # The first seed after every dataset seed: new scenarios, the same for every evaluation.
-    start_seed = max(dataset.scenario_seeds) + 1
+    start_seed = DEFAULT_START_SEED  # above every collected seed; the same for every evaluation
     evaluations = [
         (str(paths.run), "policy-mismatch", paths.evals / "fusion_policy-mismatch.json", True),
         (str(paths.run), "dynamics-mismatch", paths.evals / "fusion_dynamics-mismatch.json", False),

@@ -38,6 +38,9 @@ SCHEMA_VERSION = 1
 SCHEMA_NAME = "fusiondrive.evaluation"
 SETTINGS = ("policy-mismatch", "dynamics-mismatch")
 DYNAMICS_DENSITY_FACTOR = 1.5
+# Collected data keeps its scenario seeds below fusiondrive.data.collect.EVAL_SEED_START (a test
+# checks the two agree); evaluation seeds start there by default.
+DEFAULT_START_SEED = 1_000_000
 # load_policy(run_dir) loads the final weights; their hash identifies what was evaluated.
 EVALUATED_CHECKPOINT = Path("checkpoints") / "final.pt"
 

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from fusiondrive.envs.config import ROADS
+
 SAFETY_METRICS = ("AR", "NS", "IT", "CF", "SL")
 SAFETY_METRIC_NAMES = {
     "AR": "arrival",
@@ -69,6 +71,12 @@ class EpisodeRecord:
         return cls(**{k: v for k, v in data.items() if k in names})
 
 
+def ordered_roads(roads: Iterable[str]) -> list[str]:
+    """The paper's road order (straight ... roundabout), then routes and other names alphabetically."""
+    unique = set(roads)
+    return [r for r in ROADS if r in unique] + sorted(unique - set(ROADS))
+
+
 def mean_std(values: Sequence[float]) -> dict[str, float]:
     """``{"mean", "std"}`` of ``values`` (population std); NaN for an empty sequence."""
     if len(values) == 0:
@@ -107,7 +115,7 @@ def aggregate(records: Iterable[EpisodeRecord], horizon: int) -> dict[str, Any]:
     overall = _overall(records)
     overall["safety"] = safety_metrics(records, horizon)
     per_road: dict[str, Any] = {}
-    for road in sorted({r.road for r in records}):
+    for road in ordered_roads(r.road for r in records):
         subset = [r for r in records if r.road == road]
         per_road[road] = _overall(subset)
         per_road[road]["safety"] = safety_metrics(subset, horizon)
@@ -145,6 +153,6 @@ def combine_seeds(per_seed_records: Sequence[Sequence[EpisodeRecord]], horizon: 
     # The radar plot pools every seed's episodes per road: the rates are episode frequencies.
     out["safety_per_road"] = {
         road: safety_metrics([r for r in pooled if r.road == road], horizon)
-        for road in sorted({r.road for r in pooled})
+        for road in ordered_roads(r.road for r in pooled)
     }
     return out

@@ -14,12 +14,12 @@ matplotlib.use("Agg")  # files only; never a window
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fusiondrive.eval.metrics import SAFETY_METRIC_NAMES, SAFETY_METRICS  # noqa: E402
+from fusiondrive.eval.metrics import SAFETY_METRIC_NAMES, SAFETY_METRICS, ordered_roads  # noqa: E402
 from fusiondrive.eval.tables import display_name  # noqa: E402
 
 # BEV channels (fusiondrive.envs): road+route, ego past positions, vehicles now, 0.5 s ago, 1.0 s ago.
 BEV_COLOURS = np.array(
-    [[90, 90, 90], [60, 200, 90], [230, 60, 50], [230, 140, 60], [150, 110, 70]], dtype=np.float32
+    [[125, 125, 125], [60, 200, 90], [230, 60, 50], [230, 140, 60], [150, 110, 70]], dtype=np.float32
 )
 BEV_BACKGROUND = np.array([20, 24, 28], dtype=np.float32)
 GIF_SCALE = 4
@@ -38,7 +38,7 @@ def save_figure(fig: plt.Figure, path_stem: Path) -> list[Path]:
 
 def radar(safety: dict[str, dict[str, dict[str, float]]], title: str, path_stem: Path) -> list[Path]:
     """``safety[method][road] = {AR, NS, IT, CF, SL}``: one polar panel per road, a polygon per method."""
-    roads = sorted({road for per_road in safety.values() for road in per_road})
+    roads = ordered_roads(road for per_road in safety.values() for road in per_road)
     columns = min(3, len(roads))
     rows = math.ceil(len(roads) / columns)
     fig, axes = plt.subplots(
@@ -102,7 +102,11 @@ def attention_grid(summaries: Sequence[Any], path_stem: Path, per_head: bool) ->
             if c >= len(maps):
                 ax.set_visible(False)
                 continue
-            image = ax.imshow(maps[c], cmap="viridis", vmin=0.0, interpolation="nearest")
+            # Cap the colour scale at the 99th percentile of the causal part so that a few
+            # near-one weights (the first tokens) do not wash out the structure of the rest.
+            causal = maps[c][np.tril_indices_from(maps[c])]
+            vmax = max(float(np.percentile(causal, 99)), 1e-6)
+            image = ax.imshow(maps[c], cmap="viridis", vmin=0.0, vmax=vmax, interpolation="nearest")
             ax.set_title(f"{name}\nlayer {c + 1}", fontsize=9)
             ax.set_xlabel("source (key) token")
             ax.set_ylabel("target (query) token")

@@ -20,7 +20,7 @@ import numpy as np
 
 from fusiondrive.errors import UserError
 from fusiondrive.eval.evaluate import SETTINGS, load_evaluation
-from fusiondrive.eval.metrics import EpisodeRecord, combine_seeds
+from fusiondrive.eval.metrics import EpisodeRecord, combine_seeds, ordered_roads
 from fusiondrive.eval.tables import (
     TABLE_ONE_ORDER,
     TABLE_TWO_ORDER,
@@ -152,7 +152,7 @@ def _case_study(evaluations: list[dict[str, Any]], out: Path) -> list[tuple[str,
     speed_limit = float(config["env_config"]["cost"]["speed_limit_kph"])
     clips = []
     with np.load(frames_path) as archive:
-        roads = sorted({key.split("/")[0] for key in archive.files})
+        roads = ordered_roads(key.split("/")[0] for key in archive.files)
         for road in roads:
             frames = {
                 key.split("/", 1)[1]: archive[key] for key in archive.files if key.split("/")[0] == road

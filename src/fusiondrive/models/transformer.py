@@ -8,6 +8,7 @@ before it exactly as one full causal pass would.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -17,8 +18,10 @@ from torch import nn
 KVCache = list[tuple[torch.Tensor, torch.Tensor]]
 
 
+@functools.lru_cache(maxsize=64)
 def causal_mask(query_len: int, key_len: int, device: torch.device) -> torch.Tensor:
-    """Bool ``[query_len, key_len]``: the queries are the last ``query_len`` of ``key_len`` positions."""
+    """Bool ``[query_len, key_len]``: the queries are the last ``query_len`` of ``key_len`` positions.
+    Cached: online inference asks for the same few shapes every step."""
     offset = key_len - query_len
     rows = torch.arange(query_len, device=device)[:, None] + offset
     return torch.arange(key_len, device=device)[None, :] <= rows
@@ -40,9 +43,15 @@ class CausalSelfAttention(nn.Module):
         mask: torch.Tensor | None,
         past: tuple[torch.Tensor, torch.Tensor] | None,
         return_attention: bool,
+        keep_last: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor]]:
         batch, length, width = x.shape
         q, k, v = self.qkv(x).view(batch, length, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        if keep_last is not None:
+            # Only the last rows are wanted: their queries against every key (mask rows to match).
+            q = q[:, :, -keep_last:]
+            mask = causal_mask(keep_last, past_length(past) + length, x.device)
+            length = keep_last
         if past is not None:
             k = torch.cat([past[0], k], dim=2)
             v = torch.cat([past[1], v], dim=2)
@@ -61,6 +70,10 @@ class CausalSelfAttention(nn.Module):
         return self.resid_drop(self.proj(out)), weights, (k, v)
 
 
+def past_length(past: tuple[torch.Tensor, torch.Tensor] | None) -> int:
+    return 0 if past is None else past[0].shape[2]
+
+
 class Block(nn.Module):
     def __init__(self, width: int, heads: int, dropout: float):
         super().__init__()
@@ -68,11 +81,16 @@ class Block(nn.Module):
         self.attn = CausalSelfAttention(width, heads, dropout)
         self.ln2 = nn.LayerNorm(width)
         self.mlp = nn.Sequential(
-            nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width), nn.Dropout(dropout)
+            nn.Linear(width, 4 * width),
+            nn.GELU(approximate="tanh"),
+            nn.Linear(4 * width, width),
+            nn.Dropout(dropout),
         )
 
-    def forward(self, x, mask, past, return_attention):
-        attended, weights, cache = self.attn(self.ln1(x), mask, past, return_attention)
+    def forward(self, x, mask, past, return_attention, keep_last=None):
+        attended, weights, cache = self.attn(self.ln1(x), mask, past, return_attention, keep_last)
+        if keep_last is not None:
+            x = x[:, -keep_last:]
         x = x + attended
         return x + self.mlp(self.ln2(x)), weights, cache
 
@@ -92,11 +110,16 @@ class CausalTransformer(nn.Module):
         key_mask: torch.Tensor | None = None,
         past: KVCache | None = None,
         return_attention: bool = False,
+        keep_last: int | None = None,
     ) -> tuple[torch.Tensor, list[torch.Tensor] | None, KVCache]:
         """``key_mask`` [B, L] bool (True = real token) hides left padding; ``past`` prepends cached
-        keys/values of earlier tokens. Every token always sees itself, so padded rows stay finite."""
+        keys/values of earlier tokens. Every token always sees itself, so padded rows stay finite.
+        ``keep_last=n`` returns only the last ``n`` outputs and skips the final layer's work for
+        the others (online inference reads one or two tokens); the cache stays complete."""
+        if keep_last is not None and (key_mask is not None or return_attention):
+            raise ValueError("keep_last is for unpadded online inference only")
         length = tokens.shape[1]
-        past_len = past[0][0].shape[2] if past else 0
+        past_len = past_length(past[0]) if past else 0
         mask = None
         if key_mask is not None or past_len or return_attention:
             mask = causal_mask(length, past_len + length, tokens.device)
@@ -108,8 +131,10 @@ class CausalTransformer(nn.Module):
         x = self.drop(tokens)
         attention: list[torch.Tensor] = []
         cache: KVCache = []
+        last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            x, weights, kv = block(x, mask, past[i] if past else None, return_attention)
+            rows = keep_last if i == last else None
+            x, weights, kv = block(x, mask, past[i] if past else None, return_attention, rows)
             cache.append(kv)
             if weights is not None:
                 attention.append(weights)

@@ -1,0 +1,64 @@
+"""Shared pieces of the FUSION benchmarks: configs from the shipped presets and a synthetic batch."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from fusiondrive.algos.base import DataSpec
+from fusiondrive.algos.presets import build_config
+from fusiondrive.algos.registry import get_algorithm
+
+STATE_DIM = 19  # any width works; this is about the size of the ego/navigation vector
+SHAPES = {"state": (STATE_DIM,), "lidar": (240,), "bev": (84, 84, 5)}
+
+
+def spec_for(modalities: tuple[str, ...]) -> DataSpec:
+    return DataSpec(
+        modalities=modalities,
+        obs_shapes={m: SHAPES[m] for m in modalities},
+        horizon=1000,
+        max_episode_return=300.0,
+        max_episode_cost=5.0,
+    )
+
+
+def build(name: str, preset: str, device: str, **overrides):
+    entry = get_algorithm(name)
+    config = dataclasses.replace(build_config(entry, preset), **overrides)
+    spec = spec_for(tuple(config.modalities))
+    return entry.cls(config, spec, device), config, spec
+
+
+def sequence_batch(
+    spec: DataSpec, size: int, horizon: int, device: str, seed: int = 0
+) -> dict[str, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    batch: dict[str, torch.Tensor] = {}
+    for m in spec.modalities:
+        shape = (size, horizon, *spec.obs_shapes[m])
+        for key in (f"obs/{m}", f"next_obs/{m}"):
+            if m == "bev":
+                batch[key] = torch.randint(0, 256, shape, generator=gen, dtype=torch.uint8)
+            else:
+                batch[key] = torch.rand(shape, generator=gen)
+    batch["actions"] = torch.rand(size, horizon, 2, generator=gen) * 2 - 1
+    for key in ("rewards", "costs", "rtg", "ctg", "next_rtg", "next_ctg"):
+        batch[key] = torch.rand(size, horizon, generator=gen)
+    batch["timesteps"] = torch.arange(horizon).repeat(size, 1)
+    mask = torch.ones(size, horizon, dtype=torch.bool)
+    mask[: size // 4, : horizon // 2] = False  # some left padding, like episode starts
+    batch["mask"] = mask
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def random_obs(spec: DataSpec, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    obs = {}
+    for m in spec.modalities:
+        if m == "bev":
+            obs[m] = rng.integers(0, 256, (batch, *spec.obs_shapes[m]), dtype=np.uint8)
+        else:
+            obs[m] = rng.random((batch, *spec.obs_shapes[m]), dtype=np.float32)
+    return obs

@@ -1,0 +1,113 @@
+"""Evaluation throughput against raw simulator stepping, measured side by side in one run.
+
+    .venv/bin/python benchmarks/eval_throughput.py [--run RUN_DIR] [--episodes 6] [--workers 2]
+
+1. raw: one SafeDriveEnv in this process, a constant action, no policy: the simulator's ceiling;
+2. evaluation with the IDM expert through the executor (1 worker, then --workers workers);
+3. with --run, evaluation of that trained policy (policy ms/step is the inference cost).
+Prints steps/s of each and its ratio to raw stepping. Nothing is written to disk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import time
+
+import numpy as np
+
+from fusiondrive.envs import EnvConfig, SafeDriveEnv
+from fusiondrive.eval.expert import make_expert_policy
+from fusiondrive.eval.rollout import EpisodeTask, make_safe_drive_env, run_episodes
+from fusiondrive.executor import ExecutorConfig
+
+SEED_START = 1_000_000
+
+
+def raw_steps_per_second(config: EnvConfig, steps: int) -> float:
+    env = SafeDriveEnv(config)
+    try:
+        done, seed, count = True, SEED_START, 0
+        start = time.perf_counter()
+        while count < steps:
+            if done:
+                env.reset(seed=seed)
+                seed += 1
+            _, _, terminated, truncated, _ = env.step(np.array([0.0, 0.3], dtype=np.float32))
+            done = terminated or truncated
+            count += 1
+        return count / (time.perf_counter() - start)
+    finally:
+        env.close()
+
+
+def evaluation(config: EnvConfig, policy_factory, episodes: int, workers: int) -> dict[str, float]:
+    tasks = [
+        EpisodeTask(SEED_START + i, config.roads[i % len(config.roads)], config.horizon)
+        for i in range(episodes)
+    ]
+    env_factory = functools.partial(make_safe_drive_env, config.to_dict())
+    result = run_episodes(env_factory, policy_factory, tasks, ExecutorConfig(workers=workers))
+    return {
+        "steps_per_s": result.steps / result.wall_seconds,
+        "sim_steps_per_s": result.steps / result.env_seconds,
+        "policy_ms_per_step": 1000 * result.policy_seconds / result.steps,
+        "steps": result.steps,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--run", help="a trained run directory to evaluate as well")
+    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--roads", default="straight,curve,roundabout")
+    parser.add_argument("--horizon", type=int, default=300)
+    parser.add_argument("--raw-steps", type=int, default=1500)
+    args = parser.parse_args()
+
+    config = EnvConfig(
+        roads=tuple(args.roads.split(",")), horizon=args.horizon, modalities=("state", "lidar")
+    )
+    rows = []
+    raw = raw_steps_per_second(config, args.raw_steps)
+    rows.append(("raw simulator, 1 process, constant action", raw, float("nan"), float("nan")))
+    expert = functools.partial(make_expert_policy, "normal")
+    for workers in sorted({1, args.workers}):
+        stats = evaluation(config, expert, args.episodes, workers)
+        rows.append(
+            (
+                f"evaluate expert:normal, {workers} worker(s)",
+                stats["steps_per_s"],
+                stats["sim_steps_per_s"],
+                stats["policy_ms_per_step"],
+            )
+        )
+    if args.run:
+        from fusiondrive.algos.runs import read_run_info
+        from fusiondrive.eval.evaluate import _load_run_policy
+
+        info = read_run_info(args.run)
+        run_config = EnvConfig.from_dict(
+            {**info.env_config, "roads": list(config.roads), "horizon": args.horizon}
+        )
+        policy = functools.partial(_load_run_policy, args.run)
+        for workers in sorted({1, args.workers}):
+            stats = evaluation(run_config, policy, args.episodes, workers)
+            rows.append(
+                (
+                    f"evaluate {info.algo} run, {workers} worker(s)",
+                    stats["steps_per_s"],
+                    stats["sim_steps_per_s"],
+                    stats["policy_ms_per_step"],
+                )
+            )
+    print(f"{'what':<48}{'steps/s':>10}{'x raw':>8}{'sim-only steps/s':>18}{'policy ms/step':>16}")
+    for name, steps_per_s, sim, policy_ms in rows:
+        print(f"{name:<48}{steps_per_s:>10.1f}{steps_per_s / raw:>8.2f}{sim:>18.1f}{policy_ms:>16.2f}")
+
+
+if __name__ == "__main__":
+    main()

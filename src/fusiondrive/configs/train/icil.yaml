@@ -1,0 +1,18 @@
+# ICIL presets (docs/baselines.md).
+quick:
+  steps: 3000
+  batch_size: 256
+  lr: 1.0e-3
+  modalities: [state, lidar]
+  hidden: [128, 128]
+  causal_dim: 32
+  noise_dim: 16
+paper:
+  steps: 100000
+  batch_size: 256
+  lr: 3.0e-4
+  modalities: [state, lidar, bev]
+  hidden: [256, 256]
+  bev_features: 128
+  causal_dim: 64
+  noise_dim: 32

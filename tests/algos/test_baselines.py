@@ -1,0 +1,123 @@
+"""Every baseline: trains on tiny synthetic batches with falling losses, acts deterministically
+through the Policy interface, and round-trips its full state (models and optimizers)."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import torch
+from test_baselines_support import (
+    BASELINES,
+    FALLING_LOSSES,
+    batch_for,
+    imitation_data,
+    make_algorithm,
+)
+
+from fusiondrive.policy import Policy
+
+torch.set_num_threads(1)
+
+
+def _obs(data, rows):
+    return {m: v[rows] for m, v in data.obs.items()}
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_trains_and_losses_fall(name):
+    torch.manual_seed(0)
+    data = imitation_data(seed=0)
+    algo = make_algorithm(name, data)
+    rng = np.random.default_rng(0)
+    steps = 60 if name == "cdt" else 120
+    history = [algo.update(batch_for(name, algo, data, rng), step) for step in range(steps)]
+    assert all(np.isfinite(v) for row in history for v in row.values())
+    window = steps // 6
+    for key in FALLING_LOSSES[name]:
+        first = np.mean([row[key] for row in history[:window]])
+        last = np.mean([row[key] for row in history[-window:]])
+        assert last < first, f"{name}: {key} went {first:.4f} -> {last:.4f}"
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_policy_is_batched_bounded_and_deterministic(name):
+    torch.manual_seed(1)
+    data = imitation_data(seed=1)
+    algo = make_algorithm(name, data)
+    rng = np.random.default_rng(1)
+    for step in range(3):
+        algo.update(batch_for(name, algo, data, rng), step)
+    policy = algo.policy()
+    assert isinstance(policy, Policy)
+    obs = _obs(data, np.arange(5))
+    actions = []
+    for _ in range(2):
+        policy.reset(5)
+        actions.append(policy.act(obs))
+    assert actions[0].shape == (5, 2) and actions[0].dtype == np.float32
+    assert np.abs(actions[0]).max() <= 1.0
+    np.testing.assert_array_equal(actions[0], actions[1])
+    # Different states get different actions (the policy reads its input).
+    assert not np.allclose(actions[0][0], actions[0][1:])
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_state_dict_round_trip_resumes_exactly(name):
+    data = imitation_data(seed=2)
+    torch.manual_seed(2)
+    trained = make_algorithm(name, data)
+    rng = np.random.default_rng(2)
+    for step in range(4):
+        trained.update(batch_for(name, trained, data, rng), step)
+    buffer = io.BytesIO()
+    torch.save(trained.state_dict(), buffer)
+    buffer.seek(0)
+    torch.manual_seed(99)  # a different initialization, overwritten by the load
+    restored = make_algorithm(name, data)
+    restored.load_state_dict(torch.load(buffer, weights_only=False))
+
+    obs = _obs(data, np.arange(4))
+    policies = [trained.policy(), restored.policy()]
+    for p in policies:
+        p.reset(4)
+    np.testing.assert_array_equal(policies[0].act(obs), policies[1].act(obs))
+
+    # One more identical update on both: same metrics, so optimizer and multiplier state came along.
+    batch = batch_for(name, trained, data, np.random.default_rng(5))
+    torch.manual_seed(7)
+    after_trained = trained.update(batch, 4)
+    torch.manual_seed(7)
+    after_restored = restored.update(batch, 4)
+    assert after_trained.keys() == after_restored.keys()
+    for key in after_trained:
+        assert after_trained[key] == pytest.approx(after_restored[key], rel=1e-5, abs=1e-6), key
+
+
+BEV_MEMBERS = {"bnn": dict(members=("state+bev", "lidar"))}
+
+
+@pytest.mark.parametrize("name", ["bc-safe", "bcq-lag", "icil", "bnn", "cdt"])
+def test_trains_and_acts_with_bev(name):
+    torch.manual_seed(3)
+    data = imitation_data(seed=3, episodes=4, modalities=("state", "lidar", "bev"))
+    algo = make_algorithm(name, data, **BEV_MEMBERS.get(name, {}))
+    rng = np.random.default_rng(3)
+    bev_params = [p for n, p in _named_parameters(algo) if "bev" in n or "cnn" in n]
+    assert bev_params, "the BEV encoder should be part of the model"
+    before = [p.detach().clone() for p in bev_params]
+    for step in range(2):
+        metrics = algo.update(batch_for(name, algo, data, rng, size=8), step)
+    assert all(np.isfinite(v) for v in metrics.values())
+    assert any(not torch.equal(b, p) for b, p in zip(before, bev_params, strict=True)), (
+        "BEV encoder not trained"
+    )
+    policy = algo.policy()
+    policy.reset(3)
+    assert policy.act(_obs(data, np.arange(3))).shape == (3, 2)
+
+
+def _named_parameters(algo):
+    modules = {k: v for k, v in vars(algo).items() if isinstance(v, torch.nn.Module)}
+    return [(f"{k}.{n}", p) for k, m in modules.items() for n, p in m.named_parameters()]

@@ -1,0 +1,83 @@
+"""Every baseline through the one training loop: `train` on an on-disk dataset, load the policy
+from the run directory, act; resuming from a checkpoint ends on the same weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from test_baselines_support import BASELINES, TINY_CONFIGS
+from test_fusion_support import write_learnable_dataset
+
+from fusiondrive.algos.runs import load_algorithm, load_policy
+from fusiondrive.algos.trainer import train
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    return write_learnable_dataset(tmp_path_factory.mktemp("baseline-data") / "d", episodes=6)
+
+
+def _overrides(name):
+    values = dict(TINY_CONFIGS[name], batch_size=8)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+
+
+def _train(name, data, out, steps, resume=False):
+    return train(
+        name,
+        data,
+        out,
+        steps=steps,
+        seed=0,
+        device="cpu",
+        resume=resume,
+        overrides=None if resume else _overrides(name),
+        log_every=1,
+        checkpoint_every=2,
+        progress=False,
+    )
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_train_load_and_act(name, dataset_dir, tmp_path):
+    run = _train(name, dataset_dir, tmp_path / "run", steps=3)
+    policy, info = load_policy(run)
+    assert info.algo == name
+    from fusiondrive.data import OfflineDataset
+
+    dataset = OfflineDataset(dataset_dir)
+    obs = {m: dataset.observations[m][:2] for m in ("state", "lidar")}
+    policy.reset(2)
+    actions = policy.act(obs)
+    assert actions.shape == (2, 2) and np.isfinite(actions).all()
+
+
+@pytest.mark.parametrize("name", ["bcq-lag", "bear-lag", "cdt"])
+def test_resume_matches_an_uninterrupted_run(name, dataset_dir, tmp_path):
+    straight = load_algorithm(_train(name, dataset_dir, tmp_path / "straight", steps=4))
+    _train(name, dataset_dir, tmp_path / "split", steps=2)
+    resumed = load_algorithm(_train(name, dataset_dir, tmp_path / "split", steps=4, resume=True))
+    a, b = straight.state_dict(), resumed.state_dict()
+    flat_a, flat_b = _flatten(a), _flatten(b)
+    assert flat_a.keys() == flat_b.keys()
+    for key in flat_a:
+        if isinstance(flat_a[key], torch.Tensor):
+            torch.testing.assert_close(flat_a[key], flat_b[key], msg=key)
+        else:
+            assert flat_a[key] == pytest.approx(flat_b[key]), key
+
+
+def _flatten(state, prefix=""):
+    out = {}
+    if isinstance(state, dict):
+        for k, v in state.items():
+            out.update(_flatten(v, f"{prefix}{k}/"))
+    elif isinstance(state, (list, tuple)):
+        for i, v in enumerate(state):
+            out.update(_flatten(v, f"{prefix}{i}/"))
+    else:
+        out[prefix] = state
+    return out

@@ -1,0 +1,246 @@
+"""The one training loop: run dir, logs, checkpoints, bit-exact resume, NaN guard, user errors."""
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+from test_fusion_support import TINY, write_learnable_dataset
+
+from fusiondrive.algos import load_algorithm, load_policy
+from fusiondrive.algos.base import AlgoConfig, Algorithm
+from fusiondrive.algos.registry import register
+from fusiondrive.algos.runs import CHECKPOINT_SCHEMA_VERSION
+from fusiondrive.algos.trainer import train
+from fusiondrive.cli import main
+from fusiondrive.errors import UserError
+from fusiondrive.policy import Policy
+
+# Dropout on, so resume exactness also covers the RNG state.
+SMALL = {**TINY, "context_length": 4, "batch_size": 6, "warmup_steps": 5, "dropout": 0.1}
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return write_learnable_dataset(tmp_path_factory.mktemp("data") / "d", episodes=8)
+
+
+def run(data_dir, out, steps=8, name="fusion", **kwargs):
+    return train(
+        name, data_dir, out, steps=steps, device="cpu", overrides=dict(SMALL), progress=False, **kwargs
+    )
+
+
+def weights(run_dir, which="final.pt"):
+    return torch.load(run_dir / "checkpoints" / which, weights_only=False)["algo_state"]
+
+
+def assert_same_state(a, b):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert_same_state(a[key], b[key])
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b)
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            assert_same_state(x, y)
+    else:
+        assert a == b
+
+
+def test_run_dir_contents_and_logs(data_dir, tmp_path):
+    out = run(data_dir, tmp_path / "run", steps=6, log_every=3)
+    record = json.loads((out / "run.json").read_text())
+    from fusiondrive.data import OfflineDataset
+
+    dataset = OfflineDataset(data_dir)
+    assert record["algo"] == "fusion" and record["seed"] == 0
+    assert record["dataset"]["fingerprint"] == dataset.fingerprint
+    assert record["dataset"]["scenario_seeds"] == sorted(dataset.scenario_seeds)
+    assert record["dataset"]["env_config"] == dataset.manifest["env_config"]
+    assert record["config"]["context_length"] == 4 and record["data_spec"]["modalities"] == ["state", "lidar"]
+    lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [row["step"] for row in lines] == [3, 6]
+    for key in (
+        "loss/act",
+        "loss/rtg",
+        "loss/ctg",
+        "loss/dyn",
+        "loss/bisim",
+        "loss/total",
+        "lr",
+        "timesteps_per_s",
+    ):
+        assert np.isfinite(lines[-1][key])
+    assert any((out / "tb").iterdir())
+    assert (out / "checkpoints" / "final.pt").is_file() and (out / "checkpoints" / "last.pt").is_file()
+
+
+def test_checkpoint_round_trip_gives_the_same_policy(data_dir, tmp_path):
+    out = run(data_dir, tmp_path / "run", steps=4)
+    algo = load_algorithm(out)
+    assert_same_state(algo.state_dict()["model"], weights(out)["model"])
+    policy, info = load_policy(out)
+    assert info.algo == "fusion" and info.step == 4 and info.config["context_length"] == 4
+    obs = {"state": np.ones((1, 19), np.float32), "lidar": np.full((1, 240), 0.5, np.float32)}
+    policy.reset(1)
+    again = algo.policy()
+    again.reset(1)
+    np.testing.assert_array_equal(policy.act(obs), again.act(obs))
+
+
+def test_resume_reaches_the_same_final_weights_bit_exactly(data_dir, tmp_path):
+    straight = run(data_dir, tmp_path / "straight", steps=10, checkpoint_every=100)
+    interrupted = run(data_dir, tmp_path / "resumed", steps=6)
+    train("fusion", data_dir, interrupted, steps=10, device="cpu", resume=True, progress=False)
+    assert_same_state(weights(straight), weights(interrupted))
+    steps = [json.loads(line)["step"] for line in (interrupted / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps))  # no duplicated log rows after the resume
+
+
+def test_resume_from_a_mid_run_checkpoint(data_dir, tmp_path):
+    straight = run(data_dir, tmp_path / "straight", steps=9)
+    crashed = run(data_dir, tmp_path / "crashed", steps=9, checkpoint_every=4)
+    # Pretend the run died after step 8: keep last.pt at step 8 and drop the final checkpoint.
+    payload = torch.load(crashed / "checkpoints" / "last.pt", weights_only=False)
+    assert payload["step"] == 9
+    run(data_dir, tmp_path / "partial", steps=8, checkpoint_every=4)
+    (crashed / "checkpoints" / "final.pt").unlink()
+    (crashed / "checkpoints" / "last.pt").write_bytes(
+        (tmp_path / "partial" / "checkpoints" / "last.pt").read_bytes()
+    )
+    train("fusion", data_dir, crashed, steps=9, device="cpu", resume=True, progress=False)
+    assert_same_state(weights(straight), weights(crashed))
+
+
+def test_validation_split_logs_held_out_loss(data_dir, tmp_path):
+    out = run(data_dir, tmp_path / "run", steps=4, log_every=2, val_fraction=0.25, val_every=2)
+    record = json.loads((out / "run.json").read_text())
+    assert record["validation_episodes"]
+    last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert np.isfinite(last["val/loss/act"])
+
+
+@dataclass
+class _NaNConfig(AlgoConfig):
+    context_length: int = 2
+    reward_scale: float = 1.0
+    cost_scale: float = 1.0
+    nan_at: int = 3
+
+
+class _NaNPolicy(Policy):
+    def reset(self, batch_size=1, **_):
+        self.batch_size = batch_size
+
+    def act(self, obs):
+        return np.zeros((self.batch_size, 2), np.float32)
+
+
+@register("test-nan-at-step")
+class _NaNAlgorithm(Algorithm):
+    """Trains a scalar; reports a NaN loss at step ``nan_at``."""
+
+    name = "test-nan-at-step"
+    description = "test helper: NaN loss at a chosen step"
+    config_cls = _NaNConfig
+    sampler_kind = "sequence"
+
+    def __init__(self, config, spec, device="cpu"):
+        super().__init__(config, spec, device)
+        self.weight = torch.zeros(1)
+
+    def update(self, batch, step):
+        self.weight += 1
+        return {"loss/fine": 1.0, "loss/broken": float("nan") if step == self.config.nan_at else 0.5}
+
+    def policy(self):
+        return _NaNPolicy()
+
+    def state_dict(self):
+        return {"weight": self.weight.clone()}
+
+    def load_state_dict(self, state):
+        self.weight = state["weight"].clone()
+
+
+def test_nan_loss_stops_with_step_and_term_and_keeps_last_good_checkpoint(data_dir, tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(UserError, match=r"'loss/broken'.*step 3"):
+        train("test-nan-at-step", data_dir, out, steps=10, device="cpu", progress=False, checkpoint_every=2)
+    payload = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert payload["step"] == 2 and payload["algo_state"]["weight"].item() == 2
+    assert not (out / "checkpoints" / "final.pt").exists()
+
+
+def test_missing_modality_is_a_user_error_and_writes_nothing(data_dir, tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(UserError, match="bev"):
+        train(
+            "fusion",
+            data_dir,
+            out,
+            steps=2,
+            device="cpu",
+            overrides={"modalities": ["state", "bev"]},
+            progress=False,
+        )
+    assert not out.exists()
+
+
+def test_other_schema_checkpoint_is_a_user_error(data_dir, tmp_path):
+    out = run(data_dir, tmp_path / "run", steps=2)
+    path = out / "checkpoints" / "final.pt"
+    payload = torch.load(path, weights_only=False)
+    payload["schema_version"] = CHECKPOINT_SCHEMA_VERSION + 1
+    torch.save(payload, path)
+    with pytest.raises(UserError, match="schema version"):
+        load_policy(out)
+
+
+def test_other_user_errors(data_dir, tmp_path):
+    with pytest.raises(UserError, match="unknown algorithm"):
+        train("no-such-algo", data_dir, tmp_path / "a", steps=2)
+    out = run(data_dir, tmp_path / "run", steps=2)
+    with pytest.raises(UserError, match="already holds a run"):
+        run(data_dir, out, steps=2)
+    with pytest.raises(UserError, match="holds no run"):
+        train("fusion", data_dir, tmp_path / "fresh", steps=2, resume=True)
+    with pytest.raises(UserError, match="unknown config keys"):
+        train("fusion", data_dir, tmp_path / "b", steps=2, overrides={"context_lenght": 3})
+    with pytest.raises(UserError, match="unknown preset"):
+        train("fusion", data_dir, tmp_path / "c", steps=2, preset="huge")
+    with pytest.raises(UserError, match="not finished"):
+        (out / "checkpoints" / "final.pt").unlink()
+        load_policy(out)
+
+
+def test_cli_train_and_algos(data_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    sets = [arg for k, v in SMALL.items() for arg in ("--set", f"{k}={v}")]
+    code = main(
+        [
+            "train",
+            "fusion-no-cbl",
+            "--data",
+            str(data_dir),
+            "--out",
+            str(out),
+            "--steps",
+            "2",
+            "--device",
+            "cpu",
+            *sets,
+        ]
+    )
+    assert code == 0 and (out / "checkpoints" / "final.pt").is_file()
+    assert json.loads((out / "run.json").read_text())["config"]["use_cbl"] is False
+    assert main(["train", "nope", "--data", str(data_dir), "--out", str(tmp_path / "x")]) == 2
+    assert "unknown algorithm" in capsys.readouterr().err
+    assert main(["algos"]) == 0
+    listing = capsys.readouterr().out
+    for name in ("fusion", "fusion-short", "fusion-no-cewm", "fusion-no-cbl", "dt"):
+        assert any(line.split()[0] == name for line in listing.splitlines())
