@@ -44,6 +44,8 @@ def sequence_batch(
                 batch[key] = torch.randint(0, 256, shape, generator=gen, dtype=torch.uint8)
             else:
                 batch[key] = torch.rand(shape, generator=gen)
+        # Like the sampler's windows: the next observation of step t is the observation of t+1.
+        batch[f"next_obs/{m}"][:, :-1] = batch[f"obs/{m}"][:, 1:]
     batch["actions"] = torch.rand(size, horizon, 2, generator=gen) * 2 - 1
     for key in ("rewards", "costs", "rtg", "ctg", "next_rtg", "next_ctg"):
         batch[key] = torch.rand(size, horizon, generator=gen)

@@ -20,7 +20,16 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-CANDIDATES = [("lzf", None, 8), ("gzip", 1, 4), ("gzip", 1, 8), ("gzip", 1, 16), ("gzip", 4, 8)]
+# (codec, level, chunk steps); "none" is the floor: reading uncompressed chunks under the same load.
+CANDIDATES = [
+    ("none", None, 8),
+    ("lzf", None, 8),
+    ("gzip", 1, 4),
+    ("gzip", 1, 8),
+    ("gzip", 1, 16),
+    ("gzip", 4, 8),
+]
+ROUNDS = 5  # candidates are timed round-robin so a load change on a shared machine hits all alike
 
 
 def frames_from(args: argparse.Namespace) -> np.ndarray:
@@ -60,6 +69,7 @@ def main() -> None:
     starts = rng.integers(0, len(frames) - 21, size=args.reads)
     print(f"{'codec':>10} {'chunk':>6} {'GB/100k steps':>14} {'window ms':>10}")
     with tempfile.TemporaryDirectory() as tmp:
+        paths = []
         for codec, level, chunk in CANDIDATES:
             path = Path(tmp) / f"{codec}{level}-{chunk}.h5"
             with h5py.File(path, "w") as h5:
@@ -67,16 +77,22 @@ def main() -> None:
                     "bev",
                     data=frames,
                     chunks=(chunk, *frames.shape[1:]),
-                    compression=codec,
+                    compression=None if codec == "none" else codec,
                     compression_opts=level,
                 )
+            paths.append(path)
+        seconds = [0.0] * len(paths)
+        for _ in range(ROUNDS):
+            for index, path in enumerate(paths):
+                with h5py.File(path, "r") as h5:
+                    bev = h5["bev"]
+                    began = time.perf_counter()
+                    for first in starts:
+                        bev[first : first + 21]
+                    seconds[index] += time.perf_counter() - began
+        for (codec, level, chunk), path, total in zip(CANDIDATES, paths, seconds, strict=True):
             gb_per_100k = path.stat().st_size / len(frames) * 100_000 / 1e9
-            with h5py.File(path, "r") as h5:
-                bev = h5["bev"]
-                began = time.perf_counter()
-                for first in starts:
-                    bev[first : first + 21]
-                millis = (time.perf_counter() - began) / len(starts) * 1e3
+            millis = total / (ROUNDS * len(starts)) * 1e3
             name = f"{codec}{'' if level is None else level}"
             print(f"{name:>10} {chunk:>6} {gb_per_100k:>14.3f} {millis:>10.2f}")
     if args.data:

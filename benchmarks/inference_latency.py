@@ -8,6 +8,7 @@ Targets: <= 2 ms per action with state+lidar, <= 4 ms with BEV. The context is f
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -20,22 +21,25 @@ CASES = {"state+lidar": ("state", "lidar"), "state+lidar+bev": ("state", "lidar"
 TARGET_MS = {"state+lidar": 2.0, "state+lidar+bev": 4.0}
 
 
-def latency_ms(name: str, modalities: tuple[str, ...], preset: str, steps: int) -> tuple[float, float]:
+def latency_ms(name: str, modalities: tuple[str, ...], preset: str, steps: int) -> tuple[float, float, float]:
+    """(median wall ms, p90 wall ms, median CPU ms). On a shared machine the wall time includes
+    waiting for a core; the thread's CPU time is what the action costs on an idle one."""
     torch.manual_seed(0)
     algo, config, spec = build(name, preset, "cpu", modalities=modalities, context_length=20)
     policy = algo.policy()
     rng = np.random.default_rng(0)
     observations = [random_obs(spec, 1, rng) for _ in range(steps + config.context_length)]
     policy.reset(1)
-    times = []
+    times, cpu_times = [], []
     for t, obs in enumerate(observations):
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         policy.act(obs)
-        elapsed = time.perf_counter() - start
+        elapsed, cpu = time.perf_counter() - start, time.thread_time() - cpu_start
         policy.observe(np.ones(1), np.zeros(1))
         if t >= config.context_length:  # steady state: full context
             times.append(elapsed * 1e3)
-    return statistics.median(times), float(np.percentile(times, 90))
+            cpu_times.append(cpu * 1e3)
+    return statistics.median(times), float(np.percentile(times, 90)), statistics.median(cpu_times)
 
 
 def main() -> None:
@@ -44,13 +48,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print(f"threads={torch.get_num_threads()} preset={args.preset} H=20 batch=1")
+    print(f"threads={torch.get_num_threads()} preset={args.preset} H=20 batch=1 loadavg={os.getloadavg()}")
     for name in ("fusion", "dt"):
         for label, modalities in CASES.items():
-            median, p90 = latency_ms(name, modalities, args.preset, args.steps)
+            median, p90, cpu = latency_ms(name, modalities, args.preset, args.steps)
+            verdict = "ok" if median <= TARGET_MS[label] else "MISSED"
             print(
-                f"{name:7s} {label:16s} median {median:6.2f} ms  p90 {p90:6.2f} ms  "
-                f"(target <= {TARGET_MS[label]:.0f} ms: {'ok' if median <= TARGET_MS[label] else 'MISSED'})"
+                f"{name:7s} {label:16s} wall median {median:6.2f} ms  p90 {p90:6.2f} ms  "
+                f"cpu median {cpu:6.2f} ms  (target <= {TARGET_MS[label]:.0f} ms wall: {verdict})"
             )
 
 

@@ -8,6 +8,7 @@ FUSION/DT step-time ratio measured side by side in this run (target: <= 1.2).
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -31,8 +32,10 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def step_times(preset: str, device: str, repeats: int, warmup: int) -> dict[str, tuple[float, int]]:
-    """Median update time per variant; the variants take turns so machine load drifts hit all alike."""
+def step_times(preset: str, device: str, repeats: int, warmup: int) -> dict[str, tuple[float, float, int]]:
+    """(median wall s, median process CPU s, timesteps) per variant. The variants take turns so
+    machine-load drift hits all alike; on a shared CPU the CPU time (all torch threads summed) is
+    the steadier measure of the work itself."""
     runs = {}
     for label, name, overrides in VARIANTS:
         torch.manual_seed(0)
@@ -40,15 +43,19 @@ def step_times(preset: str, device: str, repeats: int, warmup: int) -> dict[str,
         batch = sequence_batch(spec, config.batch_size, config.context_length, device)
         for step in range(warmup):
             algo.update(batch, step)
-        runs[label] = (algo, batch, config.batch_size * config.context_length, [])
+        runs[label] = (algo, batch, config.batch_size * config.context_length, [], [])
     for step in range(warmup, warmup + repeats):
-        for algo, batch, _, times in runs.values():
+        for algo, batch, _, times, cpu_times in runs.values():
             sync(device)
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             algo.update(batch, step)
             sync(device)
             times.append(time.perf_counter() - start)
-    return {label: (statistics.median(times), n) for label, (_, _, n, times) in runs.items()}
+            cpu_times.append(time.process_time() - cpu_start)
+    return {
+        label: (statistics.median(times), statistics.median(cpu), n)
+        for label, (_, _, n, times, cpu) in runs.items()
+    }
 
 
 def main() -> None:
@@ -60,20 +67,26 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"device={args.device} threads={torch.get_num_threads()} torch={torch.__version__}")
+    print(
+        f"device={args.device} threads={torch.get_num_threads()} torch={torch.__version__} "
+        f"loadavg={os.getloadavg()}"
+    )
     for preset in args.presets:
         repeats = args.repeats if preset == "quick" or args.device == "cuda" else max(3, args.repeats // 3)
         results = step_times(preset, args.device, repeats, warmup=2)
-        for label, (seconds, timesteps) in results.items():
+        for label, (seconds, cpu, timesteps) in results.items():
             print(
-                f"{preset:6s} {label:14s} {seconds * 1e3:9.1f} ms/update "
-                f"{timesteps / seconds:10.0f} timesteps/s"
+                f"{preset:6s} {label:14s} wall {seconds * 1e3:9.1f} ms/update "
+                f"{timesteps / seconds:8.0f} timesteps/s   "
+                f"cpu {cpu * 1e3:9.1f} ms/update {timesteps / cpu:8.0f} timesteps/s"
             )
-        fusion = results["fusion"][0]
-        print(f"{preset:6s} fusion / dt        step time: {fusion / results['dt'][0]:.2f}x (target <= 1.2x)")
-        print(
-            f"{preset:6s} fusion / fusion-bc step time: {fusion / results['fusion-bc'][0]:.2f}x (losses only)"
-        )
+        for other in ("dt", "fusion-bc"):
+            wall = results["fusion"][0] / results[other][0]
+            cpu = results["fusion"][1] / results[other][1]
+            print(
+                f"{preset:6s} fusion / {other:9s} step time: wall {wall:.2f}x  cpu {cpu:.2f}x "
+                "(target vs dt <= 1.2x)"
+            )
 
 
 if __name__ == "__main__":

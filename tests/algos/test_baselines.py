@@ -121,3 +121,25 @@ def test_trains_and_acts_with_bev(name):
 def _named_parameters(algo):
     modules = {k: v for k, v in vars(algo).items() if isinstance(v, torch.nn.Module)}
     return [(f"{k}.{n}", p) for k, m in modules.items() for n, p in m.named_parameters()]
+
+
+def test_cdt_policy_decrements_targets_and_keeps_h_steps():
+    data = imitation_data(seed=4)
+    algo = make_algorithm("cdt", data)
+    c = algo.config
+    policy = algo.policy()
+    policy.reset(2, target_return=10.0, cost_budget=1.0)
+    np.testing.assert_allclose(policy.rtg.numpy(), 10.0 * c.reward_scale)
+    obs = _obs(data, np.arange(2))
+    policy.act(obs)
+    policy.observe(np.array([1.0, 2.0]), np.array([0.0, 0.5]))
+    np.testing.assert_allclose(policy.rtg.numpy(), np.array([9.0, 8.0]) * c.reward_scale, rtol=1e-6)
+    np.testing.assert_allclose(policy.ctg.numpy(), np.array([1.0, 0.5]) * c.cost_scale, rtol=1e-6)
+    for _ in range(c.context_length + 2):
+        policy.act(obs)
+        policy.observe(np.zeros(2), np.zeros(2))
+    assert len(policy.steps) == c.context_length
+    # The default targets are the dataset's best return and the budget kappa.
+    policy.reset(1)
+    np.testing.assert_allclose(policy.rtg.numpy(), algo.spec.max_episode_return * c.reward_scale, rtol=1e-6)
+    np.testing.assert_allclose(policy.ctg.numpy(), algo.spec.cost_limit * c.cost_scale, rtol=1e-6)

@@ -190,7 +190,10 @@ def one_step_constrained(
     rng = np.random.default_rng(seed)
     base = _observations(rng, states, ("state", "lidar"))
     which = np.arange(episodes) % states
-    unsafe = rng.random(episodes) < unsafe_fraction
+    # Exactly ``unsafe_fraction`` of each state's visits are unsafe, so the majority behaviour is
+    # UNSAFE in every state, not just on average (batches are drawn at random, order is moot).
+    visit = np.arange(episodes) // states
+    unsafe = visit < round(unsafe_fraction * episodes / states)
     actions = np.where(unsafe[:, None], UNSAFE_ACTION, SAFE_ACTION)
     actions = np.clip(actions + rng.normal(scale=0.05, size=(episodes, 2)), -1, 1).astype(np.float32)
     return ToyData(

@@ -17,7 +17,7 @@ torch.set_num_threads(1)
 BUDGET = 0.1
 FAST_Q = dict(pid_ki=0.05, actor_lr=1e-3, critic_lr=1e-3, vae_lr=1e-3)
 CONSTRAINED = {
-    "bcq-lag": (400, dict(FAST_Q, num_candidates=10)),
+    "bcq-lag": (400, dict(FAST_Q, num_candidates=10, vae_lr=3e-3)),
     "bear-lag": (400, FAST_Q),
     "cpq": (400, FAST_Q),
     "cdt": (150, dict(batch_size=64, context_length=1)),

@@ -319,3 +319,22 @@ def test_policy_acts_with_every_modality_including_bev():
         policy.observe(np.ones(2), np.zeros(2))
         assert action.shape == (2, 2) and np.all(np.isfinite(action))
     assert len(policy.history) == algo.config.context_length - 1
+
+
+def test_bev_dynamics_target_is_the_stop_gradient_feature_of_the_next_frame():
+    algo = make_algo(("state", "bev"))
+    batch = make_batch(algo.spec, size=2, horizon=4, pad=(1, 0))
+    batch["next_obs/bev"][:, :-1] = batch["obs/bev"][:, 1:]  # a contiguous window, like the sampler's
+    out = algo.model(batch)
+    targets = algo.model.dynamics_targets(batch, out)
+    frames = algo.model.normalizer.forward_some({"bev": batch["next_obs/bev"].flatten(0, 1)})["bev"]
+    expected = algo.model.encoder.encoders["bev"](frames).view(2, 4, -1)
+    real = batch["mask"]
+    torch.testing.assert_close(targets["bev"][real], expected[real], rtol=1e-4, atol=1e-5)
+    assert not targets["bev"].requires_grad
+    # A batch that is not a contiguous window takes the full path and is still right.
+    batch["next_obs/bev"][0, 1] = 0
+    targets = algo.model.dynamics_targets(batch, algo.model(batch))
+    frames = algo.model.normalizer.forward_some({"bev": batch["next_obs/bev"].flatten(0, 1)})["bev"]
+    expected = algo.model.encoder.encoders["bev"](frames).view(2, 4, -1)
+    torch.testing.assert_close(targets["bev"], expected, rtol=1e-4, atol=1e-5)

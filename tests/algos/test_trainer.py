@@ -244,3 +244,9 @@ def test_cli_train_and_algos(data_dir, tmp_path, capsys):
     listing = capsys.readouterr().out
     for name in ("fusion", "fusion-short", "fusion-no-cewm", "fusion-no-cbl", "dt"):
         assert any(line.split()[0] == name for line in listing.splitlines())
+
+
+def test_worker_processes_see_the_same_batches(data_dir, tmp_path):
+    inline = run(data_dir, tmp_path / "inline", steps=4)
+    workers = run(data_dir, tmp_path / "workers", steps=4, num_workers=2)
+    assert_same_state(weights(inline)["model"], weights(workers)["model"])

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,7 +19,6 @@ from fusiondrive.data.collect import EVAL_SEED_START, SEED_BLOCK, build_spec, co
 from fusiondrive.data.info import validate_dataset
 from fusiondrive.data.sampler import OfflineDataset
 from fusiondrive.executor import ExecutorConfig
-
 
 # Two work units of two episodes: enough to kill a run between its units, small enough to be quick.
 EPISODES = 4
@@ -96,6 +97,30 @@ def test_collection_is_deterministic_across_runs_and_worker_counts(reference: Pa
         build_spec("smoke", episodes=EPISODES), again, executor=ExecutorConfig(workers=2), progress=False
     )
     assert rerun.units_run == 0  # complete: nothing re-collected
+
+
+@pytest.mark.metadrive
+def test_worker_killed_mid_episode_is_replaced(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "worker-killed"
+    outcome: dict = {}
+
+    def run() -> None:
+        spec = build_spec("smoke", episodes=EPISODES)
+        outcome["result"] = collect(spec, out, executor=ExecutorConfig(workers=1), progress=False)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    deadline = time.monotonic() + 120
+    while not list(out.glob(schema.SHARD_GLOB)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    workers = multiprocessing.active_children()
+    assert len(workers) == 1
+    os.kill(workers[0].pid, signal.SIGKILL)  # the simulator dies in the middle of the second unit
+    thread.join(timeout=300)
+    result = outcome["result"]
+    assert [(r.task_index, r.attempt) for r in result.retries] == [(1, 1)]  # unit 1, first attempt
+    assert validate_dataset(out) == []
+    assert_same_content(reference, out)
 
 
 @pytest.mark.metadrive

@@ -77,6 +77,13 @@ def test_from_dict_rejects_unknown_keys():
         EnvConfig.from_dict({"cost": {"limit": 1.0}})
 
 
+def test_unknown_render_mode_is_a_user_error():
+    from fusiondrive.envs.safe_drive import SafeDriveEnv
+
+    with pytest.raises(UserError, match="render_mode"):
+        SafeDriveEnv(EnvConfig(), render_mode="movie")
+
+
 def test_default_road_per_seed():
     config = EnvConfig(roads=("straight", "curve", "ramp"))
     assert [config.road_for_seed(s) for s in range(5)] == ["straight", "curve", "ramp", "straight", "curve"]

@@ -85,3 +85,15 @@ def test_env_checker_passes():
         check_env(env, skip_render_check=True)
     finally:
         env.close()
+
+
+def test_rgb_array_render_is_the_headless_top_down_view():
+    env = SafeDriveEnv(EnvConfig(modalities=("state",)), render_mode="rgb_array")
+    try:
+        env.reset(seed=1, options={"road": "roundabout"})
+        env.step(np.array([0.0, 0.5], dtype=np.float32))
+        frame = env.render()
+        assert frame.shape == (400, 400, 3) and frame.dtype == np.uint8
+        assert frame.min() < frame.max(), "the frame must show something"
+    finally:
+        env.close()

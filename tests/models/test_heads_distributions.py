@@ -98,3 +98,14 @@ def test_gaussian_head_starts_near_unit_std_and_warmup_is_linear():
     _, log_std = head(torch.randn(4, 8))
     assert log_std.abs().max() < 0.1
     assert warmup_lr(1.0, 0, 4) == 0.25 and warmup_lr(1.0, 3, 4) == 1.0 and warmup_lr(1.0, 100, 4) == 1.0
+
+
+def test_mean_only_paths_match_the_full_heads():
+    from fusiondrive.models.heads import PolicyHead
+
+    x = torch.randn(5, 8)
+    head = GaussianHead(8, 3)
+    torch.nn.init.normal_(head.linear.weight)
+    torch.testing.assert_close(head.mean(x), head(x)[0])
+    policy = PolicyHead(8, 2)
+    torch.testing.assert_close(policy.mode(x), policy(x).mode())

@@ -110,6 +110,7 @@ class ModelOutput:
     state_out: torch.Tensor  # [B, H, W] transformer output at the state tokens
     action_out: torch.Tensor  # [B, H, W] ... at the action tokens
     latent: torch.Tensor  # [B, H, latent] phi(s_t)
+    features: dict[str, torch.Tensor]  # [B, H, feature_dim] per-modality encoder outputs
     attention: list[torch.Tensor] | None
 
 
@@ -165,24 +166,42 @@ class FusionModel(nn.Module):
         normalized = self.normalizer(obs)
         return self.encoder(normalized), normalized
 
-    def dynamics_targets(self, next_obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """``s_{t+1}^i`` per component: normalized vectors; for BEV the stop-gradient BEV feature."""
-        normalized = self.normalizer(next_obs)
+    def dynamics_targets(self, batch: dict[str, torch.Tensor], out: ModelOutput) -> dict[str, torch.Tensor]:
+        """``s_{t+1}^i`` per component ``[B, H, dim]``: normalized next vectors; for an image the
+        stop-gradient feature of the next frame."""
+        mask = batch["mask"].bool()
+        vectors = [m for m in self.modalities if m not in IMAGE_MODALITIES]
         targets = {}
+        if vectors:
+            normalized = self.normalizer.forward_some({m: batch[f"next_obs/{m}"] for m in vectors})
+            targets.update(normalized)
         for m in self.modalities:
             if m in IMAGE_MODALITIES:
-                with torch.no_grad():
-                    targets[m] = self.encoder.encoders[m](normalized[m])
-            else:
-                targets[m] = normalized[m]
+                targets[m] = self._next_image_features(m, batch, out.features[m].detach(), mask)
         return targets
+
+    @torch.no_grad()
+    def _next_image_features(
+        self, m: str, batch: dict[str, torch.Tensor], features: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        # Inside a window the next frame of step t is the frame of step t+1, already encoded:
+        # reuse it and encode only the last position's next frame (B images instead of B*H).
+        obs, next_obs = batch[f"obs/{m}"], batch[f"next_obs/{m}"]
+        inner = mask[:, 1:]
+        if not torch.equal(next_obs[:, :-1][inner], obs[:, 1:][inner]):
+            # Not a contiguous window (hand-made batch): encode every next frame.
+            flat = self.normalizer.forward_some({m: next_obs.flatten(0, 1)})[m]
+            return self.encoder.encoders[m](flat).view(*mask.shape, -1)
+        last = self.normalizer.forward_some({m: next_obs[:, -1]})[m]
+        return torch.cat([features[:, 1:], self.encoder.encoders[m](last).unsqueeze(1)], dim=1)
 
     def forward(self, batch: dict[str, torch.Tensor], return_attention: bool = False) -> ModelOutput:
         mask = batch["mask"].bool()
         size, horizon = mask.shape
         obs = {m: batch[f"obs/{m}"].flatten(0, 1) for m in self.modalities}
-        latent, _ = self.encode(obs)
-        latent = latent.view(size, horizon, -1)
+        features = self.encoder.components(self.normalizer(obs))
+        latent = self.encoder.fuse_components(features).view(size, horizon, -1)
+        features = {m: f.view(size, horizon, -1) for m, f in features.items()}
         values = {
             "ctg": batch["ctg"].float().unsqueeze(-1),
             "rtg": batch["rtg"].float().unsqueeze(-1),
@@ -197,7 +216,7 @@ class FusionModel(nn.Module):
             tokens.reshape(size, horizon * kinds, -1), key_mask, return_attention=return_attention
         )
         hidden = hidden.view(size, horizon, kinds, -1)
-        return ModelOutput(hidden[:, :, self.state_index], hidden[:, :, -1], latent, attention)
+        return ModelOutput(hidden[:, :, self.state_index], hidden[:, :, -1], latent, features, attention)
 
 
 def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
@@ -256,14 +275,11 @@ class FusionAlgorithm(Algorithm):
                 losses[key] = _masked_mean(
                     gaussian_nll(mean, log_std, target.float().unsqueeze(-1)), weights, count
                 )
-            size, horizon = mask.shape
-            targets = model.dynamics_targets(
-                {m: batch[f"next_obs/{m}"].flatten(0, 1) for m in model.modalities}
-            )
+            targets = model.dynamics_targets(batch, out)
             means, stds, dyn_terms = [], [], []
             for m in model.modalities:
                 mean, log_std = model.dynamics_heads[m](out.action_out)
-                target = targets[m].view(size, horizon, -1)
+                target = targets[m]
                 # Per-dimension NLL, so the 240 lidar beams do not drown the other components.
                 nll = gaussian_nll(mean, log_std, target) / target.shape[-1]
                 losses[f"dyn_{m}"] = _masked_mean(nll, weights, count)
@@ -326,7 +342,8 @@ class FusionAlgorithm(Algorithm):
 
     # -- acting / persistence -------------------------------------------------------------------
     def policy(self) -> FusionPolicy:
-        return FusionPolicy(self.model, self.config, self.spec)
+        # Acts on the algorithm's device with the live weights (load_policy picks the device).
+        return FusionPolicy(self.model, self.config, self.spec, self.device)
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -353,9 +370,11 @@ class FusionPolicy(Policy):
     ``C_0, R_0, s_0``: no padding, no zero-filled steps.
     """
 
-    def __init__(self, model: FusionModel, config: FusionConfig, spec: DataSpec, device: str = "cpu"):
+    def __init__(
+        self, model: FusionModel, config: FusionConfig, spec: DataSpec, device: str | torch.device = "cpu"
+    ):
         self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
+        self.model = model.eval()
         self.config = config
         self.spec = spec
         self.use_critics = config.token_update == "fusion" or (
@@ -404,8 +423,8 @@ class FusionPolicy(Policy):
         decremented_rtg = self.rtg - self.last_reward * cfg.reward_scale
         decremented_ctg = self.ctg - self.last_cost * cfg.cost_scale
         if self.use_critics:
-            predicted_rtg, _ = self.model.rtg_head(cache_out)
-            predicted_ctg, _ = self.model.ctg_head(cache_out)
+            predicted_rtg = self.model.rtg_head.mean(cache_out)
+            predicted_ctg = self.model.ctg_head.mean(cache_out)
             self.rtg = torch.maximum(predicted_rtg, decremented_rtg)
             self.ctg = torch.minimum(predicted_ctg, decremented_ctg).clamp_min(0.0)
         else:
@@ -433,7 +452,7 @@ class FusionPolicy(Policy):
         kinds = model.token_kinds[:-1]
         current = torch.cat([model.embed_token(k, values[k], timestep) for k in kinds], dim=1)
         hidden, _, _ = model.transformer(current, past=cache, keep_last=1)
-        action = model.policy_head(hidden[:, -1]).mode()
+        action = model.policy_head.mode(hidden[:, -1])
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))
         self.rtg_trace.append(self.rtg.squeeze(1).cpu().numpy() / self.config.reward_scale)

@@ -335,7 +335,7 @@ class CollectResult:
     units_skipped: int
     steps_run: int
     seconds: float
-    retries: list = field(default_factory=list)
+    retries: list = field(default_factory=list)  # RetryRecords whose task_index is the unit number
 
     @property
     def steps_per_second(self) -> float:
@@ -391,6 +391,7 @@ def collect(
                 steps=steps_run, steps_per_s=f"{steps_run / max(elapsed, 1e-9):.0f}", refresh=False
             )
             bar.update(summary["episodes"])
+    remove_stale_temp_files(out)  # a worker killed while writing leaves its temp file behind
     collection = {
         **dataclasses.asdict(spec),
         "scenario_seed_rule": f"seed * {SEED_BLOCK} + episode index",
@@ -406,9 +407,9 @@ def collect(
         created_by=created_by,
         shard_files=[out / schema.SHARD_PATTERN.format(u) for u in range(spec.num_units)],
     )
-    return CollectResult(
-        manifest, len(tasks), len(done), steps_run, time.perf_counter() - started, run.retries
-    )
+    # Report retries by unit number (the executor counts positions in this run's task list).
+    retries = [dataclasses.replace(r, task_index=tasks[r.task_index].unit) for r in run.retries]
+    return CollectResult(manifest, len(tasks), len(done), steps_run, time.perf_counter() - started, retries)
 
 
 def _level_definitions(spec: CollectionSpec) -> dict[str, Any]:

@@ -85,9 +85,10 @@ EPISODE_FIELDS: dict[str, FieldSpec] = {
 }
 
 # Compression, chosen by benchmarks/dataset_storage.py (docs/data.md has the numbers). BEV frames
-# are mostly empty, so gzip level 1 compresses them ~20x; chunks of a few steps keep a random
-# H=20 window down to 2-3 chunks. Vector fields are read whole into RAM, so they use big chunks.
-BEV_CHUNK_STEPS = 8
+# are mostly empty, so gzip level 1 compresses real frames ~26x (lzf: ~19x, and slower to read
+# here); 4-step chunks keep the rows a random H=20 window decompresses beyond its own 21 to at
+# most 7. Vector fields are read whole into RAM, so they use big chunks.
+BEV_CHUNK_STEPS = 4
 BEV_COMPRESSION = "gzip"
 BEV_COMPRESSION_LEVEL = 1
 VECTOR_CHUNK_STEPS = 4096

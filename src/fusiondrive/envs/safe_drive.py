@@ -400,7 +400,15 @@ class SafeDriveEnv(gym.Env):
         reward_terms = compute_reward(distance_m, self._distance_m, speed_mps, arrival, self.config.reward)
         cost_terms = compute_cost(collision, out_of_road, speed_kph, self.config.cost)
         self._distance_m = distance_m
-        terminated = collision or out_of_road or arrival
+        # With crash_object_done=False an object hit still costs (every step it lasts) but the
+        # episode goes on, like SafeMetaDrive's default; every other collision ends it.
+        collision_ends = collision and (
+            self.config.crash_object_done
+            or vehicle.crash_vehicle
+            or vehicle.crash_building
+            or vehicle.crash_human
+        )
+        terminated = collision_ends or out_of_road or arrival
         truncated = not terminated and self._steps >= self.config.horizon
         info = {
             "cost": cost_terms.total,

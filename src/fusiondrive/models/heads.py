@@ -38,6 +38,10 @@ class GaussianHead(nn.Module):
         mean, log_std = self.linear(x).chunk(2, dim=-1)
         return mean, clamp_log_std(log_std)
 
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        """Just the mean (online inference), without computing the log-std half."""
+        return nn.functional.linear(x, self.linear.weight[: self.dim], self.linear.bias[: self.dim])
+
 
 class PolicyHead(nn.Module):
     def __init__(self, width: int, action_dim: int):
@@ -46,6 +50,10 @@ class PolicyHead(nn.Module):
 
     def forward(self, x: torch.Tensor) -> TanhGaussian:
         return TanhGaussian(*self.gaussian(x))
+
+    def mode(self, x: torch.Tensor) -> torch.Tensor:
+        """``tanh(mean)``, the deterministic evaluation action."""
+        return torch.tanh(self.gaussian.mean(x))
 
 
 def wasserstein2_diag(

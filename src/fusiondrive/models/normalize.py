@@ -27,13 +27,15 @@ class ObsNormalizer(nn.Module):
             self.register_buffer(f"mean_{m}", torch.as_tensor(mean, dtype=torch.float32))
             self.register_buffer(f"std_{m}", torch.as_tensor(np.maximum(std, _MIN_STD), dtype=torch.float32))
 
+    def normalize(self, m: str, x: torch.Tensor) -> torch.Tensor:
+        if m in IMAGE_MODALITIES:
+            # [..., H, W, C] uint8 -> [..., C, H, W] float
+            return x.float().div(255.0).movedim(-1, -3)
+        return (x.float() - getattr(self, f"mean_{m}")) / getattr(self, f"std_{m}")
+
     def forward(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        out = {}
-        for m in self.modalities:
-            x = obs[m]
-            if m in IMAGE_MODALITIES:
-                # [..., H, W, C] uint8 -> [..., C, H, W] float
-                out[m] = x.float().div(255.0).movedim(-1, -3)
-            else:
-                out[m] = (x.float() - getattr(self, f"mean_{m}")) / getattr(self, f"std_{m}")
-        return out
+        return {m: self.normalize(m, obs[m]) for m in self.modalities}
+
+    def forward_some(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Normalize only the modalities present in ``obs`` (e.g. just the next frames needed)."""
+        return {m: self.normalize(m, x) for m, x in obs.items()}
