@@ -143,3 +143,16 @@ def test_cdt_policy_decrements_targets_and_keeps_h_steps():
     policy.reset(1)
     np.testing.assert_allclose(policy.rtg.numpy(), algo.spec.max_episode_return * c.reward_scale, rtol=1e-6)
     np.testing.assert_allclose(policy.ctg.numpy(), algo.spec.cost_limit * c.cost_scale, rtol=1e-6)
+
+
+def test_cdt_attention_maps_cover_the_window_causally():
+    data = imitation_data(seed=5)
+    algo = make_algorithm("cdt", data)
+    c = algo.config
+    batch = data.sequence_batch(3, c.context_length, np.random.default_rng(5), c.reward_scale, c.cost_scale)
+    maps = algo.attention_maps(batch)
+    length = 4 * c.context_length
+    assert len(maps) == c.n_layers
+    assert maps[0].shape == (3, c.n_heads, length, length)
+    np.testing.assert_allclose(maps[0].sum(-1), 1.0, atol=1e-5)
+    assert np.allclose(np.triu(maps[0], k=1), 0.0)  # no token attends to a later one

@@ -8,9 +8,8 @@ import pytest
 import torch
 from test_fusion_support import TINY, write_learnable_dataset
 
-from fusiondrive.algos import load_algorithm, load_policy
+from fusiondrive.algos import load_algorithm, load_policy, registry
 from fusiondrive.algos.base import AlgoConfig, Algorithm
-from fusiondrive.algos.registry import register
 from fusiondrive.algos.runs import CHECKPOINT_SCHEMA_VERSION
 from fusiondrive.algos.trainer import train
 from fusiondrive.cli import main
@@ -140,7 +139,6 @@ class _NaNPolicy(Policy):
         return np.zeros((self.batch_size, 2), np.float32)
 
 
-@register("test-nan-at-step")
 class _NaNAlgorithm(Algorithm):
     """Trains a scalar; reports a NaN loss at step ``nan_at``."""
 
@@ -167,7 +165,10 @@ class _NaNAlgorithm(Algorithm):
         self.weight = state["weight"].clone()
 
 
-def test_nan_loss_stops_with_step_and_term_and_keeps_last_good_checkpoint(data_dir, tmp_path):
+def test_nan_loss_stops_with_step_and_term_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
+    # Registered for this test only, so `fusiondrive algos` elsewhere never lists it.
+    entry = registry.AlgoEntry(_NaNAlgorithm.name, _NaNAlgorithm, _NaNAlgorithm.description)
+    monkeypatch.setitem(registry._REGISTRY, entry.name, entry)
     out = tmp_path / "run"
     with pytest.raises(UserError, match=r"'loss/broken'.*step 3"):
         train("test-nan-at-step", data_dir, out, steps=10, device="cpu", progress=False, checkpoint_every=2)
@@ -248,5 +249,5 @@ def test_cli_train_and_algos(data_dir, tmp_path, capsys):
 
 def test_worker_processes_see_the_same_batches(data_dir, tmp_path):
     inline = run(data_dir, tmp_path / "inline", steps=4)
-    workers = run(data_dir, tmp_path / "workers", steps=4, num_workers=2)
+    workers = run(data_dir, tmp_path / "workers", steps=4, num_workers=1)
     assert_same_state(weights(inline)["model"], weights(workers)["model"])

@@ -26,6 +26,7 @@ EPISODES = 4
 
 def assert_same_content(a: Path, b: Path) -> None:
     first, second = OfflineDataset(a), OfflineDataset(b)
+    assert first.fingerprint == second.fingerprint  # shards are byte-identical, not just equal arrays
     assert first.num_episodes == second.num_episodes and first.num_steps == second.num_steps
     for name in schema.EPISODE_FIELDS:
         np.testing.assert_array_equal(first.episodes[name], second.episodes[name], err_msg=name)

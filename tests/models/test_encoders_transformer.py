@@ -98,3 +98,16 @@ def test_keep_last_returns_the_same_last_outputs_and_full_cache():
     reference, _, _ = model(tokens)
     tail, _, _ = model(tokens[:, 5:], past=cache, keep_last=2)
     torch.testing.assert_close(tail, reference[:, -2:], rtol=1e-5, atol=1e-5)
+
+
+def test_functional_inference_path_equals_forward():
+    torch.manual_seed(0)
+    model = CausalTransformer(width=16, layers=3, heads=2, dropout=0.1).eval()
+    tokens = torch.randn(2, 9, 16)
+    reference, _, _ = model(tokens)
+    head, cache = model.infer(tokens[:, :6], keep_last=1)
+    torch.testing.assert_close(head, reference[:, 5:6], rtol=1e-5, atol=1e-5)
+    tail, _ = model.infer(tokens[:, 6:], past=cache)
+    torch.testing.assert_close(tail, reference[:, 6:], rtol=1e-5, atol=1e-5)
+    full, _ = model.infer(tokens)
+    torch.testing.assert_close(full, reference, rtol=1e-5, atol=1e-5)

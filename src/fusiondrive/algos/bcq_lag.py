@@ -183,7 +183,7 @@ class BCQLag(Algorithm):
             - self.lagrangian.value * self.cost_critic(repeated, candidates)[0]
         )
         best = score.view(batch_size, n).argmax(1)
-        return candidates.view(batch_size, n, -1)[torch.arange(batch_size), best]
+        return candidates.view(batch_size, n, -1)[torch.arange(batch_size, device=best.device), best]
 
     def policy(self) -> Policy:
         return FeedForwardPolicy(self.act, self.config.modalities, self.device)

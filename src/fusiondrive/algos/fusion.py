@@ -445,13 +445,13 @@ class FusionPolicy(Policy):
         if self.history:
             prefix = torch.cat(list(self.history), dim=1)
             # Only the last prefix output (the action token of step t-1) is read: the critics.
-            hidden, _, cache = model.transformer(prefix, keep_last=1)
+            hidden, cache = model.transformer.infer(prefix, keep_last=1)
             self._update_tokens(hidden[:, -1])
         # [B, 1 step, features] like one step of a training window.
         values = {"ctg": self.ctg.unsqueeze(1), "rtg": self.rtg.unsqueeze(1), "state": latent.unsqueeze(1)}
         kinds = model.token_kinds[:-1]
         current = torch.cat([model.embed_token(k, values[k], timestep) for k in kinds], dim=1)
-        hidden, _, _ = model.transformer(current, past=cache, keep_last=1)
+        hidden, _ = model.transformer.infer(current, past=cache, keep_last=1)
         action = model.policy_head.mode(hidden[:, -1])
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))

@@ -139,3 +139,45 @@ class CausalTransformer(nn.Module):
             if weights is not None:
                 attention.append(weights)
         return self.ln_f(x), (attention if return_attention else None), cache
+
+    def infer(
+        self, tokens: torch.Tensor, past: KVCache | None = None, keep_last: int | None = None
+    ) -> tuple[torch.Tensor, KVCache]:
+        """``forward`` in eval mode for unpadded online contexts, through functional calls.
+
+        At batch 1 the ``nn.Module`` call machinery costs more than the arithmetic, so online
+        inference takes this path; ``tests/models`` checks it equals ``forward``.
+        """
+        x = tokens
+        batch, width = x.shape[0], x.shape[2]
+        cache: KVCache = []
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            attn, ln1, ln2 = block.attn, block.ln1, block.ln2
+            h = F.layer_norm(x, ln1.normalized_shape, ln1.weight, ln1.bias, ln1.eps)
+            length = h.shape[1]
+            qkv = F.linear(h, attn.qkv.weight, attn.qkv.bias)
+            q, k, v = qkv.view(batch, length, 3, attn.heads, attn.head_dim).permute(2, 0, 3, 1, 4)
+            if past:
+                k = torch.cat([past[i][0], k], dim=2)
+                v = torch.cat([past[i][1], v], dim=2)
+            cache.append((k, v))
+            rows = keep_last if (i == last and keep_last is not None) else length
+            q, x = q[:, :, -rows:], x[:, -rows:]
+            if k.shape[2] == rows:
+                out = F.scaled_dot_product_attention(q, k, v, is_causal=True)
+            else:
+                out = F.scaled_dot_product_attention(
+                    q, k, v, attn_mask=causal_mask(rows, k.shape[2], x.device)
+                )
+            x = x + F.linear(
+                out.transpose(1, 2).reshape(batch, rows, width), attn.proj.weight, attn.proj.bias
+            )
+            h = F.layer_norm(x, ln2.normalized_shape, ln2.weight, ln2.bias, ln2.eps)
+            fc1, fc2 = block.mlp[0], block.mlp[2]
+            x = x + F.linear(
+                F.gelu(F.linear(h, fc1.weight, fc1.bias), approximate="tanh"), fc2.weight, fc2.bias
+            )
+        return F.layer_norm(
+            x, self.ln_f.normalized_shape, self.ln_f.weight, self.ln_f.bias, self.ln_f.eps
+        ), cache

@@ -15,6 +15,7 @@ quick:
   feature_dim: 32
   latent_dim: 32
   encoder_hidden: 64
+  lidar_encoder: mlp  # ~0.3 ms cheaper per action than the 1-D conv at batch 1 on CPU
 paper:
   # Decision-transformer sizes (3 layers, width 128, H = 20), all three modalities.
   steps: 100000
@@ -30,3 +31,4 @@ paper:
   feature_dim: 64
   latent_dim: 64
   encoder_hidden: 128
+  lidar_encoder: conv
