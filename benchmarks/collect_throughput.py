@@ -65,6 +65,8 @@ def main() -> None:
     print(f"collector (1 proc){col_rate:8.1f} steps/s  ({int(col_steps)} steps)")
     print(f"ratio collector/raw per worker: {col_rate / raw_rate:.3f}  (target >= 0.9)")
 
+    # One episode per unit so 2 workers can balance the load (2 big units would leave one idle).
+    spec = dataclasses.replace(spec, episodes_per_unit=1)
     rates = {}
     for workers in (1, 2):
         with tempfile.TemporaryDirectory() as tmp:

@@ -5,7 +5,9 @@
 1. raw: one SafeDriveEnv in this process, a constant action, no policy: the simulator's ceiling;
 2. evaluation with the IDM expert through the executor (1 worker, then --workers workers);
 3. with --run, evaluation of that trained policy (policy ms/step is the inference cost).
-Prints steps/s of each and its ratio to raw stepping. Nothing is written to disk.
+Prints, for each: wall-clock steps/s (including worker start-up) and its ratio to raw stepping,
+per-worker loop steps/s (simulator + policy, start-up excluded), simulator-only steps/s and
+policy ms/step. Nothing is written to disk.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ def evaluation(config: EnvConfig, policy_factory, episodes: int, workers: int) -
     return {
         "steps_per_s": result.steps / result.wall_seconds,
         "sim_steps_per_s": result.steps / result.env_seconds,
+        # Per worker, excluding worker start-up (simulator construction, checkpoint loading).
+        "loop_steps_per_s": result.steps / (result.env_seconds + result.policy_seconds),
         "policy_ms_per_step": 1000 * result.policy_seconds / result.steps,
         "steps": result.steps,
     }
@@ -71,19 +75,28 @@ def main() -> None:
     config = EnvConfig(
         roads=tuple(args.roads.split(",")), horizon=args.horizon, modalities=("state", "lidar")
     )
-    rows = []
     raw = raw_steps_per_second(config, args.raw_steps)
-    rows.append(("raw simulator, 1 process, constant action", raw, float("nan"), float("nan")))
+    print(
+        f"{'what':<44}{'steps/s':>10}{'x raw':>8}{'loop steps/s':>14}"
+        f"{'sim-only steps/s':>18}{'policy ms/step':>16}",
+        flush=True,
+    )
+
+    def show(name: str, stats: dict[str, float]) -> None:
+        print(
+            f"{name:<44}{stats['steps_per_s']:>10.1f}{stats['steps_per_s'] / raw:>8.2f}"
+            f"{stats['loop_steps_per_s']:>14.1f}{stats['sim_steps_per_s']:>18.1f}{stats['policy_ms_per_step']:>16.2f}",
+            flush=True,
+        )
+
+    show(
+        "raw simulator, 1 process, no policy",
+        {"steps_per_s": raw, "loop_steps_per_s": raw, "sim_steps_per_s": raw, "policy_ms_per_step": 0},
+    )
     expert = functools.partial(make_expert_policy, "normal")
     for workers in sorted({1, args.workers}):
-        stats = evaluation(config, expert, args.episodes, workers)
-        rows.append(
-            (
-                f"evaluate expert:normal, {workers} worker(s)",
-                stats["steps_per_s"],
-                stats["sim_steps_per_s"],
-                stats["policy_ms_per_step"],
-            )
+        show(
+            f"evaluate expert:normal, {workers} worker(s)", evaluation(config, expert, args.episodes, workers)
         )
     if args.run:
         from fusiondrive.algos.runs import read_run_info
@@ -95,18 +108,10 @@ def main() -> None:
         )
         policy = functools.partial(_load_run_policy, args.run)
         for workers in sorted({1, args.workers}):
-            stats = evaluation(run_config, policy, args.episodes, workers)
-            rows.append(
-                (
-                    f"evaluate {info.algo} run, {workers} worker(s)",
-                    stats["steps_per_s"],
-                    stats["sim_steps_per_s"],
-                    stats["policy_ms_per_step"],
-                )
+            show(
+                f"evaluate {info.algo} run, {workers} worker(s)",
+                evaluation(run_config, policy, args.episodes, workers),
             )
-    print(f"{'what':<48}{'steps/s':>10}{'x raw':>8}{'sim-only steps/s':>18}{'policy ms/step':>16}")
-    for name, steps_per_s, sim, policy_ms in rows:
-        print(f"{name:<48}{steps_per_s:>10.1f}{steps_per_s / raw:>8.2f}{sim:>18.1f}{policy_ms:>16.2f}")
 
 
 if __name__ == "__main__":

@@ -294,6 +294,9 @@ def test_policy_requires_observe_between_actions():
     assert action.shape == (1, 2) and action.dtype == np.float32 and np.all(np.abs(action) <= 1)
     with pytest.raises(RuntimeError, match="observe"):
         policy.act(obs)
+    policy.reset(1)
+    with pytest.raises(ValueError, match="lidar"):
+        policy.act({"state": obs["state"]})
 
 
 def test_attention_maps_shape():

@@ -160,3 +160,24 @@ def test_resume_after_sigkill(reference: Path, tmp_path: Path) -> None:
     assert validate_dataset(out) == []
     assert_same_content(reference, out)
     assert not list(out.glob(f".*{schema.TMP_SUFFIX}"))
+
+
+def test_command_line_overrides_reach_the_spec() -> None:
+    spec = build_spec(
+        "smoke", roads=["curve", "roundabout"], density=0.3, bev=False, levels=["cautious"], seed=2
+    )
+    assert spec.env_config["roads"] == ["curve", "roundabout"]
+    assert spec.env_config["traffic_density"] == 0.3
+    assert spec.env_config["modalities"] == ["state", "lidar"]
+    assert spec.level_mixture == {"cautious": 1.0}
+    assert {plan_episode(spec, i).road for i in range(4)} == {"curve", "roundabout"}
+    assert plan_episode(spec, 0).scenario_seed == 2 * SEED_BLOCK
+    # Content arguments change the dataset id; the id is what a re-run into the same directory checks.
+    assert (
+        spec.dataset_id()
+        != build_spec(
+            "smoke", roads=["curve", "roundabout"], density=0.3, bev=False, levels=["cautious"], seed=3
+        ).dataset_id()
+    )
+    assert build_spec("paper").episodes >= 2000 and build_spec("paper").env_config["modalities"][-1] == "bev"
+    assert build_spec("quick").env_config["roads"] == build_spec("paper").env_config["roads"]

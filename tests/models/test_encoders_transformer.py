@@ -85,19 +85,20 @@ def test_kv_cache_chunks_equal_one_full_pass():
     torch.testing.assert_close(torch.cat([head, tail], 1), full, rtol=1e-5, atol=1e-5)
 
 
-def test_keep_last_returns_the_same_last_outputs_and_full_cache():
+def test_last_rows_returns_those_outputs_and_the_full_cache():
     torch.manual_seed(0)
     model = CausalTransformer(width=16, layers=3, heads=2, dropout=0.0).eval()
     tokens = torch.randn(2, 8, 16)
-    full, _, full_cache = model(tokens[:, :5])
-    last, _, cache = model(tokens[:, :5], keep_last=1)
-    torch.testing.assert_close(last, full[:, -1:], rtol=1e-5, atol=1e-5)
-    for (k1, v1), (k2, v2) in zip(full_cache, cache, strict=True):
-        torch.testing.assert_close(k1, k2)
-        torch.testing.assert_close(v1, v2)
-    reference, _, _ = model(tokens)
-    tail, _, _ = model(tokens[:, 5:], past=cache, keep_last=2)
-    torch.testing.assert_close(tail, reference[:, -2:], rtol=1e-5, atol=1e-5)
+    key_mask = torch.ones(2, 8, dtype=torch.bool)
+    key_mask[0, :3] = False
+    rows = torch.tensor([2, 3, 6, 7])
+    for mask in (None, key_mask):
+        full, _, full_cache = model(tokens, mask)
+        some, _, cache = model(tokens, mask, last_rows=rows)
+        torch.testing.assert_close(some, full[:, rows], rtol=1e-5, atol=1e-5)
+        for (k1, v1), (k2, v2) in zip(full_cache, cache, strict=True):
+            torch.testing.assert_close(k1, k2)
+            torch.testing.assert_close(v1, v2)
 
 
 def test_functional_inference_path_equals_forward():

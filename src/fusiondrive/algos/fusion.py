@@ -184,11 +184,14 @@ class FusionModel(nn.Module):
     def _next_image_features(
         self, m: str, batch: dict[str, torch.Tensor], features: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
-        # Inside a window the next frame of step t is the frame of step t+1, already encoded:
-        # reuse it and encode only the last position's next frame (B images instead of B*H).
+        # Inside a sampler window the next frame of step t is the frame of step t+1 (contract:
+        # next_obs is the next step of the same episode), already encoded: reuse it and encode only
+        # the last position's next frame (B images instead of B*H). The guard compares a 1/49
+        # pixel grid of every real position: a full comparison would cost as much as it saves.
         obs, next_obs = batch[f"obs/{m}"], batch[f"next_obs/{m}"]
-        inner = mask[:, 1:]
-        if not torch.equal(next_obs[:, :-1][inner], obs[:, 1:][inner]):
+        grid = (slice(None), slice(None), slice(None, None, 7), slice(None, None, 7))
+        same = (next_obs[:, :-1][grid] == obs[:, 1:][grid]).flatten(2).all(-1)
+        if not bool((same | ~mask[:, 1:]).all()):
             # Not a contiguous window (hand-made batch): encode every next frame.
             flat = self.normalizer.forward_some({m: next_obs.flatten(0, 1)})[m]
             return self.encoder.encoders[m](flat).view(*mask.shape, -1)
@@ -212,11 +215,25 @@ class FusionModel(nn.Module):
         tokens = torch.stack([self.embed_token(k, values[k], timesteps) for k in self.token_kinds], dim=2)
         kinds = len(self.token_kinds)
         key_mask = mask.repeat_interleave(kinds, dim=1)
-        hidden, attention, _ = self.transformer(
-            tokens.reshape(size, horizon * kinds, -1), key_mask, return_attention=return_attention
-        )
-        hidden = hidden.view(size, horizon, kinds, -1)
-        return ModelOutput(hidden[:, :, self.state_index], hidden[:, :, -1], latent, features, attention)
+        if return_attention:
+            hidden, attention, _ = self.transformer(
+                tokens.reshape(size, horizon * kinds, -1), key_mask, return_attention=True
+            )
+            hidden = hidden.view(size, horizon, kinds, -1)[:, :, [self.state_index, kinds - 1]]
+        else:
+            # Only the state and action tokens' outputs are read: skip the others in the last layer.
+            hidden, attention, _ = self.transformer(
+                tokens.reshape(size, horizon * kinds, -1),
+                key_mask,
+                last_rows=self._read_rows(horizon, tokens.device),
+            )
+            hidden = hidden.view(size, horizon, 2, -1)
+        return ModelOutput(hidden[:, :, 0], hidden[:, :, 1], latent, features, attention)
+
+    def _read_rows(self, horizon: int, device: torch.device) -> torch.Tensor:
+        kinds = len(self.token_kinds)
+        starts = torch.arange(horizon, device=device)[:, None] * kinds
+        return (starts + torch.tensor([self.state_index, kinds - 1], device=device)).flatten()
 
 
 def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
@@ -435,6 +452,11 @@ class FusionPolicy(Policy):
         if self.awaiting_observe:
             raise RuntimeError("call observe(rewards, costs) after each act() before the next act()")
         model = self.model
+        missing = [m for m in model.modalities if m not in obs]
+        if missing:
+            raise ValueError(
+                f"observations lack {missing}; this policy was trained on {list(model.modalities)}"
+            )
         tensors = {m: torch.as_tensor(np.asarray(obs[m]), device=self.device) for m in model.modalities}
         size = next(iter(tensors.values())).shape[0]
         if size != self.batch_size:

@@ -25,7 +25,7 @@ from fusiondrive.data.storage import open_shard, read_field, read_manifest, shar
 from fusiondrive.errors import UserError
 
 # Open shard handles per process; past this many the least recently used one is closed. The paper
-# preset has 300 shards: all stay open, so random windows never pay for re-opening a file.
+# preset has 375 shards: all stay open, so random windows never pay for re-opening a file.
 MAX_OPEN_SHARDS = 400
 
 

@@ -8,18 +8,29 @@ when rerun if that output is complete, so an interrupted demo continues where it
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from fusiondrive.errors import UserError
 
-DEMO_COLLECT_PRESET = "quick"
-DEMO_TRAIN_PRESET = "quick"
 DEMO_ALGORITHM = "fusion"
 DEMO_TRAINING_SEED = 0
-# Two episodes per road per setting: enough to exercise every road, small enough for 2 cores.
-DEMO_EPISODES_PER_ROAD = 2
-DEMO_EXPERT = "expert:normal"
+
+
+@dataclass
+class DemoConfig:
+    """What the demo runs; ``fusiondrive demo`` uses the defaults (tests shrink them)."""
+
+    collect_preset: str = "quick"
+    collect_episodes: int | None = None  # None: the preset's
+    train_preset: str = "quick"
+    train_steps: int | None = None  # None: the preset's
+    train_overrides: dict[str, Any] = field(default_factory=dict)
+    # Two episodes per road per setting: every road exercised, small enough for 2 cores.
+    episodes_per_road: int = 2
+    eval_roads: tuple[str, ...] | None = None  # None: the dataset's roads
+    expert: str = "expert:normal"
 
 
 @dataclass
@@ -63,7 +74,7 @@ def _finished_evaluation(path: Path) -> bool:
         return False
 
 
-def run_demo(out: str | Path = "demo", workers: int = 2) -> Path:
+def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | None = None) -> Path:
     """Run (or finish) every stage; returns the report's ``index.md``."""
     from fusiondrive.algos.trainer import train
     from fusiondrive.data import OfflineDataset
@@ -74,20 +85,21 @@ def run_demo(out: str | Path = "demo", workers: int = 2) -> Path:
 
     if workers < 1:
         raise UserError(f"--workers must be a positive integer, got {workers}")
+    config = config or DemoConfig()
     paths = DemoPaths(Path(out))
     paths.root.mkdir(parents=True, exist_ok=True)
     total = time.perf_counter()
 
-    started = _stage(f"collect ({DEMO_COLLECT_PRESET} preset) -> {paths.data}")
+    started = _stage(f"collect ({config.collect_preset} preset) -> {paths.data}")
     result = collect(
-        build_spec(DEMO_COLLECT_PRESET),
+        build_spec(config.collect_preset, episodes=config.collect_episodes),
         paths.data,
         executor=ExecutorConfig(workers=workers),
         created_by=f"fusiondrive demo --out {paths.root} --workers {workers}",
     )
     _done("collect", started, " (already complete)" if result.units_run == 0 else "")
 
-    started = _stage(f"train {DEMO_ALGORITHM} ({DEMO_TRAIN_PRESET} preset) -> {paths.run}")
+    started = _stage(f"train {DEMO_ALGORITHM} ({config.train_preset} preset) -> {paths.run}")
     final = paths.run / "checkpoints" / "final.pt"
     if final.is_file():
         _done("train", started, " (already trained)")
@@ -97,22 +109,24 @@ def run_demo(out: str | Path = "demo", workers: int = 2) -> Path:
             DEMO_ALGORITHM,
             paths.data,
             paths.run,
-            preset=DEMO_TRAIN_PRESET,
+            preset=config.train_preset,
+            steps=config.train_steps,
             seed=DEMO_TRAINING_SEED,
             device="cpu",
             resume=resume,
+            overrides=None if resume else dict(config.train_overrides),
         )
         _done("train", started, " (resumed)" if resume else "")
 
     dataset = OfflineDataset(paths.data)
-    roads = tuple(dataset.env_config.roads)
-    episodes = DEMO_EPISODES_PER_ROAD * len(roads)
+    roads = config.eval_roads or tuple(dataset.env_config.roads)
+    episodes = config.episodes_per_road * len(roads)
     start_seed = DEFAULT_START_SEED  # above every collected seed; the same for every evaluation
     evaluations = [
         (str(paths.run), "policy-mismatch", paths.evals / "fusion_policy-mismatch.json", True),
         (str(paths.run), "dynamics-mismatch", paths.evals / "fusion_dynamics-mismatch.json", False),
-        (DEMO_EXPERT, "policy-mismatch", paths.evals / "expert_policy-mismatch.json", False),
-        (DEMO_EXPERT, "dynamics-mismatch", paths.evals / "expert_dynamics-mismatch.json", False),
+        (config.expert, "policy-mismatch", paths.evals / "expert_policy-mismatch.json", False),
+        (config.expert, "dynamics-mismatch", paths.evals / "expert_dynamics-mismatch.json", False),
     ]
     for target, setting, eval_out, record_frames in evaluations:
         started = _stage(f"evaluate {target} ({setting}, {episodes} episodes) -> {eval_out}")
@@ -124,6 +138,7 @@ def run_demo(out: str | Path = "demo", workers: int = 2) -> Path:
             setting,
             episodes,
             start_seed,
+            roads=config.eval_roads,
             workers=workers,
             out=eval_out,
             data=str(paths.data) if target.startswith("expert:") else None,

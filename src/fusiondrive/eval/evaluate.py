@@ -201,11 +201,15 @@ def setting_env_config(base: dict[str, Any], setting: str, roads: tuple[str, ...
 
 def plan_episodes(start_seed: int, episodes: int, roads: Sequence[str]) -> list[tuple[int, str]]:
     """Seeds ``start_seed..start_seed+episodes-1``; roads cycled so each gets an equal share (±1)."""
+    check_episode_counts(episodes, start_seed)
+    return [(start_seed + i, roads[i % len(roads)]) for i in range(episodes)]
+
+
+def check_episode_counts(episodes: int, start_seed: int) -> None:
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
         raise UserError(f"--episodes must be a positive integer, got {episodes!r}")
     if isinstance(start_seed, bool) or not isinstance(start_seed, int) or start_seed < 0:
         raise UserError(f"--start-seed must be a non-negative integer, got {start_seed!r}")
-    return [(start_seed + i, roads[i % len(roads)]) for i in range(episodes)]
 
 
 def check_seed_overlap(seeds: Sequence[int], dataset_seeds: set[int], allow_overlap: bool) -> list[int]:
@@ -386,6 +390,7 @@ def evaluate(
             raise UserError("--backend ray needs Ray, which is not installed; pip install 'fusiondrive[ray]'")
     executor = ExecutorConfig(backend=backend, workers=workers, address=address, max_retries=max_retries)
     executor.validate()
+    check_episode_counts(episodes, start_seed)
     road_list = parse_roads(roads)
     info = target_info or resolve_target(target, data)
     env_config = setting_env_config(info.env_config, setting, road_list)
@@ -483,6 +488,10 @@ def evaluate(
             "wall_seconds": rollout.wall_seconds,
             "env_steps_per_s": steps / rollout.wall_seconds if rollout.wall_seconds > 0 else 0.0,
             "sim_steps_per_s_per_worker": steps / rollout.env_seconds if rollout.env_seconds > 0 else 0.0,
+            # Simulator + policy time only: what a worker sustains once started.
+            "loop_steps_per_s_per_worker": steps / (rollout.env_seconds + rollout.policy_seconds)
+            if rollout.env_seconds + rollout.policy_seconds > 0
+            else 0.0,
             "policy_ms_per_step": 1000.0 * rollout.policy_seconds / steps if steps else 0.0,
             "policy_fraction": rollout.policy_seconds / (rollout.policy_seconds + rollout.env_seconds)
             if rollout.env_seconds + rollout.policy_seconds > 0

@@ -9,6 +9,7 @@ is counted however long it takes.
 from __future__ import annotations
 
 import functools
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -79,7 +80,12 @@ def make_safe_drive_env(env_config: dict[str, Any]) -> Any:
 
 def init_worker(env_factory: Callable[[], Any], policy_factory: Callable[[], Policy]) -> WorkerState:
     """Executor ``init_fn`` (bind the factories with ``functools.partial``)."""
-    return WorkerState(env=env_factory(), policy=policy_factory())
+    state = WorkerState(env=env_factory(), policy=policy_factory())
+    if "torch" in sys.modules:
+        # One worker process per core: torch's intra-op threads would only contend with the
+        # other workers (measured: 7 ms/step with 1 thread vs 67 ms with 2 on a busy 2-core box).
+        sys.modules["torch"].set_num_threads(1)
+    return state
 
 
 def _batch(obs: dict[str, np.ndarray], keys: tuple[str, ...] | None) -> dict[str, np.ndarray]:

@@ -43,15 +43,15 @@ class CausalSelfAttention(nn.Module):
         mask: torch.Tensor | None,
         past: tuple[torch.Tensor, torch.Tensor] | None,
         return_attention: bool,
-        keep_last: int | None = None,
+        rows: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor]]:
         batch, length, width = x.shape
         q, k, v = self.qkv(x).view(batch, length, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        if keep_last is not None:
-            # Only the last rows are wanted: their queries against every key (mask rows to match).
-            q = q[:, :, -keep_last:]
-            mask = causal_mask(keep_last, past_length(past) + length, x.device)
-            length = keep_last
+        if rows is not None:
+            # Only these query rows are wanted, against every key (and the matching mask rows).
+            if mask is None:
+                mask = causal_mask(length, past_length(past) + length, x.device)
+            q, mask, length = q[:, :, rows], mask[..., rows, :], len(rows)
         if past is not None:
             k = torch.cat([past[0], k], dim=2)
             v = torch.cat([past[1], v], dim=2)
@@ -87,10 +87,10 @@ class Block(nn.Module):
             nn.Dropout(dropout),
         )
 
-    def forward(self, x, mask, past, return_attention, keep_last=None):
-        attended, weights, cache = self.attn(self.ln1(x), mask, past, return_attention, keep_last)
-        if keep_last is not None:
-            x = x[:, -keep_last:]
+    def forward(self, x, mask, past, return_attention, rows=None):
+        attended, weights, cache = self.attn(self.ln1(x), mask, past, return_attention, rows)
+        if rows is not None:
+            x = x[:, rows]
         x = x + attended
         return x + self.mlp(self.ln2(x)), weights, cache
 
@@ -110,14 +110,14 @@ class CausalTransformer(nn.Module):
         key_mask: torch.Tensor | None = None,
         past: KVCache | None = None,
         return_attention: bool = False,
-        keep_last: int | None = None,
+        last_rows: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, list[torch.Tensor] | None, KVCache]:
         """``key_mask`` [B, L] bool (True = real token) hides left padding; ``past`` prepends cached
         keys/values of earlier tokens. Every token always sees itself, so padded rows stay finite.
-        ``keep_last=n`` returns only the last ``n`` outputs and skips the final layer's work for
-        the others (online inference reads one or two tokens); the cache stays complete."""
-        if keep_last is not None and (key_mask is not None or return_attention):
-            raise ValueError("keep_last is for unpadded online inference only")
+        ``last_rows`` (positions) returns only those outputs and skips the final layer's work for
+        the other rows (the model reads only its state and action tokens); the cache stays complete."""
+        if last_rows is not None and return_attention:
+            raise ValueError("attention maps need every row; drop last_rows")
         length = tokens.shape[1]
         past_len = past_length(past[0]) if past else 0
         mask = None
@@ -133,7 +133,7 @@ class CausalTransformer(nn.Module):
         cache: KVCache = []
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            rows = keep_last if i == last else None
+            rows = last_rows if i == last else None
             x, weights, kv = block(x, mask, past[i] if past else None, return_attention, rows)
             cache.append(kv)
             if weights is not None:

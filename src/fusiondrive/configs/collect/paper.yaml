@@ -1,6 +1,8 @@
 # The paper's scale: >= 2,000 trajectories and >= 400k steps, all six roads, mixed drivers, BEV on.
-description: "2,400 episodes over all six roads, mixed drivers, state + lidar + BEV"
-episodes: 2400
+# Episodes average ~158 steps with this mix (measured on 36 quick-preset episodes), so 3,000
+# episodes give ~470k steps; `fusiondrive dataset info` shows the real count.
+description: "3,000 episodes over all six roads, mixed drivers, state + lidar + BEV"
+episodes: 3000
 episodes_per_unit: 8
 seed: 0
 bev: true
