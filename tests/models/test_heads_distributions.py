@@ -93,6 +93,20 @@ def test_bisim_loss_gradient_only_through_the_first_side():
     torch.testing.assert_close(z.grad, expected)
 
 
+def test_bisim_loss_per_dim_scale_uses_the_mean_absolute_gap():
+    z = torch.tensor([[1.0, 0.0], [0.0, 2.0], [4.0, 1.0]])
+    perm = torch.tensor([1, 2, 0])
+    target = torch.tensor([1.0, 0.5, 2.0])
+    # Gaps |z_i - z_perm[i]|: [1, 2], [4, 1], [3, 1] -> means 1.5, 2.5, 2.0.
+    expected = ((torch.tensor([1.5, 2.5, 2.0]) - target) ** 2).mean()
+    torch.testing.assert_close(bisimulation_loss(z, perm, target, mean_over_dims=True), expected)
+    # The per-dim W2 equals the plain W2 of mean and std divided by sqrt(D).
+    m1, m2, s1, s2 = torch.randn(4), torch.randn(4), torch.rand(4) + 0.1, torch.rand(4) + 0.1
+    torch.testing.assert_close(
+        wasserstein2_diag(m1 / 2, s1 / 2, m2 / 2, s2 / 2), wasserstein2_diag(m1, s1, m2, s2) / 2
+    )
+
+
 def test_gaussian_head_starts_near_unit_std_and_warmup_is_linear():
     head = GaussianHead(8, 3)
     _, log_std = head(torch.randn(4, 8))

@@ -42,6 +42,7 @@ from fusiondrive.policy import Policy
 ACTION_LIKELIHOOD_LIMIT = 0.999
 TOKEN_UPDATES = ("auto", "fusion", "dt")
 ACTION_LOSSES = ("nll", "mse")
+BISIM_SCALES = ("per_dim", "sum")
 
 
 @dataclass
@@ -79,6 +80,12 @@ class FusionConfig(AlgoConfig):
     bisim_cost_weight: float = 1.0  # lambda
     bisim_dynamics_weight: float = 0.99  # gamma
     bisim_every: int = 1
+    # "per_dim": the latent distance is the mean |phi(s1) - phi(s2)| over latent dims and W2 the
+    # root-mean-square over the predicted state dims, so neither side's size sets the target's
+    # scale (the paper fixes no dimensions). "sum": the plain L1 norm and W2 of the formula; with
+    # 259 raw state dims its W2 term (~13) swamps reward and cost and, in our runs, wiped the
+    # steering information out of phi (docs/fusion.md, "CBL scale").
+    bisim_scale: str = "per_dim"
     # optimization
     encoder_lr: float | None = None  # None: same as lr
     weight_decay: float = 1e-4
@@ -97,6 +104,7 @@ class FusionConfig(AlgoConfig):
             (self.token_update in TOKEN_UPDATES, f"token_update must be one of {TOKEN_UPDATES}"),
             (self.action_loss in ACTION_LOSSES, f"action_loss must be one of {ACTION_LOSSES}"),
             (self.bisim_every >= 1, "bisim_every must be >= 1"),
+            (self.bisim_scale in BISIM_SCALES, f"bisim_scale must be one of {BISIM_SCALES}"),
             (len(self.modalities) > 0, "modalities must not be empty"),
             (not (self.token_update == "fusion" and not self.use_cewm), "token_update=fusion needs use_cewm"),
         ]
@@ -311,6 +319,11 @@ class FusionAlgorithm(Algorithm):
             latent = out.latent.flatten(0, 1)[valid]
             permutation = torch.randperm(len(valid), device=latent.device)
             gamma = cfg.bisim_dynamics_weight if cfg.use_cewm else 0.0
+            per_dim = cfg.bisim_scale == "per_dim"
+            if per_dim and next_mean is not None:
+                # W2 scales linearly with a common factor on mean and std: 1/sqrt(D) gives the RMS.
+                rms = next_mean.shape[-1] ** -0.5
+                next_mean, next_std = next_mean * rms, next_std * rms
             target = bisimulation_distance(
                 batch["rewards"].float().flatten()[valid],
                 batch["costs"].float().flatten()[valid],
@@ -320,7 +333,7 @@ class FusionAlgorithm(Algorithm):
                 cost_weight=cfg.bisim_cost_weight,
                 dynamics_weight=gamma,
             )
-            losses["bisim"] = bisimulation_loss(latent, permutation, target)
+            losses["bisim"] = bisimulation_loss(latent, permutation, target, mean_over_dims=per_dim)
             losses["bisim_target"] = target.mean().detach()
             total = total + cfg.bisim_weight * losses["bisim"]
         losses["total"] = total

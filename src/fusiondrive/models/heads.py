@@ -85,7 +85,11 @@ def bisimulation_distance(
     return d
 
 
-def bisimulation_loss(latent: torch.Tensor, permutation: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """``mean_i (||z_i - sg(z_perm[i])||_1 - d_i)^2``: gradient reaches phi only through z_i."""
-    distance = (latent - latent[permutation].detach()).abs().sum(-1)
+def bisimulation_loss(
+    latent: torch.Tensor, permutation: torch.Tensor, target: torch.Tensor, mean_over_dims: bool = False
+) -> torch.Tensor:
+    """``mean_i (||z_i - sg(z_perm[i])||_1 - d_i)^2``: gradient reaches phi only through z_i.
+    ``mean_over_dims`` divides the L1 norm by the latent width."""
+    gap = (latent - latent[permutation].detach()).abs()
+    distance = gap.mean(-1) if mean_over_dims else gap.sum(-1)
     return (distance - target).pow(2).mean()
