@@ -25,7 +25,7 @@ from fusiondrive.algos.nets import (
     module_state,
 )
 from fusiondrive.algos.registry import register
-from fusiondrive.models.optim import adamw
+from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 
 DEFAULT_COST_LIMIT = 1.0  # the paper's kappa, used when the dataset manifest does not name one
@@ -70,9 +70,7 @@ class BCSafe(Algorithm):
 
     def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
         loss = self.loss(batch)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        minimize(self.optimizer, loss)
         return {"bc_loss": loss.item()}
 
     def validation_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:

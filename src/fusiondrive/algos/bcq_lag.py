@@ -43,7 +43,7 @@ from fusiondrive.algos.nets import (
     transition_tensors,
 )
 from fusiondrive.algos.registry import register
-from fusiondrive.models.optim import adamw
+from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 
 
@@ -115,9 +115,7 @@ class BCQLag(Algorithm):
 
         # 1. behaviour VAE
         vae_loss, vae_metrics = self.vae.loss(features.detach(), b["actions"], c.vae_kl_weight)
-        self.optimizers["vae"].zero_grad(set_to_none=True)
-        vae_loss.backward()
-        self.optimizers["vae"].step()
+        minimize(self.optimizers["vae"], vae_loss)
 
         # 2. reward and cost critics
         with torch.no_grad():
@@ -136,9 +134,7 @@ class BCQLag(Algorithm):
         q_c_data = self.cost_critic(features, b["actions"])
         reward_critic_loss = sum(F.mse_loss(q, target_r) for q in q_r_data)
         cost_critic_loss = sum(F.mse_loss(q, target_c) for q in q_c_data)
-        self.optimizers["critic"].zero_grad(set_to_none=True)
-        (reward_critic_loss + cost_critic_loss).backward()
-        self.optimizers["critic"].step()
+        minimize(self.optimizers["critic"], reward_critic_loss + cost_critic_loss)
 
         # 3. perturbation actor on the Lagrangian
         state = features.detach()
@@ -148,9 +144,7 @@ class BCQLag(Algorithm):
         q_r_pi = self.reward_critic(state, actions)[0]
         q_c_pi = self.cost_critic(state, actions)[0]
         actor_loss = (-q_r_pi + lam * q_c_pi).mean()
-        self.optimizers["actor"].zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.optimizers["actor"].step()
+        minimize(self.optimizers["actor"], actor_loss)
 
         # 4. multiplier from the policy's estimated cost
         policy_cost = q_c_pi.detach().mean().item()

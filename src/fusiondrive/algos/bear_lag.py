@@ -43,7 +43,7 @@ from fusiondrive.algos.nets import (
     transition_tensors,
 )
 from fusiondrive.algos.registry import register
-from fusiondrive.models.optim import adamw
+from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 
 
@@ -126,9 +126,7 @@ class BEARLag(Algorithm):
 
         # 1. behaviour VAE
         vae_loss, vae_metrics = self.vae.loss(features.detach(), b["actions"], c.vae_kl_weight)
-        self.optimizers["vae"].zero_grad(set_to_none=True)
-        vae_loss.backward()
-        self.optimizers["vae"].step()
+        minimize(self.optimizers["vae"], vae_loss)
 
         # 2. critics
         with torch.no_grad():
@@ -145,9 +143,7 @@ class BEARLag(Algorithm):
             target_c = b["costs"] + c.gamma * not_done * q_c.gather(1, best).squeeze(1)
         reward_critic_loss = sum(F.mse_loss(q, target_r) for q in self.reward_critic(features, b["actions"]))
         cost_critic_loss = sum(F.mse_loss(q, target_c) for q in self.cost_critic(features, b["actions"]))
-        self.optimizers["critic"].zero_grad(set_to_none=True)
-        (reward_critic_loss + cost_critic_loss).backward()
-        self.optimizers["critic"].step()
+        minimize(self.optimizers["critic"], reward_critic_loss + cost_critic_loss)
 
         # 3. actor: Lagrangian objective under the MMD support constraint
         state = features.detach()
@@ -162,15 +158,11 @@ class BEARLag(Algorithm):
         q_c_pi = self.cost_critic(state, actions)[0]
         alpha = self.log_alpha.exp().detach()
         actor_loss = (-q_r_pi + lam * q_c_pi + alpha * (mmd - c.mmd_epsilon)).mean()
-        self.optimizers["actor"].zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.optimizers["actor"].step()
+        minimize(self.optimizers["actor"], actor_loss)
 
         # 4. dual ascent on alpha: grows while the MMD exceeds eps
         alpha_loss = -(self.log_alpha.exp() * (mmd.detach() - c.mmd_epsilon)).mean()
-        self.optimizers["alpha"].zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.optimizers["alpha"].step()
+        minimize(self.optimizers["alpha"], alpha_loss)
         with torch.no_grad():
             self.log_alpha.clamp_(*c.log_alpha_range)
 

@@ -29,7 +29,7 @@ from fusiondrive.algos.nets import (
 )
 from fusiondrive.algos.registry import register
 from fusiondrive.errors import UserError
-from fusiondrive.models.optim import adamw
+from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 
 
@@ -79,9 +79,7 @@ class BNN(Algorithm):
         actions = batch["actions"].to(self.device).float()
         nlls = [-member(obs).log_prob(actions).mean() for member in self.members]
         loss = torch.stack(nlls).sum()
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        minimize(self.optimizer, loss)
         metrics = {"nll": loss.item()}
         metrics.update(
             {f"nll_{entry}": nll.item() for entry, nll in zip(self.config.members, nlls, strict=True)}

@@ -44,7 +44,7 @@ from fusiondrive.errors import UserError
 from fusiondrive.models.encoders import LIDAR_ENCODERS, EncoderConfig, StateEncoder
 from fusiondrive.models.heads import PolicyHead
 from fusiondrive.models.normalize import ObsNormalizer
-from fusiondrive.models.optim import adamw, clip_and_step, set_lr, warmup_lr
+from fusiondrive.models.optim import adamw, clip_and_step, minimize, set_lr, warmup_lr
 from fusiondrive.models.transformer import CausalTransformer
 from fusiondrive.policy import Policy
 
@@ -235,9 +235,7 @@ class CDT(Algorithm):
         losses["total"].backward()
         grad_norm = clip_and_step(self.optimizer, c.grad_clip)
         temperature_loss = self.log_temperature.exp() * (losses["entropy"].detach() - self.target_entropy)
-        self.temperature_optimizer.zero_grad(set_to_none=True)
-        temperature_loss.backward()
-        self.temperature_optimizer.step()
+        minimize(self.temperature_optimizer, temperature_loss)
         metrics = {f"loss/{k}": float(v.detach()) for k, v in losses.items()}
         metrics.update(
             {"temperature": math.exp(self.log_temperature.item()), "lr": lr, "grad_norm": grad_norm}

@@ -45,7 +45,7 @@ from fusiondrive.algos.nets import (
     transition_tensors,
 )
 from fusiondrive.algos.registry import register
-from fusiondrive.models.optim import adamw
+from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 
 
@@ -111,9 +111,7 @@ class CPQ(Algorithm):
 
         # 1. behaviour VAE and the OOD test
         vae_loss, vae_metrics = self.vae.loss(state, b["actions"], c.vae_kl_weight)
-        self.optimizers["vae"].zero_grad(set_to_none=True)
-        vae_loss.backward()
-        self.optimizers["vae"].step()
+        minimize(self.optimizers["vae"], vae_loss)
         with torch.no_grad():
             policy_actions, _ = self.actor(state).rsample()
             data_kl = self.vae.kl(state, b["actions"]).mean()
@@ -133,9 +131,7 @@ class CPQ(Algorithm):
         q_c_ood = self.cost_critic(features, policy_actions)
         ood_loss = (ood * F.relu(self.ood_cost - q_c_ood).pow(2)).sum(0).mean()
         cost_critic_loss = cost_td_loss + c.ood_weight * ood_loss
-        self.optimizers["critic"].zero_grad(set_to_none=True)
-        (reward_critic_loss + cost_critic_loss).backward()
-        self.optimizers["critic"].step()
+        minimize(self.optimizers["critic"], reward_critic_loss + cost_critic_loss)
 
         # 4. actor: reward value only where the cost critic allows it
         dist = self.actor(state)
@@ -144,9 +140,7 @@ class CPQ(Algorithm):
         q_c_pi = self.cost_critic(state, actions).max(0).values
         safe = (q_c_pi <= self.threshold).float().detach()
         actor_loss = (-q_r_pi * safe + (1.0 - safe) * q_c_pi + c.entropy_weight * log_prob).mean()
-        self.optimizers["actor"].zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.optimizers["actor"].step()
+        minimize(self.optimizers["actor"], actor_loss)
 
         soft_update(self.reward_critic_target, self.reward_critic, c.tau)
         soft_update(self.cost_critic_target, self.cost_critic, c.tau)

@@ -24,7 +24,7 @@ from fusiondrive.algos.nets import FeedForwardPolicy, ObsEncoder, load_module_st
 from fusiondrive.algos.registry import register
 from fusiondrive.models.distributions import TanhGaussian, clamp_log_std
 from fusiondrive.models.mlp import mlp
-from fusiondrive.models.optim import adamw
+from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 
 
@@ -78,9 +78,7 @@ class GSA(Algorithm):
         usage = log_gate.exp().mean(0)
         balance = (usage * (usage.clamp_min(1e-8).log() + math.log(c.num_experts))).sum()
         loss = nll + c.balance_weight * balance
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        minimize(self.optimizer, loss)
         return {
             "loss": loss.item(),
             "nll": nll.item(),

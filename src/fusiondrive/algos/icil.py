@@ -38,7 +38,7 @@ from fusiondrive.algos.nets import (
 from fusiondrive.algos.registry import register
 from fusiondrive.models.distributions import clamp_log_std, gaussian_log_prob
 from fusiondrive.models.mlp import mlp
-from fusiondrive.models.optim import adamw
+from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 
 
@@ -145,26 +145,20 @@ class ICIL(Algorithm):
             + c.mi_weight * mi_upper
             + c.energy_weight * energy_policy
         )
-        self.optimizers["main"].zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizers["main"].step()
+        minimize(self.optimizers["main"], loss)
         # The estimator and energy model received gradients above that are not theirs to follow.
         self.optimizers["mi"].zero_grad(set_to_none=True)
         self.optimizers["energy"].zero_grad(set_to_none=True)
 
         # CLUB's variational q(z_n | z_c): maximum likelihood on the current (detached) features.
         mi_fit_loss = -self._noise_log_likelihood(z_c.detach(), z_n.detach()).mean()
-        self.optimizers["mi"].zero_grad(set_to_none=True)
-        mi_fit_loss.backward()
-        self.optimizers["mi"].step()
+        minimize(self.optimizers["mi"], mi_fit_loss)
 
         # Energy model of the data's next causal states: low on data, high on perturbed states.
         negatives = next_z_c + c.energy_noise_std * torch.randn_like(next_z_c)
         e_pos, e_neg = self.energy(next_z_c), self.energy(negatives)
         energy_loss = (e_pos - e_neg).mean() + c.energy_reg_weight * (e_pos.pow(2) + e_neg.pow(2)).mean()
-        self.optimizers["energy"].zero_grad(set_to_none=True)
-        energy_loss.backward()
-        self.optimizers["energy"].step()
+        minimize(self.optimizers["energy"], energy_loss)
 
         return {
             "loss": loss.item(),

@@ -41,3 +41,10 @@ def clip_and_step(optimizer: torch.optim.Optimizer, max_grad_norm: float) -> flo
     optimizer.step()
     optimizer.zero_grad(set_to_none=True)
     return norm
+
+
+def minimize(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One plain gradient step on ``loss``: zero the grads, backward, step (no clipping)."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
