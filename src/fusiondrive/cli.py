@@ -38,13 +38,32 @@ def _register_commands() -> None:
 _register_commands()
 
 
+def _is_click_error(err: BaseException) -> bool:
+    # typer >= 0.20 bundles its own copy of click (typer._click), older typer uses click itself;
+    # match either by class name so this path imports nothing (click is not a dependency).
+    return any(cls.__name__ == "ClickException" for cls in type(err).__mro__) and hasattr(err, "show")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the app, turning ``UserError`` into a one-line message and exit code 2."""
+    """Entry point: run the app, turning ``UserError`` into a one-line message and exit code 2.
+
+    Usage errors print typer's short message and exit 2; Ctrl-C exits 130 with one line saying
+    what was kept (``Interrupted``); a write the file system refused exits 1 (``WriteFailure``).
+    """
+    from fusiondrive.errors import Interrupted
+    from fusiondrive.executor import WorkerCrashError
+
     try:
-        app(args=argv, standalone_mode=False)
+        result = app(args=argv, standalone_mode=False)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code
+    except Interrupted as err:
+        print(f"interrupted: {err}", file=sys.stderr)
+        return err.exit_code
+    except WorkerCrashError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except typer.Exit as exit_:
         return exit_.exit_code
     except typer.Abort:
@@ -54,12 +73,15 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except Exception as err:  # click's usage errors come through here
-        import click
-
-        if isinstance(err, click.ClickException):
-            err.show()
-            return err.exit_code
+        if _is_click_error(err):
+            err.show()  # type: ignore[attr-defined]
+            return int(getattr(err, "exit_code", 2))
         raise
+    # In non-standalone mode typer returns the exit code of a Ctrl-C (130) or ctx.exit(n).
+    if isinstance(result, int) and not isinstance(result, bool):
+        if result == 130:
+            print("interrupted", file=sys.stderr)
+        return result
     return 0
 
 

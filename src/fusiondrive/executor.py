@@ -4,7 +4,12 @@ Collection and evaluation both use this. Each worker runs ``init_fn()`` once (bu
 simulator is expensive, and MetaDrive allows one engine per process) and then runs tasks
 ``task_fn(state, task)`` one after another. A worker that dies mid-task (segfault, OOM kill,
 ``os._exit``) is replaced and the task re-run with the same inputs, at most ``max_retries``
-times; each retry is logged and recorded in ``TaskRun.retries``. An ordinary Python exception
+times; each retry is logged and recorded in ``TaskRun.retries``. A worker that dies while
+starting up (before its first task) is replaced the same way, at most ``max_retries`` times in
+a row (``TaskRun.startup_failures``). Local workers ignore Ctrl-C (the parent stops them) and
+exit when their parent process dies, so a killed parent never leaves a worker writing. A
+``UserError`` raised in a worker (e.g. a disk-full ``WriteFailure``) reaches the caller as the
+same one-line error. An ordinary Python exception
 inside a task is a bug, not a crash: it is re-raised in the caller with the worker's traceback.
 
 The local backend does not use ``multiprocessing.Pool`` because a pool hides which task a
@@ -17,6 +22,10 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
+import os
+import signal
+import sys
+import time
 import traceback
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -29,6 +38,7 @@ from fusiondrive.errors import UserError
 log = logging.getLogger(__name__)
 
 BACKENDS = ("local", "ray")
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 RAY_EXTRA_HINT = "install the 'ray' extra: pip install 'fusiondrive[ray]'"
 
 
@@ -74,6 +84,8 @@ class TaskRun:
 
     _generator: Iterator[tuple[int, Any]]
     retries: list[RetryRecord] = field(default_factory=list)
+    # Workers that died while starting up (before their first task); each was replaced.
+    startup_failures: list[str] = field(default_factory=list)
 
     def __iter__(self) -> TaskRun:
         return self
@@ -103,12 +115,13 @@ def run_tasks(
     config.validate()
     task_list = list(tasks)
     retries: list[RetryRecord] = []
+    startup: list[str] = []
     if config.backend == "ray":
         ray = _import_ray()
         generator = _run_ray(ray, init_fn, task_fn, task_list, config, retries)
     else:
-        generator = _run_local(init_fn, task_fn, task_list, config, retries)
-    return TaskRun(generator, retries)
+        generator = _run_local(init_fn, task_fn, task_list, config, retries, startup)
+    return TaskRun(generator, retries, startup)
 
 
 def _record_retry(
@@ -127,9 +140,42 @@ def _record_retry(
 # local backend
 
 
-def _local_worker(conn: Connection, init_fn: Callable[[], Any], task_fn: Callable[[Any, Any], Any]) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this worker exit when its parent does (a killed parent must not leave it writing)."""
+    # Ctrl-C reaches the whole process group; the parent decides what happens, workers stay quiet.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before the death signal was armed
+        os._exit(1)
+    # Elsewhere (and as a second line on Linux): a thread that watches the parent.
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
+def _local_worker(
+    conn: Connection,
+    init_fn: Callable[[], Any],
+    task_fn: Callable[[Any, Any], Any],
+    parent_pid: int | None = None,
+) -> None:
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
     try:
         state = init_fn()
+    except UserError as err:  # e.g. a write the file system refused: the parent shows its one line
+        conn.send(("user_error", -1, err))
+        return
     except BaseException:  # report any init failure to the parent instead of dying silently
         conn.send(("init_error", -1, traceback.format_exc()))
         return
@@ -141,6 +187,9 @@ def _local_worker(conn: Connection, init_fn: Callable[[], Any], task_fn: Callabl
         index, task = message
         try:
             result = task_fn(state, task)
+        except UserError as err:
+            conn.send(("user_error", index, err))
+            continue
         except BaseException:
             conn.send(("task_error", index, traceback.format_exc()))
             continue
@@ -150,7 +199,9 @@ def _local_worker(conn: Connection, init_fn: Callable[[], Any], task_fn: Callabl
 class _LocalWorker:
     def __init__(self, context: Any, init_fn: Callable, task_fn: Callable):
         self.conn, child_conn = context.Pipe(duplex=True)
-        self.process = context.Process(target=_local_worker, args=(child_conn, init_fn, task_fn), daemon=True)
+        self.process = context.Process(
+            target=_local_worker, args=(child_conn, init_fn, task_fn, os.getpid()), daemon=True
+        )
         self.process.start()
         child_conn.close()  # so the parent sees EOF when the child dies
         self.task: tuple[int, Any] | None = None
@@ -173,9 +224,12 @@ def _run_local(
     tasks: list[Any],
     config: ExecutorConfig,
     retries: list[RetryRecord],
+    startup_failures: list[str] | None = None,
 ) -> Iterator[tuple[int, Any]]:
     if not tasks:
         return
+    startup_failures = [] if startup_failures is None else startup_failures
+    consecutive_startup_deaths = 0  # reset whenever a worker comes up
     context = mp.get_context("spawn")  # one simulator engine per process; fork would copy engine state
     pending: deque[tuple[int, Any]] = deque(enumerate(tasks))
     attempts = [0] * len(tasks)
@@ -206,7 +260,17 @@ def _run_local(
                     reason = f"exit code {worker.process.exitcode}"
                     if worker.task is None:
                         if not worker.ready:
-                            raise WorkerCrashError(f"a worker died while starting up ({reason})")
+                            # Like a crash mid-task (MetaDrive can segfault while building its
+                            # engine): replace the worker, at most max_retries times in a row.
+                            consecutive_startup_deaths += 1
+                            if consecutive_startup_deaths > config.max_retries:
+                                raise WorkerCrashError(
+                                    f"workers died while starting up {consecutive_startup_deaths} times "
+                                    f"in a row (last: {reason}); giving up after "
+                                    f"max_retries={config.max_retries}"
+                                )
+                            startup_failures.append(reason)
+                            log.warning("a worker died while starting up (%s); starting another", reason)
                     else:
                         index, task = worker.task
                         attempts[index] += 1
@@ -220,6 +284,9 @@ def _run_local(
                 kind, index, payload = message
                 if kind == "ready":
                     worker.ready = True
+                    consecutive_startup_deaths = 0
+                elif kind == "user_error":
+                    raise payload
                 elif kind == "init_error":
                     raise TaskError(f"worker initialisation failed:\n{payload}")
                 elif kind == "task_error":
@@ -230,6 +297,11 @@ def _run_local(
                     yield index, payload
                 assign(worker)
     finally:
+        # Idle workers are asked to stop; busy ones (an interruption or error) are killed at once:
+        # their task's output is atomic, so a killed task leaves nothing half-written.
+        for worker in workers:
+            if worker.task is not None and worker.process.is_alive():
+                worker.process.kill()
         for worker in workers:
             worker.stop()
 
@@ -304,6 +376,9 @@ def _run_ray(
                 idle.append(_Actor.remote(init_fn, task_fn))
                 continue
             except ray.exceptions.RayTaskError as err:
+                cause = getattr(err, "cause", None)
+                if isinstance(cause, UserError):
+                    raise cause from None
                 raise TaskError(f"task {index} raised:\n{err}") from err
             idle.append(actor)
             yield index, result

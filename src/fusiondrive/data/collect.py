@@ -25,9 +25,11 @@ from typing import Any
 import numpy as np
 import yaml
 
+from fusiondrive import locks
 from fusiondrive.data import schema
 from fusiondrive.data.storage import (
     EpisodeRecord,
+    file_sha256,
     open_shard,
     read_manifest,
     remove_stale_temp_files,
@@ -36,8 +38,9 @@ from fusiondrive.data.storage import (
     write_manifest,
     write_shard,
 )
-from fusiondrive.errors import UserError
+from fusiondrive.errors import Interrupted, UserError
 from fusiondrive.executor import ExecutorConfig, run_tasks
+from fusiondrive.fsio import write_errors
 
 log = logging.getLogger(__name__)
 
@@ -256,11 +259,17 @@ def drive_episode(env: Any, plan: EpisodePlan) -> EpisodeRecord:
 def _run_unit(env: Any, task: UnitTask) -> dict[str, Any]:
     started = time.perf_counter()
     episodes = [drive_episode(env, plan) for plan in task.plans]
-    write_shard(
-        Path(task.shard_path),
-        episodes,
-        {"unit": task.unit, "dataset_id": task.dataset_id, "episode_indices": [p.index for p in task.plans]},
-    )
+    # A full disk is one line (WriteFailure), not pages of HDF5 traceback; the shard is atomic.
+    with write_errors(task.shard_path):
+        write_shard(
+            Path(task.shard_path),
+            episodes,
+            {
+                "unit": task.unit,
+                "dataset_id": task.dataset_id,
+                "episode_indices": [p.index for p in task.plans],
+            },
+        )
     return {
         "unit": task.unit,
         "episodes": len(episodes),
@@ -298,10 +307,29 @@ def _prepare_directory(out: Path, spec: CollectionSpec) -> dict[str, Any] | None
         if (out / schema.MANIFEST_NAME).is_file():
             manifest = read_manifest(out)
             if manifest.get("dataset_id") == dataset_id:
-                return manifest
+                damaged = _damaged_shards(out, manifest)
+                if not damaged:
+                    return manifest
+                # Repair: drop what no longer matches the manifest, then re-collect those units.
+                log.warning(
+                    "re-collecting %d missing or damaged shards: %s", len(damaged), ", ".join(damaged)
+                )
+                for name in damaged:
+                    (out / name).unlink(missing_ok=True)
+                (out / schema.MANIFEST_NAME).unlink()
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(spec_path, {"dataset_id": dataset_id, "spec": dataclasses.asdict(spec)})
     return None
+
+
+def _damaged_shards(out: Path, manifest: dict[str, Any]) -> list[str]:
+    """Shards the manifest lists that are missing or whose checksum differs from it."""
+    damaged = []
+    for entry in manifest.get("shards", []):
+        path = out / entry["file"]
+        if not path.is_file() or file_sha256(path) != entry.get("sha256"):
+            damaged.append(entry["file"])
+    return damaged
 
 
 def _finished_units(out: Path, spec: CollectionSpec) -> set[int]:
@@ -351,11 +379,18 @@ def collect(
     progress: bool = True,
 ) -> CollectResult:
     """Collect (or finish collecting) ``spec`` into ``out``; returns what was done and the manifest."""
-    from tqdm import tqdm
-
     out = Path(out)
     executor = executor or ExecutorConfig()
     executor.validate()
+    with locks.hold(out, "collect"):
+        return _collect_locked(spec, out, executor, created_by, progress)
+
+
+def _collect_locked(
+    spec: CollectionSpec, out: Path, executor: ExecutorConfig, created_by: str, progress: bool
+) -> CollectResult:
+    from tqdm import tqdm
+
     started = time.perf_counter()
     complete = _prepare_directory(out, spec)
     if complete is not None:
@@ -375,22 +410,32 @@ def collect(
     ]
     done_episodes = sum(len(spec.unit_episodes(u)) for u in done)
     steps_run = 0
+    units_finished = len(done)
     run = run_tasks(functools.partial(_init_worker, spec.env_config), _run_unit, tasks, executor)
-    with tqdm(
-        total=spec.episodes,
-        initial=done_episodes,
-        unit="ep",
-        desc="collect",
-        disable=not progress,
-        dynamic_ncols=True,
-    ) as bar:
-        for _, summary in run:
-            steps_run += summary["steps"]
-            elapsed = time.perf_counter() - started
-            bar.set_postfix(
-                steps=steps_run, steps_per_s=f"{steps_run / max(elapsed, 1e-9):.0f}", refresh=False
-            )
-            bar.update(summary["episodes"])
+    try:
+        with tqdm(
+            total=spec.episodes,
+            initial=done_episodes,
+            unit="ep",
+            desc="collect",
+            disable=not progress,
+            dynamic_ncols=True,
+        ) as bar:
+            for _, summary in run:
+                steps_run += summary["steps"]
+                units_finished += 1
+                elapsed = time.perf_counter() - started
+                bar.set_postfix(
+                    steps=steps_run, steps_per_s=f"{steps_run / max(elapsed, 1e-9):.0f}", refresh=False
+                )
+                bar.update(summary["episodes"])
+    except KeyboardInterrupt:
+        run.close()
+        remove_stale_temp_files(out)
+        raise Interrupted(
+            f"collection stopped; {units_finished} of {spec.num_units} work units are saved in {out}; "
+            "re-run the same command to collect the rest"
+        ) from None
     remove_stale_temp_files(out)  # a worker killed while writing leaves its temp file behind
     collection = {
         **dataclasses.asdict(spec),

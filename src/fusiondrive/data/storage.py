@@ -10,10 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +19,9 @@ import numpy as np
 
 from fusiondrive.data import schema
 from fusiondrive.errors import UserError
+
+# The one atomic-write implementation lives in fusiondrive.fsio; re-exported for this package.
+from fusiondrive.fsio import atomic_path, remove_stale_temp_files, write_json_atomic  # noqa: F401
 
 
 @dataclass
@@ -37,55 +36,6 @@ class EpisodeRecord:
     @property
     def length(self) -> int:
         return int(len(self.steps["rewards"]))
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # not every platform can open a directory
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-@contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temp path next to ``path``; on success fsync it and ``os.replace`` it into place."""
-    path = Path(path)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=schema.TMP_SUFFIX, dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    os.chmod(tmp, 0o666 & ~_current_umask())  # mkstemp makes 0600; the result should look like any new file
-    try:
-        yield tmp
-        with open(tmp, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-
-
-def remove_stale_temp_files(directory: Path) -> list[Path]:
-    """Delete temp files a killed writer left behind; they are never valid data."""
-    stale = sorted(Path(directory).glob(f".*{schema.TMP_SUFFIX}"))
-    for path in stale:
-        path.unlink(missing_ok=True)
-    return stale
 
 
 def file_sha256(path: Path) -> str:
@@ -153,8 +103,7 @@ def _shard_error(path: Path, what: str, err: BaseException | str) -> UserError:
     detail = err if isinstance(err, str) else f"{type(err).__name__}: {err}"
     return UserError(
         f"shard {path.name} of dataset {path.parent} is damaged ({what}: {detail}); "
-        "re-run the collection command into a new directory (or delete this shard and re-run the same "
-        "command to re-collect it)"
+        "re-run the same `fusiondrive collect` command to re-collect it"
     )
 
 

@@ -1,0 +1,41 @@
+"""Worker functions for the robustness tests (top-level, so spawned workers can import them)."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from fusiondrive.errors import UserError
+
+
+def init_crash_first_times(marker_dir: str, times: int) -> dict:
+    """Die during start-up (like a MetaDrive segfault) the first ``times`` worker starts."""
+    directory = Path(marker_dir)
+    started = len(list(directory.glob("start-*")))
+    (directory / f"start-{started}-{os.getpid()}").touch()
+    if started < times:
+        os._exit(11)
+    return {"pid": os.getpid()}
+
+
+def double_task(state: dict, task: int) -> int:
+    return 2 * task
+
+
+def user_error_task(state: dict, task: int) -> int:
+    raise UserError(f"no space left on /data writing unit-{task:05d}.h5")
+
+
+def slow_marker_task(state: dict, task: tuple[str, float]) -> int:
+    """Mark that the task started, sleep, then write a 'done' file (must not happen if orphaned)."""
+    marker_dir, seconds = task
+    directory = Path(marker_dir)
+    (directory / f"started-{os.getpid()}").touch()
+    time.sleep(seconds)
+    (directory / f"done-{os.getpid()}").touch()
+    return 0
+
+
+def none_init() -> None:
+    return None
