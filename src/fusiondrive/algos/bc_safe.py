@@ -3,7 +3,9 @@
 ``select_episodes`` keeps the episodes whose episodic cost is *strictly below* the budget
 kappa. With kappa = 1 a collision or leaving the road costs exactly 1 and ends the episode, so
 "cost <= 1" would keep crashed episodes that had no other cost; "< kappa" is what the paper
-means by "no critical violation occurred". The trainer calls it to restrict the sampler.
+means by "no critical violation occurred". The trainer calls it to restrict the sampler. The
+hook is ``nets.SafeEpisodeSelection``, shared with icil, bnn and gsa; ``safe_episodes_only:
+false`` turns it off (plain BC on every episode).
 
 Loss: ``L = |pi(s) - a|^2`` (deterministic tanh actor; acting uses ``pi(s)`` itself).
 """
@@ -13,49 +15,40 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 
-from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
+from fusiondrive.algos.base import Algorithm, DataSpec
 from fusiondrive.algos.nets import (
+    DEFAULT_COST_LIMIT,
     DeterministicActor,
     FeedForwardPolicy,
     ObsEncoder,
+    SafeEpisodeSelection,
+    SafeImitationConfig,
     load_module_state,
     module_state,
+    safe_episodes,
 )
 from fusiondrive.algos.registry import register
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 
-DEFAULT_COST_LIMIT = 1.0  # the paper's kappa, used when the dataset manifest does not name one
+__all__ = ["DEFAULT_COST_LIMIT", "BCSafe", "BCSafeConfig", "safe_episodes"]
 
 
 @dataclass
-class BCSafeConfig(AlgoConfig):
+class BCSafeConfig(SafeImitationConfig):
     batch_size: int = 256
     hidden: tuple[int, ...] = (256, 256)
     bev_features: int = 128
 
 
-def safe_episodes(episode_costs: np.ndarray, episodes: np.ndarray, cost_limit: float) -> np.ndarray:
-    """The subset of ``episodes`` whose episodic cost is strictly below ``cost_limit``."""
-    episodes = np.asarray(episodes, dtype=np.int64)
-    return episodes[np.asarray(episode_costs)[episodes] < cost_limit]
-
-
 @register("bc-safe")
-class BCSafe(Algorithm):
+class BCSafe(SafeEpisodeSelection, Algorithm):
     name = "bc-safe"
     description = "Behaviour cloning on the trajectories whose episodic cost is below kappa"
     config_cls = BCSafeConfig
     sampler_kind = "transition"
-
-    @classmethod
-    def select_episodes(cls, dataset: Any, config: BCSafeConfig, episodes: np.ndarray) -> np.ndarray:
-        """Trainer hook: train only on safe episodes (kappa from the dataset manifest, like the DataSpec)."""
-        cost_limit = float(dataset.manifest.get("cost_limit", DEFAULT_COST_LIMIT))
-        return safe_episodes(dataset.episode_costs, episodes, cost_limit)
 
     def __init__(self, config: BCSafeConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)

@@ -19,11 +19,13 @@ from typing import Any
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
+from fusiondrive.algos.base import Algorithm, DataSpec
 from fusiondrive.algos.nets import (
     FeedForwardPolicy,
     GaussianActor,
     ObsEncoder,
+    SafeEpisodeSelection,
+    SafeImitationConfig,
     load_module_state,
     module_state,
 )
@@ -34,7 +36,7 @@ from fusiondrive.policy import Policy
 
 
 @dataclass
-class BNNConfig(AlgoConfig):
+class BNNConfig(SafeImitationConfig):
     batch_size: int = 256
     hidden: tuple[int, ...] = (256, 256)
     bev_features: int = 128
@@ -54,7 +56,7 @@ class _Member(nn.Module):
 
 
 @register("bnn")
-class BNN(Algorithm):
+class BNN(SafeEpisodeSelection, Algorithm):
     name = "bnn"
     description = "Ensemble of policies on different sensor encoders; the least uncertain member acts"
     config_cls = BNNConfig

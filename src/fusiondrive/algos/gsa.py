@@ -19,8 +19,15 @@ from typing import Any
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
-from fusiondrive.algos.nets import FeedForwardPolicy, ObsEncoder, load_module_state, module_state
+from fusiondrive.algos.base import Algorithm, DataSpec
+from fusiondrive.algos.nets import (
+    FeedForwardPolicy,
+    ObsEncoder,
+    SafeEpisodeSelection,
+    SafeImitationConfig,
+    load_module_state,
+    module_state,
+)
 from fusiondrive.algos.registry import register
 from fusiondrive.models.distributions import TanhGaussian, clamp_log_std
 from fusiondrive.models.mlp import mlp
@@ -29,7 +36,7 @@ from fusiondrive.policy import Policy
 
 
 @dataclass
-class GSAConfig(AlgoConfig):
+class GSAConfig(SafeImitationConfig):
     batch_size: int = 256
     hidden: tuple[int, ...] = (256, 256)  # the gating network
     bev_features: int = 128
@@ -52,7 +59,7 @@ class _LinearExperts(nn.Module):
 
 
 @register("gsa")
-class GSA(Algorithm):
+class GSA(SafeEpisodeSelection, Algorithm):
     name = "gsa"
     description = "Hierarchical policy: a learned gate over a mixture of simple (linear) policies"
     config_cls = GSAConfig

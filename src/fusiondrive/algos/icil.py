@@ -11,12 +11,25 @@ what varies between environments. Per update on transitions ``(s, a, s')``:
   - E[log q(z_n'|z_c)]`` with ``z_n'`` from shuffled samples; the variational ``q`` is trained
   by its own likelihood loss. Minimizing it makes the causal part independent of the noise
   part. Both feature sets are tanh-bounded.
-- ``L_energy = E(g(sg(z_c), pi(sg(z_c))))`` — the next state the policy leads to should have low
-  energy under an energy model of the data's next causal states; the energy model is trained
-  contrastively: ``E(z_c') - E(z_c' + noise) + w_reg (E(z_c')^2 + E(z_c' + noise)^2)``.
+- ``L_energy = E(sg[g](sg(z_c), pi(sg(z_c))))`` — the next state the policy leads to should
+  have low energy under an energy model of the data's next causal states. Only the actor
+  follows this term: the dynamics model ``g`` and the energy model are used with frozen
+  (detached) parameters. The energy model is trained contrastively:
+  ``E(z_c') - E(z_c' + noise) + w_reg (E(z_c')^2 + E(z_c' + noise)^2)``.
+
+Boundedness (what went wrong before): ``g`` predicts a tanh-bounded next state (its target
+``f_c(x')`` is tanh-bounded) and the energy is ``B tanh(e(z) / B)`` with ``B =
+energy_bound``. Earlier the energy term also trained ``g``, whose output was unbounded, and
+the energy was a plain ReLU MLP: minimizing ``E(g(z_c, pi(z_c)))`` moved ``g``'s predictions
+(and the actor's actions) far outside the region the energy model was fitted on, where a
+piecewise-linear energy falls without bound (``energy_policy`` ~ -1,100, the total loss
+negative, the actor's outputs saturated and ``bc_loss`` stuck at ~1.6: the car steered off
+the road within 8-28 steps). Now ``w_energy L_energy >= -w_energy B``: the loss is bounded
+below and the energy term cannot outweigh imitation.
 
 ``L = L_bc + w_recon L_recon + w_dyn L_dyn + w_mi L_mi + w_energy L_energy``.
-Acting (deterministic): ``pi(tanh(f_c(x)))``.
+Acting (deterministic): ``pi(tanh(f_c(x)))``. Trains on the safe episodes (cost < kappa)
+unless ``safe_episodes_only: false`` (``nets.SafeEpisodeSelection``, shared with bc-safe).
 """
 
 from __future__ import annotations
@@ -25,12 +38,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from torch.func import functional_call
 
-from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
+from fusiondrive.algos.base import Algorithm, DataSpec
 from fusiondrive.algos.nets import (
     DeterministicActor,
     FeedForwardPolicy,
     ObsEncoder,
+    SafeEpisodeSelection,
+    SafeImitationConfig,
     load_module_state,
     module_state,
     transition_tensors,
@@ -43,7 +59,7 @@ from fusiondrive.policy import Policy
 
 
 @dataclass
-class ICILConfig(AlgoConfig):
+class ICILConfig(SafeImitationConfig):
     batch_size: int = 256
     hidden: tuple[int, ...] = (256, 256)
     bev_features: int = 128
@@ -55,11 +71,12 @@ class ICILConfig(AlgoConfig):
     energy_weight: float = 0.1
     energy_noise_std: float = 0.5  # negatives for the energy model: data next states + this noise
     energy_reg_weight: float = 0.1  # keeps energies near 0 (the contrastive loss alone is unbounded)
+    energy_bound: float = 1.0  # B: energies are B tanh(e / B), in (-B, B)
     aux_lr: float = 3e-4  # learning rate of the CLUB estimator and the energy model
 
 
 @register("icil")
-class ICIL(Algorithm):
+class ICIL(SafeEpisodeSelection, Algorithm):
     name = "icil"
     description = (
         "Invariant Causal Imitation Learning: causal/noise encoders, latent dynamics, MI and energy terms"
@@ -113,6 +130,20 @@ class ICIL(Algorithm):
     def _noise(self, x: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.noise_encoder(x))
 
+    def _next_causal(self, z_c: torch.Tensor, actions: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """Latent dynamics ``g(z_c, a)``, tanh-bounded like its target ``f_c(x')``; ``frozen``
+        evaluates it with detached parameters (gradients reach only the inputs)."""
+        inputs = torch.cat([z_c, actions], -1)
+        if frozen:
+            return torch.tanh(functional_call(self.dynamics, _detached(self.dynamics), (inputs,)))
+        return torch.tanh(self.dynamics(inputs))
+
+    def _energy(self, z: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """``B tanh(e(z) / B)``: bounded, so no input can drive the energy to -inf."""
+        bound = self.config.energy_bound
+        raw = functional_call(self.energy, _detached(self.energy), (z,)) if frozen else self.energy(z)
+        return bound * torch.tanh(raw / bound)
+
     def _noise_log_likelihood(self, z_c: torch.Tensor, z_n: torch.Tensor) -> torch.Tensor:
         mean, log_std = self.mi_estimator(z_c).chunk(2, -1)
         return gaussian_log_prob(mean, clamp_log_std(log_std), z_n)
@@ -127,7 +158,7 @@ class ICIL(Algorithm):
 
         bc_loss = (self.actor(z_c) - b["actions"]).pow(2).sum(-1).mean()
         recon_loss = (self.decoder(torch.cat([z_c, z_n], -1)) - x.detach()).pow(2).mean()
-        predicted_next = self.dynamics(torch.cat([z_c, b["actions"]], -1))
+        predicted_next = self._next_causal(z_c, b["actions"])
         dynamics_loss = (predicted_next - next_z_c).pow(2).mean()
         shuffled = torch.randperm(z_n.shape[0], device=self.device)
         mi_estimate = (
@@ -135,9 +166,10 @@ class ICIL(Algorithm):
         ).mean()
         # A negative estimate only says q is not fitted yet (the true MI is >= 0): nothing to follow.
         mi_upper = mi_estimate.clamp_min(0.0)
+        # Only the actor learns from the energy term: the dynamics and energy models are frozen here.
         state = z_c.detach()
-        policy_next = self.dynamics(torch.cat([state, self.actor(state)], -1))
-        energy_policy = self.energy(policy_next).mean()
+        policy_next = self._next_causal(state, self.actor(state), frozen=True)
+        energy_policy = self._energy(policy_next, frozen=True).mean()
         loss = (
             bc_loss
             + c.recon_weight * recon_loss
@@ -146,9 +178,8 @@ class ICIL(Algorithm):
             + c.energy_weight * energy_policy
         )
         minimize(self.optimizers["main"], loss)
-        # The estimator and energy model received gradients above that are not theirs to follow.
+        # The estimator received gradients above (through L_mi) that are not its to follow.
         self.optimizers["mi"].zero_grad(set_to_none=True)
-        self.optimizers["energy"].zero_grad(set_to_none=True)
 
         # CLUB's variational q(z_n | z_c): maximum likelihood on the current (detached) features.
         mi_fit_loss = -self._noise_log_likelihood(z_c.detach(), z_n.detach()).mean()
@@ -156,7 +187,7 @@ class ICIL(Algorithm):
 
         # Energy model of the data's next causal states: low on data, high on perturbed states.
         negatives = next_z_c + c.energy_noise_std * torch.randn_like(next_z_c)
-        e_pos, e_neg = self.energy(next_z_c), self.energy(negatives)
+        e_pos, e_neg = self._energy(next_z_c), self._energy(negatives)
         energy_loss = (e_pos - e_neg).mean() + c.energy_reg_weight * (e_pos.pow(2) + e_neg.pow(2)).mean()
         minimize(self.optimizers["energy"], energy_loss)
 
@@ -183,3 +214,7 @@ class ICIL(Algorithm):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         load_module_state(state, self._modules(), self.optimizers)
+
+
+def _detached(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {name: p.detach() for name, p in module.named_parameters()}

@@ -378,3 +378,44 @@ def transition_tensors(
 def cost_threshold(spec: DataSpec, gamma: float) -> float:
     """The Q_c threshold of this dataset's budget and horizon (see ``per_step_cost_threshold``)."""
     return per_step_cost_threshold(spec.cost_limit, spec.horizon, gamma)
+
+
+# ---------------------------------------------------------------------------------------------
+# Safe-episode selection shared by the safe imitation baselines (bc-safe, icil, bnn, gsa)
+
+DEFAULT_COST_LIMIT = 1.0  # the paper's kappa, used when the dataset manifest does not name one
+
+
+def safe_episodes(episode_costs: np.ndarray, episodes: np.ndarray, cost_limit: float) -> np.ndarray:
+    """The subset of ``episodes`` whose episodic cost is strictly below ``cost_limit``.
+
+    With kappa = 1 a collision or leaving the road costs exactly 1 and ends the episode, so
+    "cost <= 1" would keep crashed episodes that had no other cost; "< kappa" is the paper's
+    "no critical violation occurred".
+    """
+    episodes = np.asarray(episodes, dtype=np.int64)
+    return episodes[np.asarray(episode_costs)[episodes] < cost_limit]
+
+
+@dataclass
+class SafeImitationConfig(AlgoConfig):
+    """Fields of every safe imitation baseline."""
+
+    # Train on the episodes whose cost is below kappa only ("safe state and action transition
+    # pairs", the paper's IL baselines); false imitates every episode (plain imitation).
+    safe_episodes_only: bool = True
+
+
+class SafeEpisodeSelection:
+    """Mixin for an ``Algorithm`` whose config is a ``SafeImitationConfig``: the trainer's
+    ``select_episodes`` hook keeps the safe episodes (kappa from the dataset manifest, like the
+    ``DataSpec``) unless ``config.safe_episodes_only`` is false."""
+
+    @classmethod
+    def select_episodes(cls, dataset: Any, config: SafeImitationConfig, episodes: np.ndarray) -> np.ndarray:
+        if not isinstance(config.safe_episodes_only, bool):
+            raise UserError(f"safe_episodes_only must be true or false, got {config.safe_episodes_only!r}")
+        if not config.safe_episodes_only:
+            return np.asarray(episodes, dtype=np.int64)
+        cost_limit = float((getattr(dataset, "manifest", None) or {}).get("cost_limit", DEFAULT_COST_LIMIT))
+        return safe_episodes(dataset.episode_costs, episodes, cost_limit)
