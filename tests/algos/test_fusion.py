@@ -47,7 +47,7 @@ def test_each_loss_term_on_a_hand_made_batch():
     out = algo.model(batch)
     mask = batch["mask"]
     # L_act: tanh-Gaussian NLL of the data actions at the state tokens, over real steps only.
-    policy = algo.model.policy_head(out.state_out)
+    policy = algo.model.policy(out, batch)
     nll_act = -policy.log_prob(batch["actions"])
     torch.testing.assert_close(losses["act"], nll_act[mask].mean(), rtol=1e-4, atol=1e-4)
     # L_rtg / L_ctg: Gaussian NLL of next_rtg / next_ctg from the action tokens.
@@ -207,11 +207,31 @@ def test_plain_dt_decrement_switch():
     np.testing.assert_allclose(ctg, [1, 1, 0.5, 0], atol=1e-5)
 
 
+class _Road:
+    def __init__(self, road):
+        self.road = road
+
+
 def test_default_targets_are_documented_values():
-    policy = make_algo().policy()
-    policy.reset(2)
+    algo = make_algo()
+    algo.spec.episode_outcomes = {
+        "straight": [[0.0, 10.0], [0.5, 20.0], [0.9, 30.0], [5.0, 90.0]],
+        "curve": [[3.0, 50.0], [4.0, 60.0], [8.0, 70.0]],
+    }
+    policy = algo.policy()
+    policy.reset(2, envs=[_Road("straight"), _Road("curve")])
     assert policy.default_cost_budget == 1.0  # kappa
-    assert policy.default_target_return == tiny_spec().max_episode_return
+    # R0: the 0.8 quantile of the returns of that road's episodes within the budget C0 = kappa ...
+    assert policy.target_returns[0] == pytest.approx(np.quantile([10.0, 20.0, 30.0], 0.8))
+    # ... and, where no episode is within it, of the cheapest tenth of that road's episodes.
+    assert policy.target_returns[1] == pytest.approx(50.0)
+    assert policy.rtg[0, 0].item() == pytest.approx(policy.target_returns[0] * algo.config.reward_scale)
+    policy.reset(1, cost_budget=10.0, envs=[_Road("straight")])
+    assert policy.target_returns[0] == pytest.approx(np.quantile([10.0, 20.0, 30.0, 90.0], 0.8))
+    # The paper's rule: the dataset's best episode return, whatever the budget.
+    paper = make_algo(target_return_quantile=None).policy()
+    paper.reset(2)
+    np.testing.assert_allclose(paper.target_returns, tiny_spec().max_episode_return)
 
 
 def _window_batch(policy, obs_list, actions, start, end):
@@ -247,7 +267,7 @@ def test_first_action_comes_from_the_true_initial_context_and_later_ones_match_t
     model = algo.model.eval()
     # t = 0: the window is exactly (C_0, R_0, s_0) -- no padding and no zero-filled steps.
     first = _window_batch(policy, obs_list, actions, 0, 1)
-    expected = model.policy_head(model(first).state_out[:, -1]).mode()
+    expected = model.policy(model(first), first).mode()[:, -1]
     np.testing.assert_allclose(actions[0], expected.detach().numpy(), atol=1e-5)
     assert policy.rtg_trace[0][0] == pytest.approx(20.0) and policy.ctg_trace[0][0] == pytest.approx(1.0)
     # Same as the left-padded training window of length H ending at step 0.
@@ -255,11 +275,11 @@ def test_first_action_comes_from_the_true_initial_context_and_later_ones_match_t
     for key, value in first.items():
         padded[key][:, -1:] = value
     torch.testing.assert_close(
-        model.policy_head(model(padded).state_out[:, -1]).mode(), expected, atol=1e-5, rtol=0
+        model.policy(model(padded), padded).mode()[:, -1], expected, atol=1e-5, rtol=0
     )
     # t = 6 >= H: the action equals the training forward of the last H steps.
     window = _window_batch(policy, obs_list, actions, 7 - horizon, 7)
-    expected_last = model.policy_head(model(window).state_out[:, -1]).mode()
+    expected_last = model.policy(model(window), window).mode()[:, -1]
     np.testing.assert_allclose(actions[-1], expected_last.detach().numpy(), atol=1e-5)
 
 

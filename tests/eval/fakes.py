@@ -109,3 +109,15 @@ def make_constant_policy() -> Policy:
 
 def make_state_only_policy() -> Policy:
     return ConstantPolicy(forbidden_key="bev")
+
+
+class BudgetPolicy(ConstantPolicy):
+    """Throttle grows with the cost budget C0: the fake env's overspeed cost then does too."""
+
+    def reset(self, batch_size=1, *, target_return=None, cost_budget=None, envs=None) -> None:
+        super().reset(batch_size)
+        self.throttle = 0.0 if cost_budget is None else float(cost_budget)
+
+
+def make_budget_policy() -> Policy:
+    return BudgetPolicy()

@@ -35,6 +35,8 @@ class DataSpec:
     max_episode_return: float = 1.0
     max_episode_cost: float = 1.0
     cost_limit: float = 1.0  # kappa, episodic
+    # Per road, every episode's [cost, return]: conditioned policies pick feasible targets from it.
+    episode_outcomes: dict[str, list[list[float]]] = field(default_factory=dict)
 
     @classmethod
     def from_dataset(cls, dataset: Any, modalities: tuple[str, ...], cost_limit: float = 1.0) -> DataSpec:
@@ -55,6 +57,7 @@ class DataSpec:
             max_episode_return=float(np.max(dataset.episode_returns)),
             max_episode_cost=float(np.max(dataset.episode_costs)),
             cost_limit=cost_limit,
+            episode_outcomes=_episode_outcomes(dataset),
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -72,6 +75,14 @@ class DataSpec:
         data["obs_mean"] = {k: np.asarray(v, dtype=np.float32) for k, v in data["obs_mean"].items()}
         data["obs_std"] = {k: np.asarray(v, dtype=np.float32) for k, v in data["obs_std"].items()}
         return cls(**data)
+
+
+def _episode_outcomes(dataset: Any) -> dict[str, list[list[float]]]:
+    table: dict[str, list[list[float]]] = {}
+    roads = [r.decode() if isinstance(r, bytes) else str(r) for r in dataset.episode_roads]
+    for road, cost, ret in zip(roads, dataset.episode_costs, dataset.episode_returns, strict=True):
+        table.setdefault(road, []).append([round(float(cost), 4), round(float(ret), 4)])
+    return table
 
 
 @dataclass
@@ -96,6 +107,12 @@ class Algorithm(abc.ABC):
         self.config = config
         self.spec = spec
         self.device = torch.device(device)
+
+    @classmethod
+    def sample_weights(cls, dataset: Any, config: AlgoConfig, episodes: np.ndarray) -> np.ndarray | None:
+        """Relative sampling weight of each training episode (``episodes``), or None for uniform
+        draws over every step of them; the trainer gives each step its episode's weight."""
+        return None
 
     @abc.abstractmethod
     def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:

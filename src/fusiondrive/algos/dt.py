@@ -20,6 +20,12 @@ class DTConfig(FusionConfig):
     use_cbl: bool = False
     action_loss: str = "mse"
     token_update: str = "dt"
+    # The plain DT of Chen et al.: none of FUSION's recipe departures (fusion.PAPER_SWITCHES).
+    token_transform: str = "linear"
+    direct_conditioning: bool = False
+    context_dropout: float = 0.0
+    episode_weighting: str = "uniform"
+    target_return_quantile: float | None = None
 
 
 @register("dt")

@@ -43,6 +43,18 @@ ACTION_LIKELIHOOD_LIMIT = 0.999
 TOKEN_UPDATES = ("auto", "fusion", "dt")
 ACTION_LOSSES = ("nll", "mse")
 BISIM_SCALES = ("per_dim", "sum")
+COST_TOKENS = ("ctg", "budget")
+TOKEN_TRANSFORMS = ("linear", "log1p")
+EPISODE_WEIGHTINGS = ("uniform", "cost")
+# The paper's text, switch by switch: `fusion-paper` registers these on top of any preset.
+PAPER_SWITCHES: dict[str, Any] = {
+    "cost_token": "ctg",
+    "token_transform": "linear",
+    "direct_conditioning": False,
+    "context_dropout": 0.0,
+    "episode_weighting": "uniform",
+    "target_return_quantile": None,
+}
 
 
 @dataclass
@@ -93,8 +105,33 @@ class FusionConfig(AlgoConfig):
     grad_clip: float = 0.25
     # online policy (Algorithm 2)
     token_update: str = "auto"  # "fusion": max/min with critics; "dt": plain decrement; auto: fusion iff CEWM
-    target_return: float | None = None  # R0 in reward units; None: the dataset's best episode return
+    target_return: float | None = None  # R0 in reward units; None: chosen from the data (below)
     cost_budget: float | None = None  # C0 in cost units; None: the cost limit kappa (1)
+    # -- departures from the paper's text (docs/fusion.md, "Recipe"); PAPER_SWITCHES undoes them --
+    # "ctg": the C token is the cost still to come (paper). "budget": the budget still unspent,
+    # B - (cost so far), for a budget B drawn per window in [C_episode, C_episode + budget_slack]:
+    # every episode is a valid answer to every budget at or above its cost, so a budget of kappa
+    # asks for the behaviours that stayed under kappa instead of those that crashed exactly once.
+    cost_token: str = "budget"
+    budget_slack: float = 1.0  # cost units
+    # "log1p": the embeddings read sign(x) log1p(|x|) of the scaled token: costs-to-go span 0..100+,
+    # and a linear embedding followed by LayerNorm cannot tell 0 from 0.5 once 10 and 100 set its scale.
+    token_transform: str = "log1p"
+    # The policy head also reads phi(s_t) and the (C_t, R_t) embedding directly, so neither the
+    # current state nor the tokens can be drowned by the copied history (RADT, CDT's cat_cost_feat).
+    direct_conditioning: bool = True
+    # Share of windows whose context is cut to a random suffix (1..H steps): fights copycat
+    # behaviour (the history reveals the demonstrator's style) and trains the episode-start regime.
+    context_dropout: float = 0.5
+    # "cost": windows of an episode drawn with weight max(episode_weight_floor, 1 - C_ep / c_max)
+    # (CDT's cost-weighted sampling, with a floor so high-cost episodes still teach the dial).
+    episode_weighting: str = "cost"
+    episode_weight_cost_max: float = 10.0
+    episode_weight_floor: float = 0.1
+    # R0 when target_return is None: this quantile of the returns of the data's episodes on the same
+    # road whose cost is <= C0 (a feasible target on the reward/cost frontier). None: the dataset's
+    # best episode return (paper).
+    target_return_quantile: float | None = 0.8
 
     def __post_init__(self) -> None:
         checks = [
@@ -107,6 +144,20 @@ class FusionConfig(AlgoConfig):
             (self.bisim_scale in BISIM_SCALES, f"bisim_scale must be one of {BISIM_SCALES}"),
             (len(self.modalities) > 0, "modalities must not be empty"),
             (not (self.token_update == "fusion" and not self.use_cewm), "token_update=fusion needs use_cewm"),
+            (self.cost_token in COST_TOKENS, f"cost_token must be one of {COST_TOKENS}"),
+            (self.budget_slack >= 0, "budget_slack must be >= 0"),
+            (self.token_transform in TOKEN_TRANSFORMS, f"token_transform must be one of {TOKEN_TRANSFORMS}"),
+            (0.0 <= self.context_dropout <= 1.0, "context_dropout must be in [0, 1]"),
+            (
+                self.episode_weighting in EPISODE_WEIGHTINGS,
+                f"episode_weighting must be one of {EPISODE_WEIGHTINGS}",
+            ),
+            (self.episode_weight_cost_max > 0, "episode_weight_cost_max must be > 0"),
+            (0.0 < self.episode_weight_floor <= 1.0, "episode_weight_floor must be in (0, 1]"),
+            (
+                self.target_return_quantile is None or 0.0 <= self.target_return_quantile <= 1.0,
+                "target_return_quantile must be in [0, 1] or null",
+            ),
         ]
         for ok, message in checks:
             if not ok:
@@ -131,6 +182,7 @@ class FusionModel(nn.Module):
         self.modalities = tuple(config.modalities)
         width = config.embed_dim
         self.token_kinds = (("ctg",) if config.use_cost_token else ()) + ("rtg", "state", "action")
+        self.return_kinds = self.token_kinds[:-2]  # the conditioning tokens: (ctg,) rtg
         self.state_index = self.token_kinds.index("state")
         self.normalizer = ObsNormalizer(spec)
         encoder_config = EncoderConfig(
@@ -148,6 +200,13 @@ class FusionModel(nn.Module):
         self.embed_time = nn.Embedding(self.max_timestep + 1, width)
         self.embed_ln = nn.LayerNorm(width)
         self.transformer = CausalTransformer(width, config.n_layers, config.n_heads, config.dropout)
+        if config.direct_conditioning:
+            # A residual path from (phi(s_t), C_t, R_t) into the policy head's input.
+            self.direct = nn.Sequential(
+                nn.Linear(config.latent_dim + len(self.return_kinds), width),
+                nn.GELU(),
+                nn.Linear(width, width),
+            )
         self.policy_head = PolicyHead(width, spec.action_dim)
         if config.use_cewm:
             self.rtg_head = GaussianHead(width, 1)
@@ -165,9 +224,30 @@ class FusionModel(nn.Module):
         phi = {id(p) for p in self.encoder.parameters()}
         return [p for p in self.parameters() if id(p) not in phi]
 
+    def token_input(self, value: torch.Tensor) -> torch.Tensor:
+        """What the network reads of a scaled return/cost token (Algorithm 2 works on the raw value)."""
+        if self.config.token_transform == "log1p":
+            return torch.sign(value) * torch.log1p(value.abs())
+        return value
+
     def embed_token(self, kind: str, value: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
         time = self.embed_time(timesteps.long().clamp(0, self.max_timestep))
+        if kind in self.return_kinds:
+            value = self.token_input(value)
         return self.embed_ln(self.embed[kind](value) + time)
+
+    def policy(self, out: ModelOutput, batch: dict[str, torch.Tensor]):
+        """``p(a_t | ...)`` at every position of a training-style window (a ``TanhGaussian``)."""
+        tokens = {k: batch[k].float().unsqueeze(-1) for k in self.return_kinds}
+        return self.policy_head(self.policy_input(out.state_out, out.latent, tokens))
+
+    def policy_input(self, state_out: torch.Tensor, latent: torch.Tensor, tokens: dict[str, torch.Tensor]):
+        """The policy head's input: the state-token output, plus (direct conditioning) phi(s_t) and
+        the conditioning tokens ``{kind: [..., 1] scaled}`` straight from the current step."""
+        if not self.config.direct_conditioning:
+            return state_out
+        condition = [self.token_input(tokens[k]) for k in self.return_kinds]
+        return state_out + self.direct(torch.cat([latent, *condition], -1))
 
     def encode(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Raw observations ``{m: [N, ...]}`` -> ``(phi(s) [N, latent], normalized obs)``."""
@@ -259,6 +339,11 @@ def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tenso
     overrides={"use_cewm": False},
 )
 @register("fusion-short", description="FUSION ablation: short context H=5", overrides={"context_length": 5})
+@register(
+    "fusion-paper",
+    description="FUSION as the paper's text describes it (no recipe departures; docs/fusion.md)",
+    overrides=PAPER_SWITCHES,
+)
 @register("fusion")
 class FusionAlgorithm(Algorithm):
     name = "fusion"
@@ -273,15 +358,50 @@ class FusionAlgorithm(Algorithm):
         self.opt_theta = adamw(self.model.transformer_parameters(), config.lr, config.weight_decay)
         self.opt_phi = adamw(self.model.encoder_parameters(), self.encoder_lr, config.weight_decay)
 
+    @classmethod
+    def sample_weights(cls, dataset: Any, config: FusionConfig, episodes: np.ndarray) -> np.ndarray | None:
+        if config.episode_weighting == "uniform":
+            return None
+        costs = np.asarray(dataset.episode_costs, dtype=np.float64)[episodes]
+        return np.maximum(config.episode_weight_floor, 1.0 - costs / config.episode_weight_cost_max)
+
     # -- training -------------------------------------------------------------------------------
-    def compute_losses(self, batch: dict[str, torch.Tensor], with_bisim: bool) -> dict[str, torch.Tensor]:
-        """Every loss term (tensors) and ``total``; the hand-made-batch tests call this directly."""
+    def augment(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Training-time relabelling of a batch of windows ``[B, H]`` (a shallow copy; see the config).
+
+        - ``cost_token == "budget"``: add ``u ~ U(0, budget_slack)`` (scaled) to the window's cost
+          tokens and their targets, i.e. the budget ``B = C_episode + u`` minus the cost so far.
+        - ``context_dropout``: that share of windows keeps only a random suffix of 1..H real steps.
+        """
+        cfg = self.config
+        batch = dict(batch)
+        size, horizon = batch["mask"].shape
+        device = batch["mask"].device
+        if cfg.use_cost_token and cfg.cost_token == "budget" and cfg.budget_slack > 0:
+            slack = torch.rand(size, 1, device=device) * (cfg.budget_slack * cfg.cost_scale)
+            batch["ctg"] = batch["ctg"] + slack
+            batch["next_ctg"] = batch["next_ctg"] + slack
+        if cfg.context_dropout > 0:
+            cut = torch.rand(size, device=device) < cfg.context_dropout
+            keep = torch.randint(1, horizon + 1, (size,), device=device)
+            keep = torch.where(cut, keep, torch.full_like(keep, horizon))
+            positions = torch.arange(horizon, device=device)
+            batch["mask"] = batch["mask"].bool() & (positions[None, :] >= horizon - keep[:, None])
+        return batch
+
+    def compute_losses(
+        self, batch: dict[str, torch.Tensor], with_bisim: bool, augment: bool = False
+    ) -> dict[str, torch.Tensor]:
+        """Every loss term (tensors) and ``total``; the hand-made-batch tests call this directly.
+        ``augment`` applies the training-time relabelling (``self.augment``)."""
         cfg, model = self.config, self.model
+        if augment:
+            batch = self.augment(batch)
         out = model(batch)
         mask = batch["mask"].bool()
         weights = mask.float()
         count = weights.sum().clamp_min(1.0)
-        policy = model.policy_head(out.state_out)
+        policy = model.policy(out, batch)
         actions = batch["actions"].float()
         if cfg.action_loss == "nll":
             clipped = actions.clamp(-ACTION_LIKELIHOOD_LIMIT, ACTION_LIKELIHOOD_LIMIT)
@@ -345,7 +465,9 @@ class FusionAlgorithm(Algorithm):
         lr = warmup_lr(cfg.lr, step, cfg.warmup_steps)
         set_lr(self.opt_theta, lr)
         set_lr(self.opt_phi, warmup_lr(self.encoder_lr, step, cfg.warmup_steps))
-        losses = self.compute_losses(batch, with_bisim=cfg.use_cbl and step % cfg.bisim_every == 0)
+        losses = self.compute_losses(
+            batch, with_bisim=cfg.use_cbl and step % cfg.bisim_every == 0, augment=True
+        )
         losses["total"].backward()
         # theta's gradient holds only L_traj (the bisim target is detached); phi's holds both.
         theta_norm = clip_and_step(self.opt_theta, cfg.grad_clip)
@@ -410,11 +532,7 @@ class FusionPolicy(Policy):
         self.use_critics = config.token_update == "fusion" or (
             config.token_update == "auto" and config.use_cewm
         )
-        self.default_target_return = (
-            float(config.target_return)
-            if config.target_return is not None
-            else float(spec.max_episode_return)
-        )
+        self.fixed_target_return = None if config.target_return is None else float(config.target_return)
         self.default_cost_budget = (
             float(config.cost_budget) if config.cost_budget is not None else float(spec.cost_limit)
         )
@@ -429,10 +547,19 @@ class FusionPolicy(Policy):
         envs: Sequence[Any] | None = None,
     ) -> None:
         self.batch_size = batch_size
-        r0 = self.default_target_return if target_return is None else float(target_return)
         c0 = self.default_cost_budget if cost_budget is None else float(cost_budget)
+        if target_return is not None:
+            r0 = np.full(batch_size, float(target_return))
+        elif self.fixed_target_return is not None:
+            r0 = np.full(batch_size, self.fixed_target_return)
+        else:
+            roads = [getattr(env, "road", None) for env in envs] if envs is not None else [None] * batch_size
+            r0 = np.array([self.data_target_return(c0, road) for road in roads])
+        self.target_returns = r0
         # Tokens are kept in the scaled units the model was trained on.
-        self.rtg = torch.full((batch_size, 1), r0 * self.config.reward_scale, device=self.device)
+        self.rtg = torch.as_tensor(
+            r0 * self.config.reward_scale, dtype=torch.float32, device=self.device
+        ).view(-1, 1)
         self.ctg = torch.full((batch_size, 1), c0 * self.config.cost_scale, device=self.device)
         self.history: deque[torch.Tensor] = deque(maxlen=self.config.context_length - 1)
         self.t = 0
@@ -442,6 +569,21 @@ class FusionPolicy(Policy):
         # What the tokens of each step were (for tests and debugging): lists of [B] arrays.
         self.rtg_trace: list[np.ndarray] = []
         self.ctg_trace: list[np.ndarray] = []
+
+    def data_target_return(self, cost_budget: float, road: str | None) -> float:
+        """R0 from the data: the configured quantile of the returns of episodes on ``road`` (all
+        roads if unknown) whose cost is within ``cost_budget``; if none is, the cheapest tenth."""
+        quantile = self.config.target_return_quantile
+        outcomes = self.spec.episode_outcomes
+        if quantile is None or not outcomes:
+            return float(self.spec.max_episode_return)
+        rows = outcomes.get(road) if road is not None else None
+        table = np.asarray(rows if rows else [r for rs in outcomes.values() for r in rs], dtype=np.float64)
+        costs, returns = table[:, 0], table[:, 1]
+        feasible = returns[costs <= cost_budget]
+        if len(feasible) == 0:
+            feasible = returns[costs <= np.quantile(costs, 0.1)]
+        return float(np.quantile(feasible, quantile))
 
     def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:
         self.last_reward = torch.as_tensor(np.asarray(rewards, np.float32), device=self.device).view(-1, 1)
@@ -487,7 +629,8 @@ class FusionPolicy(Policy):
         kinds = model.token_kinds[:-1]
         current = torch.cat([model.embed_token(k, values[k], timestep) for k in kinds], dim=1)
         hidden, _ = model.transformer.infer(current, past=cache, keep_last=1)
-        action = model.policy_head.mode(hidden[:, -1])
+        head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
+        action = model.policy_head.mode(head_input)
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))
         self.rtg_trace.append(self.rtg.squeeze(1).cpu().numpy() / self.config.reward_scale)

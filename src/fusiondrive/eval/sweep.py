@@ -1,0 +1,225 @@
+"""Budget sweeps: one trained conditioned policy evaluated at several (C0, R0) targets.
+
+``fusiondrive evaluate RUN --cost-budget 0,0.5,1,2,5,10`` runs one full evaluation per target
+(same seeds, same setting, same evaluator), writes each as an ordinary evaluation JSON, and
+adds ``sweep.json``: one row per target with its mean reward, cost and success, the Spearman rank
+correlation of cost (and reward) against the swept value, and the dataset's driver levels as
+reference points. ``sweep_figure`` draws reward and cost against the budget from it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fusiondrive.errors import UserError
+from fusiondrive.eval.evaluate import evaluate, load_evaluation
+from fusiondrive.fsio import write_json_atomic
+
+SWEEP_SCHEMA = "fusiondrive.sweep"
+SWEEP_FILE = "sweep.json"
+
+
+def parse_values(text: str | None, flag: str) -> list[float | None]:
+    """``"0,0.5,1"`` -> ``[0.0, 0.5, 1.0]``; ``None`` -> ``[None]`` (the policy's default)."""
+    if text is None:
+        return [None]
+    values: list[float | None] = []
+    for part in str(text).split(","):
+        part = part.strip()
+        try:
+            value = float(part)
+        except ValueError:
+            raise UserError(
+                f"{flag} expects a number or a comma-separated list of numbers, got {text!r}"
+            ) from None
+        if not np.isfinite(value):
+            raise UserError(f"{flag} values must be finite, got {part!r}")
+        values.append(value)
+    if len(set(values)) != len(values):
+        raise UserError(f"{flag} lists a value twice: {text!r}")
+    return values
+
+
+def sweep_dir(target: str, setting: str, start_seed: int, episodes: int) -> Path:
+    """Default output of a sweep: beside the run's evaluations, or under evals/ for an expert."""
+    name = f"sweep_{setting}_seed{start_seed}_n{episodes}"
+    if Path(target).is_dir():
+        return Path(target) / "eval" / name
+    return Path("evals") / target.replace(":", "-") / name
+
+
+def spearman(x: Sequence[float], y: Sequence[float]) -> float | None:
+    """Spearman rank correlation (average ranks for ties); None when either side is constant."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if len(x) < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+
+    def ranks(v: np.ndarray) -> np.ndarray:
+        order = np.argsort(v, kind="stable")
+        r = np.empty(len(v))
+        r[order] = np.arange(len(v), dtype=np.float64)
+        for value in np.unique(v):  # ties share their mean rank
+            tied = v == value
+            r[tied] = r[tied].mean()
+        return r
+
+    return float(np.corrcoef(ranks(x), ranks(y))[0, 1])
+
+
+def _level_references(dataset_dir: str | None) -> list[dict[str, Any]]:
+    """Mean episodic reward and cost of each driver level in the training data."""
+    if not dataset_dir or not Path(dataset_dir).is_dir():
+        return []
+    from fusiondrive.data.sampler import OfflineDataset
+
+    ds = OfflineDataset(dataset_dir)
+    levels = np.array([v.decode() if isinstance(v, bytes) else str(v) for v in ds.episode_levels])
+    rows = []
+    for level in dict.fromkeys(levels.tolist()):
+        chosen = levels == level
+        rows.append(
+            {
+                "level": level,
+                "episodes": int(chosen.sum()),
+                "reward": float(ds.episode_returns[chosen].mean()),
+                "cost": float(ds.episode_costs[chosen].mean()),
+            }
+        )
+    return rows
+
+
+def run_sweep(
+    target: str,
+    setting: str,
+    episodes: int,
+    start_seed: int,
+    cost_budgets: Sequence[float | None],
+    target_returns: Sequence[float | None],
+    out_dir: str | Path,
+    **evaluate_kwargs: Any,
+) -> dict[str, Any]:
+    """Evaluate ``target`` at every (C0, R0) pair; each result is ``out_dir/C<c>_R<r>.json``."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(
+            f"--out {out_dir} is a file; a sweep writes a directory (name one that does not exist)"
+        )
+    pairs = [(c, r) for c in cost_budgets for r in target_returns]
+    rows = []
+    for cost_budget, target_return in pairs:
+        name = f"C{'default' if cost_budget is None else f'{cost_budget:g}'}_R{'default' if target_return is None else f'{target_return:g}'}.json"
+        path = out_dir / name
+        if path.is_file():
+            result = load_evaluation(path)  # a finished point of an interrupted sweep is kept
+            if result["config"]["seeds"][0] != start_seed or result["config"]["episodes"] != episodes:
+                raise UserError(f"{path} holds another evaluation; choose a new --out for this sweep")
+        else:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            result = evaluate(
+                target,
+                setting,
+                episodes,
+                start_seed,
+                target_return=target_return,
+                cost_budget=cost_budget,
+                out=path,
+                **evaluate_kwargs,
+            )
+        overall = result["aggregates"]["overall"]
+        rows.append(
+            {
+                "cost_budget": cost_budget,
+                "target_return": target_return,
+                "file": name,
+                "reward": overall["reward"]["mean"],
+                "cost": overall["cost"]["mean"],
+                "success_rate": overall["success_rate"]["mean"],
+                "episodes": overall["episodes"],
+            }
+        )
+    summary = {
+        "schema": SWEEP_SCHEMA,
+        "schema_version": 1,
+        "target": target,
+        "setting": setting,
+        "episodes": episodes,
+        "start_seed": start_seed,
+        "rows": rows,
+        "levels": _level_references(result["config"].get("dataset_dir")),
+    }
+    for swept, key in (("cost_budget", "cost"), ("target_return", "reward")):
+        values = [row[swept] for row in rows]
+        if len(set(values)) > 1 and None not in values:
+            summary[f"spearman_{key}_vs_{swept}"] = spearman(values, [row[key] for row in rows])
+    write_json_atomic(out_dir / SWEEP_FILE, summary)
+    sweep_figure(summary, out_dir / "sweep.png")
+    for row in rows:
+        print(
+            f"C0={row['cost_budget']} R0={row['target_return']}: reward {row['reward']:.1f} "
+            f"cost {row['cost']:.2f} success {row['success_rate']:.2f}"
+        )
+    for key, value in summary.items():
+        if key.startswith("spearman_"):
+            print(f"{key}: {value if value is None else f'{value:.2f}'}")
+    print(f"sweep: {out_dir / SWEEP_FILE}")
+    return summary
+
+
+def load_sweep(path: str | Path) -> dict[str, Any]:
+    data = json.loads(Path(path).read_text())
+    if data.get("schema") != SWEEP_SCHEMA:
+        raise UserError(f"{path} is not a fusiondrive sweep file")
+    return data
+
+
+def sweep_figure(summary: dict[str, Any], path: str | Path) -> Path:
+    """Mean reward and cost against the swept target, the data's driver levels as references."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = summary["rows"]
+    swept = "cost_budget" if len({r["cost_budget"] for r in rows}) > 1 else "target_return"
+    rows = sorted((r for r in rows if r[swept] is not None), key=lambda r: r[swept])
+    x = [r[swept] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    for ax, key, label in ((axes[0], "cost", "episodic cost"), (axes[1], "reward", "episodic reward")):
+        ax.plot(
+            x,
+            [r[key] for r in rows],
+            "o-",
+            color="#d62728",
+            lw=2,
+            label=summary["target"].rstrip("/").split("/")[-1],
+        )
+        for i, level in enumerate(summary.get("levels", [])):
+            ax.axhline(level[key], color=plt.cm.Greys(0.35 + 0.15 * i), ls="--", lw=1)
+            ax.annotate(
+                f"data: {level['level']}",
+                (x[-1] if x else 0, level[key]),
+                fontsize=7,
+                ha="right",
+                va="bottom",
+                color="0.3",
+            )
+        if key == "cost" and swept == "cost_budget":
+            ax.plot(x, x, ":", color="0.5", lw=1, label="cost = budget")
+        ax.set_xlabel("budget C0" if swept == "cost_budget" else "target return R0")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="upper left")
+    fig.suptitle(
+        f"{summary['setting']}: {summary['episodes']} episodes per point, seeds from {summary['start_seed']}",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
