@@ -15,6 +15,7 @@ import contextlib
 import errno
 import json
 import os
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -31,7 +32,7 @@ class WriteFailure(UserError):
     exit_code = 1
 
 
-def _device_of(path: Path) -> str:
+def device_of(path: Path) -> str:
     """The mount point holding ``path`` (for messages such as "no space left on /data")."""
     probe = Path(os.path.abspath(path))
     while not probe.exists() and probe != probe.parent:
@@ -76,7 +77,7 @@ def is_write_error(err: BaseException) -> bool:
 def describe(err: BaseException, path: str | Path) -> str:
     """A short reason for a write error: "no space left on /data", "permission denied", ..."""
     template = _REASONS.get(_errno_of(err) or -1)
-    return template.format(device=_device_of(Path(path))) if template else f"{type(err).__name__}: {err}"
+    return template.format(device=device_of(Path(path))) if template else f"{type(err).__name__}: {err}"
 
 
 def write_failure(err: BaseException, path: str | Path) -> WriteFailure:
@@ -84,17 +85,49 @@ def write_failure(err: BaseException, path: str | Path) -> WriteFailure:
     return WriteFailure(f"{describe(err, path)} writing {path}; nothing half-written was kept")
 
 
+_quiet_hook_installed = False
+
+
+def _quiet_after_write_failure() -> None:
+    """Drop the echoes of a failed write that HDF5 objects print from their destructors
+    ("Exception ignored in ... (file write failed ... errno = 28 ...)"): the write error itself
+    is reported once, as a ``WriteFailure``. Other unraisable exceptions are untouched."""
+    global _quiet_hook_installed
+    if _quiet_hook_installed:
+        return
+    previous = sys.unraisablehook
+
+    def hook(unraisable: Any) -> None:
+        value = unraisable.exc_value
+        if isinstance(value, (RuntimeError, OSError)) and _errno_of(value) in _REASONS:
+            return
+        previous(unraisable)
+
+    sys.unraisablehook = hook
+    _quiet_hook_installed = True
+
+
 @contextlib.contextmanager
 def write_errors(path: str | Path) -> Iterator[None]:
     """Turn file-system write errors raised inside the block into one-line ``WriteFailure``."""
+    _quiet_after_write_failure()  # HDF5 echoes a failed write from destructors, before it raises
+    previous_excepthook = sys.excepthook  # Cython destructors print through it first
+
+    def excepthook(kind: Any, value: Any, tb: Any) -> None:
+        if not (isinstance(value, (RuntimeError, OSError)) and _errno_of(value) in _REASONS):
+            previous_excepthook(kind, value, tb)
+
+    sys.excepthook = excepthook
     try:
         yield
     except WriteFailure:
         raise
-    except OSError as err:
-        if not is_write_error(err):
+    except (OSError, RuntimeError) as err:  # h5py reports some failed writes as RuntimeError
+        if _errno_of(err) not in _REASONS or (isinstance(err, RuntimeError) and "errno" not in str(err)):
             raise
         raise write_failure(err, path) from err
+    finally:
+        sys.excepthook = previous_excepthook
 
 
 def fsync_dir(directory: Path) -> None:

@@ -47,8 +47,37 @@ def preset_values(entry: AlgoEntry, preset: str) -> dict[str, Any]:
 def _coerce(field: dataclasses.Field, value: Any) -> Any:
     # JSON and YAML give lists where the dataclass holds tuples (modalities, hidden sizes).
     if isinstance(value, list) and str(field.type).startswith("tuple"):
-        return tuple(value)
+        value = tuple(value)
+    _check_type(field, value)
     return value
+
+
+_SCALARS = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
+
+
+def _check_type(field: dataclasses.Field, value: Any) -> None:
+    """A config value of the wrong kind (``--set context_length=abc``) -> one-line UserError."""
+    kind = str(field.type).replace(" ", "")
+    optional = kind.endswith("|None") or kind.startswith("None|")
+    kind = kind.removesuffix("|None").removeprefix("None|")
+    if value is None and optional:
+        return
+    if kind in _SCALARS:
+        ok = isinstance(value, _SCALARS[kind]) and (kind == "bool" or not isinstance(value, bool))
+    elif kind.startswith("tuple["):
+        inner = kind[len("tuple[") :].split(",")[0]
+        ok = (
+            isinstance(value, tuple)
+            and all(
+                isinstance(v, _SCALARS[inner]) and (inner == "bool" or not isinstance(v, bool)) for v in value
+            )
+            if inner in _SCALARS
+            else isinstance(value, tuple)
+        )
+    else:
+        return  # a type this check does not know: the config class validates it
+    if not ok:
+        raise UserError(f"config value {field.name} must be of type {kind}, got {value!r}")
 
 
 def config_from_dict(config_cls: type[AlgoConfig], values: dict[str, Any], *, base: AlgoConfig | None = None):

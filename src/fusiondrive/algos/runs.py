@@ -11,23 +11,28 @@ Layout (docs/training.md)::
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
-import os
-import tempfile
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from fusiondrive import fsio
 from fusiondrive.algos.base import Algorithm, DataSpec
 from fusiondrive.algos.presets import config_from_dict
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.errors import UserError
 from fusiondrive.policy import Policy
 
+log = logging.getLogger(__name__)
+
 RUN_SCHEMA_VERSION = 1
-CHECKPOINT_SCHEMA_VERSION = 1
+CHECKPOINT_SCHEMA_VERSION = 2  # 2: the file carries a sha256 trailer that loading verifies
+LEGACY_CHECKPOINT_VERSION = 1  # written before checksums: still read, with a warning
 RUN_FILE = "run.json"
 CHECKPOINT_DIR = "checkpoints"
 LAST_CHECKPOINT = "last.pt"
@@ -64,32 +69,66 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return torch.device(device)
 
 
+# A checkpoint file is torch.save's bytes followed by this trailer: magic + sha256 of those bytes.
+# torch.load ignores trailing bytes, so plain torch.load still reads a checkpoint.
+CHECKSUM_MAGIC = b"FDCKSHA256:"
+CHECKSUM_TRAILER_BYTES = len(CHECKSUM_MAGIC) + 32
+
+
 def write_json_atomic(path: Path, data: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2, sort_keys=True)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    fsio.write_json_atomic(path, data)
+
+
+def non_finite_tensors(state: Any, prefix: str = "") -> list[str]:
+    """Names of floating-point tensors in a (nested) state dict holding NaN or inf."""
+    bad: list[str] = []
+    if isinstance(state, torch.Tensor):
+        if state.is_floating_point() and not bool(torch.isfinite(state).all()):
+            bad.append(prefix or "<tensor>")
+    elif isinstance(state, dict):
+        for key, value in state.items():
+            bad += non_finite_tensors(value, f"{prefix}.{key}" if prefix else str(key))
+    elif isinstance(state, (list, tuple)):
+        for i, value in enumerate(state):
+            bad += non_finite_tensors(value, f"{prefix}[{i}]")
+    return bad
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    """``torch.save`` to a temp file in the same directory, fsync, then rename over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save({"schema_version": CHECKPOINT_SCHEMA_VERSION, **payload}, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Atomically write ``payload`` with a checksum; refuses model state holding NaN/inf.
+
+    A checkpoint on disk is therefore always a good one: finite and verifiable on load.
+    """
+    bad = non_finite_tensors(payload.get("algo_state", {}))
+    if bad:
+        shown = ", ".join(bad[:3]) + (" ..." if len(bad) > 3 else "")
+        raise NonFiniteStateError(
+            f"the model state at step {payload.get('step')} holds NaN or inf ({shown}); it was not saved, "
+            f"so {path} still holds the last good state (lower the lr or check the data)"
+        )
+    buffer = io.BytesIO()
+    torch.save({"schema_version": CHECKPOINT_SCHEMA_VERSION, **payload}, buffer)
+    body = buffer.getvalue()
+    fsio.write_bytes_atomic(path, body + CHECKSUM_MAGIC + hashlib.sha256(body).digest())
+
+
+class NonFiniteStateError(UserError):
+    """Training produced non-finite weights; no checkpoint of them is written."""
+
+
+def _verified_body(path: Path) -> tuple[bytes, bool]:
+    """The torch.save bytes of a checkpoint, and whether a checksum verified them."""
+    data = path.read_bytes()
+    trailer = data[-CHECKSUM_TRAILER_BYTES:]
+    if len(data) <= CHECKSUM_TRAILER_BYTES or not trailer.startswith(CHECKSUM_MAGIC):
+        return data, False
+    body = data[:-CHECKSUM_TRAILER_BYTES]
+    if hashlib.sha256(body).digest() != trailer[len(CHECKSUM_MAGIC) :]:
+        raise UserError(
+            f"checkpoint {path} is damaged (its checksum does not match its contents); "
+            f"resume from {LAST_CHECKPOINT} with --resume or retrain the run"
+        )
+    return body, True
 
 
 def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> dict[str, Any]:
@@ -97,14 +136,22 @@ def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> dict[str,
         raise UserError(
             f"no checkpoint at {path}; train first (fusiondrive train ... --out {path.parent.parent})"
         )
+    body, verified = _verified_body(path)
     try:
-        payload = torch.load(path, map_location=device, weights_only=False)
+        payload = torch.load(io.BytesIO(body), map_location=device, weights_only=False)
     except Exception as err:  # a truncated or foreign file
         raise UserError(
             f"cannot read checkpoint {path}: {err}; it is damaged or not a fusiondrive checkpoint"
         ) from err
     version = payload.get("schema_version") if isinstance(payload, dict) else None
-    if version != CHECKPOINT_SCHEMA_VERSION:
+    if version == CHECKPOINT_SCHEMA_VERSION and not verified:
+        raise UserError(
+            f"checkpoint {path} is damaged (its checksum trailer is missing or corrupt); "
+            f"resume from {LAST_CHECKPOINT} with --resume or retrain the run"
+        )
+    if version == LEGACY_CHECKPOINT_VERSION:
+        log.warning("checkpoint %s predates checksums; it is loaded unverified", path)
+    elif version != CHECKPOINT_SCHEMA_VERSION:
         raise UserError(
             f"checkpoint {path} has schema version {version!r} but this fusiondrive reads version "
             f"{CHECKPOINT_SCHEMA_VERSION}; retrain the run or use the fusiondrive version that wrote it"
@@ -136,6 +183,25 @@ def read_run_info(run_dir: str | Path) -> RunInfo:
         scenario_seeds={int(s) for s in data["dataset"]["scenario_seeds"]},
         validation_episodes=list(data.get("validation_episodes", [])),
     )
+
+
+def open_run_dataset(info: RunInfo) -> Any:
+    """The dataset a run was trained on, checked against the fingerprint ``run.json`` recorded."""
+    from fusiondrive.data import OfflineDataset
+
+    path = Path(info.dataset_path)
+    if not (path / "manifest.json").is_file():
+        raise UserError(
+            f"the dataset of run {info.run_dir} (fingerprint {info.dataset_fingerprint}) was at {path}, "
+            "which is moved or missing; put it back there (or symlink it) and re-run"
+        )
+    dataset = OfflineDataset(path)
+    if dataset.fingerprint != info.dataset_fingerprint:
+        raise UserError(
+            f"{path} now holds dataset {dataset.fingerprint}, but run {info.run_dir} was trained on "
+            f"{info.dataset_fingerprint}; the run's dataset was moved or replaced"
+        )
+    return dataset
 
 
 def build_algorithm(info: RunInfo, device: str | torch.device) -> Algorithm:

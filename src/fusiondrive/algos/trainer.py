@@ -16,9 +16,11 @@ restrict its training episodes (e.g. safe-only behaviour cloning) and
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import random
+import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,12 +30,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from fusiondrive import __version__
+from fusiondrive import __version__, locks
 from fusiondrive.algos import runs
 from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
 from fusiondrive.algos.presets import build_config, config_from_dict, config_to_dict
 from fusiondrive.algos.registry import AlgoEntry, get_algorithm
-from fusiondrive.errors import UserError
+from fusiondrive.data.info import verify_dataset
+from fusiondrive.errors import Interrupted, UserError
 
 VALIDATION_BATCHES = 4
 
@@ -137,8 +140,8 @@ def _check_finite(metrics: dict[str, float], step: int, run_dir: Path) -> None:
         if not math.isfinite(value):
             raise UserError(
                 f"loss term {term!r} became {value} at step {step}; stopped, the last good checkpoint is "
-                f"{run_dir / runs.CHECKPOINT_DIR / runs.LAST_CHECKPOINT} "
-                "(lower the lr or check the data, then --resume)"
+                f"{run_dir / runs.CHECKPOINT_DIR / runs.LAST_CHECKPOINT} (checkpoints are only written "
+                "with finite weights; lower the lr or check the data, then --resume)"
             )
 
 
@@ -186,7 +189,8 @@ def _run_record(
         "data_spec": spec.to_dict(),
         "validation_episodes": [int(e) for e in val_eps],
         "dataset": {
-            "path": str(getattr(dataset, "path", "")),
+            # Absolute, so the run can be read from any directory (with the fingerprint to check it).
+            "path": str(Path(getattr(dataset, "path", "")).resolve()) if hasattr(dataset, "path") else "",
             "fingerprint": dataset.fingerprint,
             "env_config": env_config,
             "scenario_seeds": sorted(int(s) for s in dataset.scenario_seeds),
@@ -196,7 +200,62 @@ def _run_record(
     }
 
 
-def train(
+def check_train_flags(
+    log_every: int, checkpoint_every: int, num_workers: int, val_fraction: float, val_every: int
+) -> None:
+    """The loop's own flags, checked before anything is written."""
+    for flag, value, low in (
+        ("--log-every", log_every, 1),
+        ("--checkpoint-every", checkpoint_every, 1),
+        ("--workers", num_workers, 0),
+        ("--val-every", val_every, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise UserError(f"{flag} must be an integer >= {low}, got {value!r}")
+    if not (isinstance(val_fraction, (int, float)) and 0.0 <= float(val_fraction) < 1.0):
+        raise UserError(f"--val-fraction must be in [0, 1), got {val_fraction!r}")
+
+
+def train(*args: Any, **kwargs: Any) -> Path:
+    """Train algorithm ``name`` on the dataset at ``data_dir`` into ``out_dir`` (see ``_train``).
+
+    Holds the writer lock of ``out_dir`` for the whole run. If the run fails or is interrupted
+    before its first checkpoint, a directory this call created is removed again; Ctrl-C ends
+    with ``Interrupted`` (exit 130) saying which checkpoint is kept and how to resume.
+    """
+    bound = inspect.signature(_train).bind(*args, **kwargs)
+    bound.apply_defaults()
+    a = bound.arguments
+    check_train_flags(
+        a["log_every"], a["checkpoint_every"], a["num_workers"], a["val_fraction"], a["val_every"]
+    )
+    out_dir = Path(a["out_dir"])
+    with locks.hold(out_dir, "train"):
+        existed = out_dir.exists()
+        last = out_dir / runs.CHECKPOINT_DIR / runs.LAST_CHECKPOINT
+        try:
+            return _train(*bound.args, **bound.kwargs)
+        except BaseException as err:
+            if not existed and not last.is_file() and out_dir.is_dir():
+                shutil.rmtree(out_dir)  # everything in it was written by this call
+            if isinstance(err, KeyboardInterrupt):
+                if last.is_file():
+                    raise Interrupted(
+                        f"training stopped; {last} (step {_checkpoint_step(last)}) is kept; continue with "
+                        f"`fusiondrive train {a['name']} --data {a['data_dir']} --out {out_dir} --resume`"
+                    ) from None
+                raise Interrupted("training stopped before its first checkpoint; nothing was kept") from None
+            raise
+
+
+def _checkpoint_step(path: Path) -> Any:
+    try:
+        return int(runs.load_checkpoint(path)["step"])
+    except Exception:  # only for the message
+        return "?"
+
+
+def _train(
     name: str,
     data_dir: str | Path | Any,
     out_dir: str | Path,
@@ -230,6 +289,7 @@ def train(
     torch_device = runs.resolve_device(device)
     _prepare_run_dir(out_dir, resume)
     dataset = open_dataset(data_dir)
+    verify_dataset(dataset)  # finite values and shard checksums, before anything is written
 
     if resume:
         info = runs.read_run_info(out_dir)

@@ -12,8 +12,13 @@ import typer
 from fusiondrive.errors import UserError
 
 
-def _split(value: str | None) -> list[str] | None:
-    return None if value is None else [part.strip() for part in value.split(",")]
+def _split(value: str | None, flag: str = "--roads") -> list[str] | None:
+    if value is None:
+        return None
+    parts = [part.strip() for part in value.split(",")]
+    if any(parts) and not all(parts):
+        raise UserError(f"{flag} {value!r} has an empty name; give a comma-separated list such as a,b")
+    return parts
 
 
 def collect_command(
@@ -57,7 +62,7 @@ def collect_command(
         density=density,
         seed=seed,
         bev=bev,
-        levels=_split(levels),
+        levels=_split(levels, "--levels"),
     )
     workers = load_preset(preset).workers if workers is None else workers
     executor = ExecutorConfig(backend=backend, workers=workers, address=address)
@@ -117,7 +122,10 @@ def info_command(
         )
     if problems:
         more = f" (and {len(problems) - 1} more problems; see --json)" if len(problems) > 1 else ""
-        raise UserError(f"dataset {directory} is invalid: {problems[0]}{more}; re-collect it")
+        raise UserError(
+            f"dataset {directory} is invalid: {problems[0]}{more}; re-run the same `fusiondrive collect` "
+            "command (the manifest's created_by) to re-collect the damaged shards"
+        )
 
 
 @dataset_app.command("export")

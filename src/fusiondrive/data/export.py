@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import warnings
 from pathlib import Path
 from typing import Any
@@ -19,10 +20,13 @@ from typing import Any
 import h5py
 import numpy as np
 
+from fusiondrive import locks
 from fusiondrive.data import schema
+from fusiondrive.data.info import verify_dataset
 from fusiondrive.data.sampler import OfflineDataset
 from fusiondrive.data.storage import atomic_path, open_shard, read_field
 from fusiondrive.errors import UserError
+from fusiondrive.fsio import WriteFailure, device_of, write_errors
 
 FORMATS = ("dsrl", "minari")
 MINARI_EXTRA_HINT = "install the 'minari' extra: pip install 'fusiondrive[minari]'"
@@ -187,8 +191,36 @@ def export_minari(dataset: OfflineDataset, out: Path, dataset_id: str = "fusiond
     return out
 
 
-def export_dataset(directory: Path, fmt: str, out: Path) -> Path:
+def _check_space(dataset: OfflineDataset, out: Path) -> None:
+    """Refuse up front when the export clearly cannot fit: HDF5 segfaults on some full disks."""
+    out = Path(os.path.abspath(out))
+    # Observations are stored twice (obs and next obs); compression is like the shards'.
+    need = 2 * sum(int(e.get("bytes", 0)) for e in dataset.manifest["shards"])
+    try:
+        free = shutil.disk_usage(out.parent).free
+    except OSError:
+        return
+    if need > free:
+        raise WriteFailure(
+            f"no space left on {device_of(out.parent)} writing {out}: the export needs about "
+            f"{need / 1e6:.1f} MB, {free / 1e6:.1f} MB are free; free some space or export elsewhere"
+        )
+
+
+def export_dataset(directory: Path, fmt: str, out: Path, progress: bool = True) -> Path:
     if fmt not in FORMATS:
         raise UserError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    out = Path(out)
+    _check_out(out)
     dataset = OfflineDataset(directory)
-    return export_dsrl(dataset, out) if fmt == "dsrl" else export_minari(dataset, out)
+    if progress:
+        print(
+            f"export: verifying {directory} ({len(dataset.shard_files)} shards)", file=sys.stderr, flush=True
+        )
+    verify_dataset(dataset)  # never stamp damaged rows with the source fingerprint
+    _check_space(dataset, out)
+    with locks.hold(out, "dataset export"), write_errors(out):
+        _check_out(out)
+        if progress:
+            print(f"export: writing {fmt} to {out}", file=sys.stderr, flush=True)
+        return export_dsrl(dataset, out) if fmt == "dsrl" else export_minari(dataset, out)

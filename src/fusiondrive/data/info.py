@@ -72,10 +72,13 @@ def _check_shard(
 ) -> None:
     path = directory / entry["file"]
     name = entry["file"]
+    if not path.is_file():
+        problems.append(f"shard {name}: missing")
+        return
     try:
         h5 = open_shard(path)
-    except UserError as err:
-        problems.append(str(err))
+    except UserError:
+        problems.append(f"shard {name}: cannot be opened (truncated or not an HDF5 file)")
         return
     with h5:
         version = h5.attrs.get("schema_version")
@@ -266,3 +269,66 @@ def format_summary(summary: dict[str, Any]) -> str:
         *_table("driver level", summary["by_level"]),
     ]
     return "\n".join(lines)
+
+
+REPAIR_HINT = "re-run the same `fusiondrive collect` command to re-collect it"
+
+
+def verify_dataset(dataset: Any) -> None:
+    """Refuse a damaged dataset before training or export use it (UserError naming shard and field).
+
+    Checks what those read: every floating-point value loaded into RAM is finite, and every shard
+    still matches the checksum the manifest recorded (``dataset info`` validates everything).
+    """
+    path = Path(getattr(dataset, "path", "."))
+    manifest = getattr(dataset, "manifest", None) or {}
+    entries = manifest.get("shards", [])
+    shard_files = [e["file"] for e in entries]
+
+    def checksum_ok(name: str) -> bool:
+        entry = next((e for e in entries if e["file"] == name), None)
+        return entry is None or "sha256" not in entry or file_sha256(path / name) == entry["sha256"]
+
+    def shard_of(kind: str, row: int) -> str:
+        if not shard_files:
+            return "?"
+        if kind == "episode" and hasattr(dataset, "episode_shard"):
+            return shard_files[int(dataset.episode_shard[row])]
+        offsets = getattr(dataset, "shard_offsets", None)
+        if kind == "step" and offsets is not None:
+            return shard_files[int(np.searchsorted(offsets, row, side="right") - 1)]
+        return "?"
+
+    fields: list[tuple[str, str, np.ndarray]] = []
+    fields += [("step", name, v) for name, v in (getattr(dataset, "steps", None) or {}).items()]
+    for m, v in (getattr(dataset, "observations", None) or {}).items():
+        fields.append(("step", f"{schema.OBS_GROUP}/{m}", v))
+    for m, v in (getattr(dataset, "final_observations", None) or {}).items():
+        fields.append(("episode", f"{schema.FINAL_OBS_GROUP}/{m}", v))
+    for kind, name, values in fields:
+        values = np.asarray(values)
+        if values.dtype.kind != "f":
+            continue
+        finite = np.isfinite(values.reshape(len(values), -1)).all(axis=1) if len(values) else np.ones(0, bool)
+        if finite.all():
+            continue
+        row = int(np.argmin(finite))
+        shard = shard_of(kind, row)
+        origin = (
+            "its checksum matches the manifest, so the collector wrote these values"
+            if shard != "?" and checksum_ok(shard)
+            else "the shard was damaged after collection"
+        )
+        raise UserError(
+            f"dataset {path} is damaged: shard {shard}, field {name} holds NaN or inf "
+            f"({'episode' if kind == 'episode' else 'step'} row {row}; {origin}); {REPAIR_HINT}"
+        )
+    for name in shard_files:
+        shard_path = path / name
+        if not shard_path.is_file():
+            raise UserError(f"dataset {path} is damaged: shard {name} is missing; {REPAIR_HINT}")
+        if not checksum_ok(name):
+            raise UserError(
+                f"dataset {path} is damaged: shard {name} does not match its checksum in the manifest "
+                f"(modified or corrupted after collection); {REPAIR_HINT}"
+            )

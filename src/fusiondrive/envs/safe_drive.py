@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import collections
 import os
+import warnings
+import weakref
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from fusiondrive.envs.assets import ensure_offline_assets, require_render_assets
+from fusiondrive.envs.assets import assets_available, ensure_offline_assets, require_render_assets
 from fusiondrive.envs.config import TRAFFIC_STYLES, EnvConfig, TrafficStyle, road_blocks
 from fusiondrive.envs.reward_cost import compute_cost, compute_reward, mps_to_kph
 from fusiondrive.errors import UserError
@@ -261,6 +263,8 @@ def _metadrive_classes():
 
 
 _FusionMetaDrive = None
+# The SafeDriveEnv that owns this process's MetaDrive engine (MetaDrive allows one per process).
+_ENGINE_OWNER: weakref.ref | None = None
 
 
 def metadrive_config(config: EnvConfig, use_render: bool = False) -> dict[str, Any]:
@@ -304,7 +308,8 @@ class SafeDriveEnv(gym.Env):
 
     ``reset(seed, options={"road": name})``; without a road option the road is
     ``config.roads[seed % len(config.roads)]``. Only one instance may live per process
-    (MetaDrive allows one engine per process); close it before creating another.
+    (MetaDrive allows one engine per process): creating a second one closes the first, which
+    then refuses ``reset``/``step`` with a message saying so (docs/env.md).
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
@@ -323,6 +328,22 @@ class SafeDriveEnv(gym.Env):
         os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
         ensure_offline_assets()
+        global _ENGINE_OWNER
+        previous = _ENGINE_OWNER() if _ENGINE_OWNER is not None else None
+        if previous is not None and not previous._closed:
+            warnings.warn(
+                "creating a second SafeDriveEnv in this process closes the first one (MetaDrive allows "
+                "one engine per process); see docs/env.md",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            previous.close()
+            previous._superseded = True
+        # "human" is offered only where its 3D assets are installed (gymnasium's checker tries each mode).
+        self.metadata = {
+            **type(self).metadata,
+            "render_modes": ["rgb_array", *(["human"] if assets_available() else [])],
+        }
         env_cls = _metadrive_classes()
         self._md = env_cls(metadrive_config(self.config, use_render=render_mode == "human"))
         self.observation_space = self._md.observation_space
@@ -332,6 +353,8 @@ class SafeDriveEnv(gym.Env):
         self._steps = 0
         self._distance_m = 0.0
         self._closed = False
+        self._superseded = False
+        _ENGINE_OWNER = weakref.ref(self)
 
     # -- public helpers used by drivers and collectors --------------------------------------
     @property
@@ -367,6 +390,7 @@ class SafeDriveEnv(gym.Env):
             raise UserError(f"unknown reset options {sorted(options)}; the only option is 'road'")
         road = self.config.road_for_seed(int(seed)) if road is None else str(road)
         blocks = road_blocks(road)
+        self._check_open()
         if self._md.engine is None:
             self._md.lazy_init()
         self._md.engine.map_manager.road_blocks = blocks
@@ -382,7 +406,18 @@ class SafeDriveEnv(gym.Env):
         }
         return obs, info
 
+    def _check_open(self) -> None:
+        if self._closed:
+            why = (
+                "another SafeDriveEnv was created in this process and took over its MetaDrive engine "
+                "(one engine per process)"
+                if self._superseded
+                else "close() was called"
+            )
+            raise RuntimeError(f"this SafeDriveEnv is closed: {why}; create a new one to continue")
+
     def step(self, action):
+        self._check_open()
         if self._road is None:
             raise RuntimeError("call reset() before step()")
         applied = np.clip(np.asarray(action, dtype=np.float32).reshape(2), -1.0, 1.0)

@@ -76,14 +76,14 @@ def summarize_attention(method: str, layers: list[np.ndarray], run_dir: str) -> 
 def run_attention(run_dir: str | Path, windows: int = DEFAULT_WINDOWS) -> AttentionSummary | None:
     """Attention of a trained run on ``windows`` windows of its own dataset; None if it has none."""
     from fusiondrive.algos import load_algorithm
-    from fusiondrive.algos.runs import read_run_info
-    from fusiondrive.data import OfflineDataset, SequenceSampler
+    from fusiondrive.algos.runs import open_run_dataset, read_run_info
+    from fusiondrive.data import SequenceSampler
 
     algo = load_algorithm(run_dir, device="cpu")
     if not hasattr(algo, "attention_maps") or algo.sampler_kind != "sequence":
         return None
     info = read_run_info(run_dir)
-    dataset = OfflineDataset(info.dataset_path)
+    dataset = open_run_dataset(info)  # "moved or missing" when the recorded path is gone
     config = algo.config
     horizon = int(getattr(config, "context_length", getattr(config, "horizon", 20)))
     sampler = SequenceSampler(

@@ -13,6 +13,7 @@ start_seed + episodes - 1``, episode ``i`` drives road ``roads[i % len(roads)]``
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -27,11 +28,13 @@ from typing import Any
 import numpy as np
 
 import fusiondrive
-from fusiondrive.errors import UserError
+from fusiondrive import locks
+from fusiondrive.errors import Interrupted, UserError
 from fusiondrive.eval.expert import EXPERT_PREFIX, make_expert_policy, parse_expert_target
 from fusiondrive.eval.metrics import SAFETY_METRICS, aggregate
 from fusiondrive.eval.rollout import EpisodeTask, RolloutResult, make_safe_drive_env, run_episodes
 from fusiondrive.executor import BACKENDS, ExecutorConfig
+from fusiondrive.fsio import WriteFailure, check_writable, describe, write_bytes_atomic
 from fusiondrive.policy import Policy
 
 SCHEMA_VERSION = 1
@@ -167,9 +170,12 @@ def parse_roads(roads: str | Sequence[str] | None) -> tuple[str, ...] | None:
     if roads is None:
         return None
     names = [r.strip() for r in roads.split(",")] if isinstance(roads, str) else [str(r) for r in roads]
-    names = [n for n in names if n]
-    if not names:
+    if not any(names):
         raise UserError("--roads is empty; give a comma-separated list such as straight,roundabout")
+    if not all(names):
+        raise UserError(
+            f"--roads {roads!r} has an empty name; give a comma-separated list such as straight,curve"
+        )
     from fusiondrive.envs.config import road_blocks
 
     for name in names:
@@ -231,18 +237,19 @@ def check_seed_overlap(seeds: Sequence[int], dataset_seeds: set[int], allow_over
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write to a temporary file next to ``path`` and rename it over: never a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_bytes_atomic(path, data)
+
+
+def _save_fallback(data: bytes, out_path: Path) -> Path | None:
+    """Results that could not be written to ``out_path`` go to the temp directory, if anything can."""
+    for directory in (Path(tempfile.gettempdir()), Path.home()):
+        candidate = directory / f"fusiondrive-rescued-{os.getpid()}-{out_path.name}"
+        try:
+            write_bytes_atomic(candidate, data)
+        except (OSError, UserError):
+            continue
+        return candidate
+    return None
 
 
 def _json_safe(value: Any) -> Any:
@@ -354,7 +361,23 @@ def format_summary(result: dict[str, Any]) -> str:
 # the entry point
 
 
-def evaluate(
+def evaluate(*args: Any, **kwargs: Any) -> dict[str, Any]:
+    """Evaluate ``target`` in ``setting``; write and return the output dict (see ``_evaluate``).
+
+    The output path is locked (one writer) and probed for writability before the first episode;
+    Ctrl-C ends with ``Interrupted`` (exit 130) and writes nothing.
+    """
+    with contextlib.ExitStack() as output_guard:
+        try:
+            return _evaluate(*args, _output_guard=output_guard, **kwargs)
+        except KeyboardInterrupt:
+            raise Interrupted(
+                "evaluation stopped; nothing was written (an evaluation is written whole, once every "
+                "episode has finished); re-run the same command to evaluate again"
+            ) from None
+
+
+def _evaluate(
     target: str,
     setting: str,
     episodes: int,
@@ -374,6 +397,7 @@ def evaluate(
     target_info: TargetInfo | None = None,
     max_retries: int = 2,
     verbose: bool = True,
+    _output_guard: contextlib.ExitStack | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``target`` in ``setting``; write and return the output dict.
 
@@ -404,6 +428,11 @@ def evaluate(
     out_path = Path(out) if out is not None else default_out_path(info, setting, start_seed, episodes)
     if out_path.suffix != ".json":
         raise UserError(f"--out must name a .json file, got {str(out_path)!r}")
+    if out_path.is_dir():
+        raise UserError(f"--out {out_path} is a directory; name a .json file")
+    if _output_guard is not None:  # one writer per output, and fail now rather than after every episode
+        _output_guard.enter_context(locks.hold(out_path, "evaluate"))
+    check_writable(out_path.parent, "the directory of --out")
 
     horizon = int(env_config["horizon"])
     tasks = [
@@ -498,14 +527,25 @@ def evaluate(
             else 0.0,
         },
     }
-    if frames_path is not None:
-        arrays = {f"{road}/{key}": value for road, fr in rollout.frames.items() for key, value in fr.items()}
-        import io
+    payload = (json.dumps(_json_safe(result), indent=1) + "\n").encode()
+    try:
+        if frames_path is not None:
+            arrays = {
+                f"{road}/{key}": value for road, fr in rollout.frames.items() for key, value in fr.items()
+            }
+            import io
 
-        buffer = io.BytesIO()
-        np.savez_compressed(buffer, **arrays)
-        atomic_write_bytes(frames_path, buffer.getvalue())
-    atomic_write_bytes(out_path, (json.dumps(_json_safe(result), indent=1) + "\n").encode())
+            buffer = io.BytesIO()
+            np.savez_compressed(buffer, **arrays)
+            atomic_write_bytes(frames_path, buffer.getvalue())
+        atomic_write_bytes(out_path, payload)
+    except (WriteFailure, OSError) as err:
+        # Late failure (disk filled up during the run): keep the results somewhere and say where.
+        rescued = _save_fallback(payload, out_path)
+        where = (
+            f"the results were saved to {rescued}" if rescued else "the results could not be saved anywhere"
+        )
+        raise WriteFailure(f"cannot write {out_path} ({describe(err, out_path)}); {where}") from err
     result["out"] = str(out_path)
     if verbose:
         print(format_summary(result))

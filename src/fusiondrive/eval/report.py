@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
+import sys
 import tempfile
 from collections import defaultdict
 from pathlib import Path
@@ -18,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from fusiondrive import locks
 from fusiondrive.errors import UserError
 from fusiondrive.eval.evaluate import SETTINGS, load_evaluation
 from fusiondrive.eval.metrics import EpisodeRecord, combine_seeds, ordered_roads
@@ -35,6 +38,7 @@ from fusiondrive.eval.tables import (
 log = logging.getLogger(__name__)
 
 RUN_FILE = "run.json"
+REPORT_MARKER = ".fusiondrive-report"  # marks a directory `report` wrote (and may replace)
 METRICS_FILE = "metrics.jsonl"
 # Attention: the paper's figure compares FUSION with FUSION w/o CEWM; other transformers follow.
 ATTENTION_ORDER = ("fusion", "fusion-no-cewm", "fusion-no-cbl", "fusion-short", "cdt", "dt")
@@ -125,6 +129,7 @@ def _attention(run_dirs: list[Path], windows: int) -> list[Any]:
         method = info.get("algo", "")
         if method in by_method or not (run_dir / "checkpoints" / "final.pt").is_file():
             continue  # one run per method: the first seed given
+        _progress(f"attention maps of {run_dir} ({windows} windows)")
         summary = run_attention(run_dir, windows)
         if summary is not None:
             by_method[method] = summary
@@ -185,19 +190,65 @@ def build_report(inputs: list[str], out: str | Path, attention_windows: int = 30
 
     if attention_windows <= 0:
         raise UserError(f"--attention-windows must be positive, got {attention_windows}")
-    evaluations, run_dirs = collect_inputs(inputs)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial."))
-    try:
-        index = _build(evaluations, run_dirs, staging, attention_windows, inputs, out, plots)
-        if out.exists():
-            shutil.rmtree(out)
-        staging.rename(out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+    check_report_out(out, inputs)
+    evaluations, run_dirs = collect_inputs(inputs)
+    _progress(f"{len(evaluations)} evaluations and {len(run_dirs)} training runs")
+    with locks.hold(out, "report"):
+        check_report_out(out, inputs)  # again, now that no other writer can change it
+        final = Path(os.path.abspath(out))
+        final.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.partial."))
+        try:
+            index = _build(evaluations, run_dirs, staging, attention_windows, inputs, out, plots)
+            (staging / REPORT_MARKER).write_text(
+                "written by `fusiondrive report`; it may replace this directory\n"
+            )
+            _swap_in(staging, final)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
     return out / index.name
+
+
+def _progress(message: str) -> None:
+    print(f"report: {message}", file=sys.stderr, flush=True)
+
+
+def check_report_out(out: Path, inputs: list[str]) -> None:
+    """Refuse an ``--out`` the report could damage: a file, a directory holding anything but a
+    previous report (recognised by ``REPORT_MARKER``), or one that is or contains an input."""
+    final = Path(os.path.abspath(out)).resolve()
+    if final.exists() and not final.is_dir():
+        raise UserError(f"--out {out} is a file; give a directory for the report, e.g. --out report")
+    for raw in inputs:
+        source = Path(os.path.abspath(raw)).resolve()
+        if source == final or final in source.parents:
+            raise UserError(
+                f"--out {out} is or contains the report input {raw}; the report replaces its --out "
+                "directory, so choose a separate one, e.g. --out report"
+            )
+    if final.is_dir() and any(final.iterdir()) and not (final / REPORT_MARKER).is_file():
+        raise UserError(
+            f"--out {out} already holds files that are not a fusiondrive report; choose a new or empty "
+            "directory (a report only ever replaces a previous report)"
+        )
+
+
+def _swap_in(staging: Path, final: Path) -> None:
+    """Put the finished report at ``final``; an existing previous report (or empty dir) goes last."""
+    if not final.exists():
+        staging.rename(final)
+        return
+    old = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.old."))
+    old.rmdir()
+    final.rename(old)
+    try:
+        staging.rename(final)
+    except BaseException:
+        old.rename(final)  # put the previous report back
+        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _build(
