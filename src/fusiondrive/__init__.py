@@ -14,7 +14,9 @@ def _register_env() -> None:
     import gymnasium as gym
 
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="fusiondrive.envs.safe_drive:SafeDriveEnv", disable_env_checker=True)
+        gym.register(
+            id=ENV_ID, entry_point="fusiondrive.envs.safe_drive:SafeDriveEnv", disable_env_checker=True
+        )
 
 
 _register_env()
