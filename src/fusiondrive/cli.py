@@ -26,6 +26,7 @@ app = typer.Typer(
 
 
 def _register_commands() -> None:
+    from fusiondrive import pipeline
     from fusiondrive.algos import cli as algos_cli
     from fusiondrive.data import cli as data_cli
     from fusiondrive.eval import cli as eval_cli
@@ -33,6 +34,7 @@ def _register_commands() -> None:
     data_cli.register(app)
     algos_cli.register(app)
     eval_cli.register(app)
+    pipeline.register(app)  # the top floor: `study run`, `study status`, `demo`
 
 
 _register_commands()

@@ -1,8 +1,9 @@
-"""fusiondrive.eval: online evaluation, the paper's metrics, the report and the demo.
+"""fusiondrive.eval: online evaluation, the paper's metrics and the report.
 
 ``evaluate(target, setting, episodes, start_seed, ...)`` runs and writes one evaluation
 (docs/evaluation.md); ``build_report(inputs, out)`` turns evaluations and runs into tables and
-figures; ``run_demo(out)`` runs the whole quick pipeline. Heavy modules load on first use.
+figures. The demo and studies (whole pipelines) are one floor up, in ``fusiondrive.pipeline``.
+Heavy modules load on first use.
 """
 
 from fusiondrive.eval.evaluate import (
@@ -22,13 +23,6 @@ def build_report(*args, **kwargs):
     return _build_report(*args, **kwargs)
 
 
-def run_demo(*args, **kwargs):
-    """See ``fusiondrive.eval.demo.run_demo``."""
-    from fusiondrive.eval.demo import run_demo as _run_demo
-
-    return _run_demo(*args, **kwargs)
-
-
 __all__ = [
     "DYNAMICS_DENSITY_FACTOR",
     "SAFETY_METRICS",
@@ -40,6 +34,5 @@ __all__ = [
     "combine_seeds",
     "evaluate",
     "load_evaluation",
-    "run_demo",
     "safety_metrics",
 ]

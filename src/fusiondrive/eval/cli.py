@@ -1,4 +1,4 @@
-"""Commands of the evaluation subpackage: ``evaluate``, ``report`` and ``demo``."""
+"""Commands of the evaluation subpackage: ``evaluate`` and ``report`` (``demo``: fusiondrive.pipeline)."""
 
 from __future__ import annotations
 
@@ -52,6 +52,10 @@ def register(app: typer.Typer) -> None:
         record_frames: Annotated[
             bool, typer.Option(help="Keep BEV frames of one episode per road for the report's case study.")
         ] = False,
+        density_factor: Annotated[
+            float | None,
+            typer.Option(help="Traffic density x this (dynamics-mismatch; default 1.5; e.g. 2 = stress)."),
+        ] = None,
     ) -> None:
         """Evaluate a trained run or the IDM expert online, on new scenario seeds."""
         from fusiondrive.eval.evaluate import evaluate
@@ -71,6 +75,7 @@ def register(app: typer.Typer) -> None:
             data=data,
             allow_seed_overlap=allow_seed_overlap,
             record_frames=record_frames,
+            density_factor=density_factor,
         )
 
     @app.command("report")
@@ -79,25 +84,42 @@ def register(app: typer.Typer) -> None:
             list[str],
             typer.Argument(help="Evaluation JSON files, run directories, or directories holding them."),
         ],
-        out: Annotated[Path, typer.Option(help="Report directory (index.md, tables, figures).")] = Path(
-            "report"
-        ),
+        out: Annotated[
+            Path | None,
+            typer.Option(
+                help="Report directory (index.md, tables, figures); default report, or STUDY/report."
+            ),
+        ] = None,
         attention_windows: Annotated[
             int, typer.Option(help="Dataset windows averaged per attention map.")
         ] = 30,
+        docs: Annotated[
+            Path | None,
+            typer.Option(
+                help="With a study directory: also write this docs-ready markdown (e.g. docs/results.md)."
+            ),
+        ] = None,
     ) -> None:
-        """Tables I and II, radar, attention maps, learning curves and case study from evaluations."""
+        """Tables I and II, radar, attention maps, learning curves and case study from evaluations.
+
+        Given one study directory (``fusiondrive study run``), the report is built from its results
+        registry: Tables I and II (mean ± std over training seeds), the shift table, radars and
+        validation-seed checkpoint curves.
+        """
+        from fusiondrive.eval.registry import build_study_report, is_study_dir
+
+        if len(inputs) == 1 and is_study_dir(inputs[0]):
+            print(f"report: {build_study_report(inputs[0], out, docs=docs)}")
+            return
+        if docs is not None:
+            from fusiondrive.errors import UserError
+
+            raise UserError(
+                "--docs needs a single study directory as input (fusiondrive study run --out DIR)"
+            )
         from fusiondrive.eval.report import build_report
 
-        index = build_report(inputs, out, attention_windows=attention_windows)
+        index = build_report(
+            inputs, out if out is not None else Path("report"), attention_windows=attention_windows
+        )
         print(f"report: {index}")
-
-    @app.command("demo")
-    def demo_command(
-        out: Annotated[Path, typer.Option(help="Directory for every stage's output.")] = Path("demo"),
-        workers: Annotated[int, typer.Option(help="Simulator processes for collection and evaluation.")] = 2,
-    ) -> None:
-        """The whole quick pipeline: collect -> train FUSION -> evaluate both settings -> report."""
-        from fusiondrive.eval.demo import run_demo
-
-        run_demo(out, workers=workers)

@@ -32,7 +32,13 @@ from fusiondrive import locks
 from fusiondrive.errors import Interrupted, UserError
 from fusiondrive.eval.expert import EXPERT_PREFIX, make_expert_policy, parse_expert_target
 from fusiondrive.eval.metrics import SAFETY_METRICS, aggregate
-from fusiondrive.eval.rollout import EpisodeTask, RolloutResult, make_safe_drive_env, run_episodes
+from fusiondrive.eval.rollout import (
+    EpisodeTask,
+    RolloutResult,
+    make_safe_drive_env,
+    run_episodes,
+    run_episodes_in_process,
+)
 from fusiondrive.executor import BACKENDS, ExecutorConfig
 from fusiondrive.fsio import WriteFailure, check_writable, describe, write_bytes_atomic
 from fusiondrive.policy import Policy
@@ -183,10 +189,26 @@ def parse_roads(roads: str | Sequence[str] | None) -> tuple[str, ...] | None:
     return tuple(names)
 
 
-def setting_env_config(base: dict[str, Any], setting: str, roads: tuple[str, ...] | None) -> dict[str, Any]:
+def density_factor_of(setting: str, density_factor: float | None) -> float:
+    """The traffic-density multiplier of a setting; ``density_factor`` overrides dynamics-mismatch's 1.5."""
+    if density_factor is None:
+        return DYNAMICS_DENSITY_FACTOR if setting == "dynamics-mismatch" else 1.0
+    if setting != "dynamics-mismatch":
+        raise UserError(
+            f"--density-factor changes the traffic, so it needs --setting dynamics-mismatch, not {setting!r}"
+        )
+    if isinstance(density_factor, bool) or not math.isfinite(float(density_factor)) or density_factor <= 0:
+        raise UserError(f"--density-factor must be a positive number, got {density_factor!r}")
+    return float(density_factor)
+
+
+def setting_env_config(
+    base: dict[str, Any], setting: str, roads: tuple[str, ...] | None, density_factor: float | None = None
+) -> dict[str, Any]:
     """The env config of a setting, from the dataset's env config."""
     if setting not in SETTINGS:
         raise UserError(f"unknown setting {setting!r}; choose one of {', '.join(SETTINGS)}")
+    factor = density_factor_of(setting, density_factor)
     config = dict(base)
     dataset_roads = tuple(base["roads"])
     if roads is not None:
@@ -199,7 +221,7 @@ def setting_env_config(base: dict[str, Any], setting: str, roads: tuple[str, ...
                 )
         config["roads"] = list(roads)
     if setting == "dynamics-mismatch":
-        config["traffic_density"] = float(base["traffic_density"]) * DYNAMICS_DENSITY_FACTOR
+        config["traffic_density"] = float(base["traffic_density"]) * factor
     from fusiondrive.envs.config import EnvConfig
 
     return EnvConfig.from_dict(config).to_dict()  # validates (e.g. density <= 1)
@@ -286,6 +308,7 @@ def _command(
     out: Path,
     allow_seed_overlap: bool,
     record_frames: bool,
+    density_factor: float | None = None,
 ) -> str:
     parts = [
         "fusiondrive",
@@ -308,6 +331,7 @@ def _command(
         "--target-return": target_return,
         "--cost-budget": cost_budget,
         "--data": data,
+        "--density-factor": density_factor,
     }
     for flag, value in optional.items():
         if value is not None:
@@ -393,6 +417,8 @@ def _evaluate(
     data: str | None = None,
     allow_seed_overlap: bool = False,
     record_frames: bool = False,
+    density_factor: float | None = None,
+    in_process: bool = False,
     env_factory: Callable[[dict[str, Any]], Any] = make_safe_drive_env,
     target_info: TargetInfo | None = None,
     max_retries: int = 2,
@@ -402,6 +428,8 @@ def _evaluate(
     """Evaluate ``target`` in ``setting``; write and return the output dict.
 
     ``target_info`` and ``env_factory`` replace target resolution and the simulator (tests).
+    ``in_process`` drives the episodes one after another in this process (``workers`` must be 1;
+    the simulator is closed at the end): the same records without a worker's start-up.
     """
     if setting not in SETTINGS:
         raise UserError(f"unknown setting {setting!r}; choose one of {', '.join(SETTINGS)}")
@@ -414,10 +442,12 @@ def _evaluate(
             raise UserError("--backend ray needs Ray, which is not installed; pip install 'fusiondrive[ray]'")
     executor = ExecutorConfig(backend=backend, workers=workers, address=address, max_retries=max_retries)
     executor.validate()
+    if in_process and (workers != 1 or backend != "local"):
+        raise UserError("in-process evaluation runs one simulator here: use workers=1 and the local backend")
     check_episode_counts(episodes, start_seed)
     road_list = parse_roads(roads)
     info = target_info or resolve_target(target, data)
-    env_config = setting_env_config(info.env_config, setting, road_list)
+    env_config = setting_env_config(info.env_config, setting, road_list, density_factor)
     plan = plan_episodes(start_seed, episodes, env_config["roads"])
     seeds = [seed for seed, _ in plan]
     overlap = check_seed_overlap(seeds, info.dataset_seeds, allow_seed_overlap)
@@ -453,9 +483,14 @@ def _evaluate(
         def progress(done: int, total: int) -> None:
             print(f"\r  episodes {done}/{total}", end="\n" if done == total else "", flush=True)
 
-    rollout: RolloutResult = run_episodes(
-        functools.partial(env_factory, env_config), info.policy_factory, tasks, executor, progress
-    )
+    if in_process:  # one simulator in this process, no worker start-up (a study job runs many of these)
+        rollout: RolloutResult = run_episodes_in_process(
+            functools.partial(env_factory, env_config), info.policy_factory, tasks, progress
+        )
+    else:
+        rollout = run_episodes(
+            functools.partial(env_factory, env_config), info.policy_factory, tasks, executor, progress
+        )
     steps = rollout.steps
     frames_path = out_path.with_name(out_path.stem + ".frames.npz") if rollout.frames else None
     config = {
@@ -468,7 +503,7 @@ def _evaluate(
         "dataset_fingerprint": info.dataset_fingerprint,
         "dataset_dir": info.dataset_dir,
         "setting": setting,
-        "density_factor": DYNAMICS_DENSITY_FACTOR if setting == "dynamics-mismatch" else 1.0,
+        "density_factor": density_factor_of(setting, density_factor),
         "dataset_traffic_density": float(info.env_config["traffic_density"]),
         "traffic_density": float(env_config["traffic_density"]),
         "roads": list(env_config["roads"]),
@@ -500,6 +535,7 @@ def _evaluate(
             out_path,
             allow_seed_overlap,
             record_frames,
+            density_factor,
         ),
         "frames_file": frames_path.name if frames_path else None,
         "policy_modalities": list(policy_modalities),

@@ -25,6 +25,61 @@ BEV_BACKGROUND = np.array([20, 24, 28], dtype=np.float32)
 GIF_SCALE = 4
 GIF_FPS = 10
 
+# One colour, line style and marker per method, the same in every figure. Colours are spread
+# over hue and lightness so that 16 methods stay distinguishable (matplotlib's 10-colour cycle
+# repeats); FUSION alone is drawn thick, black and on top.
+FUSION_METHOD = "fusion"
+METHOD_STYLES: dict[str, dict[str, Any]] = {
+    "bc-safe": {"color": "#1f77b4", "linestyle": "-", "marker": "o"},
+    "icil": {"color": "#ff7f0e", "linestyle": "-", "marker": "s"},
+    "bnn": {"color": "#2ca02c", "linestyle": "-", "marker": "^"},
+    "gsa": {"color": "#9467bd", "linestyle": "-", "marker": "v"},
+    "bear-lag": {"color": "#8c564b", "linestyle": "--", "marker": "D"},
+    "bcq-lag": {"color": "#e377c2", "linestyle": "--", "marker": "P"},
+    "cpq": {"color": "#17becf", "linestyle": "--", "marker": "X"},
+    "dt": {"color": "#bcbd22", "linestyle": "-.", "marker": "<"},
+    "cdt": {"color": "#7f7f7f", "linestyle": "-.", "marker": ">"},
+    "fusion-short": {"color": "#aec7e8", "linestyle": ":", "marker": "h"},
+    "fusion-no-cewm": {"color": "#98df8a", "linestyle": ":", "marker": "p"},
+    "fusion-no-cbl": {"color": "#c5b0d5", "linestyle": ":", "marker": "*"},
+    FUSION_METHOD: {"color": "#d62728", "linestyle": "-", "marker": "o"},
+    "expert:cautious": {"color": "#393b79", "linestyle": (0, (5, 1, 1, 1)), "marker": "d"},
+    "expert:normal": {"color": "#637939", "linestyle": (0, (5, 1, 1, 1)), "marker": "d"},
+    "expert:aggressive": {"color": "#843c39", "linestyle": (0, (5, 1, 1, 1)), "marker": "d"},
+    "expert:reckless": {"color": "#7b4173", "linestyle": (0, (5, 1, 1, 1)), "marker": "d"},
+}
+_FALLBACK_COLOURS = ("#e7ba52", "#6b6ecf", "#b5cf6b", "#d6616b", "#ce6dbd", "#9c9ede", "#cedb9c", "#e7969c")
+_FALLBACK_LINES = ("-", "--", "-.", ":")
+
+
+def method_style(method: str) -> dict[str, Any]:
+    """``plot`` keyword arguments of a method: fixed per method, FUSION highlighted.
+
+    A method without an entry gets a style derived from its name (stable across figures and
+    runs, not from its position in a list).
+    """
+    if method in METHOD_STYLES:
+        style = dict(METHOD_STYLES[method])
+    else:
+        import zlib
+
+        code = zlib.crc32(method.encode())
+        style = {
+            "color": _FALLBACK_COLOURS[code % len(_FALLBACK_COLOURS)],
+            "linestyle": _FALLBACK_LINES[(code // 8) % len(_FALLBACK_LINES)],
+            "marker": "x",
+        }
+    highlighted = method == FUSION_METHOD
+    style["linewidth"] = 3.0 if highlighted else 1.3
+    style["zorder"] = 10 if highlighted else 2
+    style["markersize"] = 6 if highlighted else 4
+    return style
+
+
+def _legend_right(fig: plt.Figure, handles: list, labels: list) -> None:
+    """One legend outside the axes, on the right: it never covers tick labels, whatever the count."""
+    fig.legend(handles, labels, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False, fontsize=9)
+
 
 def save_figure(fig: plt.Figure, path_stem: Path) -> list[Path]:
     """PNG and SVG next to each other; returns both paths."""
@@ -47,15 +102,19 @@ def radar(safety: dict[str, dict[str, dict[str, float]]], title: str, path_stem:
     axes = np.atleast_1d(axes).ravel()
     angles = np.linspace(0, 2 * np.pi, len(SAFETY_METRICS), endpoint=False)
     closed = np.concatenate([angles, angles[:1]])
-    colours = plt.cm.tab10(np.arange(len(safety)) % 10)
+    legend: dict[str, Any] = {}
     for ax, road in zip(axes, roads, strict=False):
-        for colour, (method, per_road) in zip(colours, safety.items(), strict=True):
+        for method, per_road in safety.items():
             if road not in per_road:
                 continue
             values = np.array([per_road[road][m] for m in SAFETY_METRICS], dtype=float)
             values = np.concatenate([values, values[:1]])
-            ax.plot(closed, values, color=colour, linewidth=1.8, label=display_name(method))
-            ax.fill(closed, values, color=colour, alpha=0.12)
+            style = method_style(method)
+            (line,) = ax.plot(closed, values, label=display_name(method), **style)
+            # Fill only FUSION (and a lone method): 16 translucent fills turn into mud.
+            if method == FUSION_METHOD or len(safety) == 1:
+                ax.fill(closed, values, color=style["color"], alpha=0.15, zorder=1)
+            legend.setdefault(display_name(method), line)
         ax.set_xticks(angles)
         ax.set_xticklabels([f"{m}\n{SAFETY_METRIC_NAMES[m]}" for m in SAFETY_METRICS], fontsize=8)
         ax.set_ylim(0, 1)
@@ -64,10 +123,46 @@ def radar(safety: dict[str, dict[str, dict[str, float]]], title: str, path_stem:
         ax.set_title(road, fontsize=11, pad=14)
     for ax in axes[len(roads) :]:
         ax.set_visible(False)
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), frameon=False)
     fig.suptitle(f"{title} — safety metrics per road (rate of episodes / steps, 1 = safest)")
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    _legend_right(fig, list(legend.values()), list(legend))
+    return save_figure(fig, path_stem)
+
+
+def validation_curves(rows: Sequence[dict[str, Any]], path_stem: Path) -> list[Path] | None:
+    """Online success and cost on validation seeds at each checkpoint: mean over training seeds.
+
+    ``rows``: ``{"method", "training_seed", "step", "success_rate", "cost", "reward"}`` (one per
+    method, seed and checkpoint; the study's ``curves.jsonl``).
+    """
+    if not rows:
+        return None
+    quantities = (("success_rate", "success rate (validation seeds)"), ("cost", "episode cost"))
+    fig, axes = plt.subplots(1, len(quantities), figsize=(5.2 * len(quantities), 3.8), squeeze=False)
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    legend: dict[str, Any] = {}
+    for ax, (key, label) in zip(axes[0], quantities, strict=True):
+        for method in methods:
+            by_step: dict[int, list[float]] = {}
+            for r in rows:
+                if r["method"] == method and r.get(key) is not None:
+                    by_step.setdefault(int(r["step"]), []).append(float(r[key]))
+            if not by_step:
+                continue
+            steps = sorted(by_step)
+            means = np.array([np.mean(by_step[s]) for s in steps])
+            stds = np.array([np.std(by_step[s]) for s in steps])
+            style = method_style(method)
+            (line,) = ax.plot(steps, means, label=display_name(method), **style)
+            if any(len(by_step[s]) > 1 for s in steps):
+                ax.fill_between(steps, means - stds, means + stds, color=style["color"], alpha=0.12)
+            legend.setdefault(display_name(method), line)
+        ax.set_xlabel("gradient step (checkpoint)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    fig.suptitle("Checkpoints on validation seeds (never the test seeds); mean ± std over training seeds")
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    _legend_right(fig, list(legend.values()), list(legend))
     return save_figure(fig, path_stem)
 
 
@@ -147,8 +242,6 @@ def learning_curves(
     columns = min(3, len(chosen))
     nrows = math.ceil(len(chosen) / columns)
     fig, axes = plt.subplots(nrows, columns, figsize=(4.6 * columns, 3.4 * nrows), squeeze=False)
-    methods = sorted({run["method"] for run in runs})
-    colours = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
     for ax, key in zip(axes.ravel(), chosen, strict=False):
         labelled: set[str] = set()
         for run in runs:
@@ -158,7 +251,8 @@ def learning_curves(
             steps, values = zip(*points, strict=True)
             label = None if run["method"] in labelled else display_name(run["method"])
             labelled.add(run["method"])
-            ax.plot(steps, values, color=colours[run["method"]], linewidth=1.2, alpha=0.85, label=label)
+            style = method_style(run["method"])
+            ax.plot(steps, values, alpha=0.85, label=label, **{**style, "marker": None})
         ax.set_title(key, fontsize=10)
         ax.set_xlabel("gradient step")
         ax.set_ylabel(key)

@@ -155,6 +155,44 @@ def run_episode(state: WorkerState, task: EpisodeTask) -> EpisodeOutcome:
     return EpisodeOutcome(record, env_seconds, policy_seconds, packed)
 
 
+def run_episodes_in_process(
+    env_factory: Callable[[], Any],
+    policy_factory: Callable[[], Policy],
+    tasks: Sequence[EpisodeTask],
+    progress: Callable[[int, int], None] | None = None,
+) -> RolloutResult:
+    """Every task in this process, in order, on one simulator that is closed at the end.
+
+    The same records as ``run_episodes`` (a task's result depends only on the task), without
+    starting a worker; for callers that run many small evaluations in one long-lived process.
+    MetaDrive allows one engine per process, so this process must hold no other simulator.
+    """
+    start = time.perf_counter()
+    state = init_worker(env_factory, policy_factory)
+    outcomes: list[EpisodeOutcome] = []
+    try:
+        for done, task in enumerate(tasks, start=1):
+            outcomes.append(run_episode(state, task))
+            if progress is not None:
+                progress(done, len(tasks))
+    finally:
+        close = getattr(state.env, "close", None)
+        if close is not None:
+            close()
+    frames: dict[str, dict[str, np.ndarray]] = {}
+    for outcome in outcomes:
+        if outcome.frames is not None and outcome.record.road not in frames:
+            frames[outcome.record.road] = outcome.frames
+    return RolloutResult(
+        records=[o.record for o in outcomes],
+        retries=[],
+        env_seconds=sum(o.env_seconds for o in outcomes),
+        policy_seconds=sum(o.policy_seconds for o in outcomes),
+        wall_seconds=time.perf_counter() - start,
+        frames=frames,
+    )
+
+
 def run_episodes(
     env_factory: Callable[[], Any],
     policy_factory: Callable[[], Policy],

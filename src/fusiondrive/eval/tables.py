@@ -21,7 +21,14 @@ TABLE_METRICS = (
     ("cost", "Cost (↓)", "min"),
     ("success_rate", "Succ. Rate (↑)", "max"),
 )
-SETTING_LABELS = {"policy-mismatch": "Policy", "dynamics-mismatch": "Dynamics"}
+SETTING_LABELS = {
+    "policy-mismatch": "Policy",
+    "dynamics-mismatch": "Dynamics",
+    # The study's held-out shifts (fusiondrive.pipeline, docs/study.md).
+    "stress": "Stress (2× traffic)",
+    "road-shift": "Road shift",
+    "style-shift": "Style shift",
+}
 # Paper display names; algorithms not listed show their registry name.
 DISPLAY_NAMES = {
     "bc-safe": "Safe BC",
@@ -76,10 +83,14 @@ class Cell:
         return f"{self.mean:.2f} ± {self.std:.2f}{dagger}"
 
 
-def build_table(combined: dict[tuple[str, str], dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
+def build_table(
+    combined: dict[tuple[str, str], dict[str, Any]],
+    methods: Sequence[str],
+    settings: Sequence[str] = SETTINGS,
+) -> dict[str, Any]:
     """``combined[(method, setting)]`` (``metrics.combine_seeds`` output) -> rows of cells + best flags."""
     rows = []
-    for setting in SETTINGS:
+    for setting in settings:
         if not any((m, setting) in combined for m in methods):
             continue
         for key, label, best in TABLE_METRICS:

@@ -1,0 +1,375 @@
+"""The results registry of a study and the report built from it.
+
+A study directory (``fusiondrive study run``, docs/study.md) holds ``results.jsonl`` and
+``results.csv``: one row per (method, training seed, setting) with every aggregate metric of
+the evaluation JSON (overall and per road) and its provenance (config hash, dataset and
+checkpoint fingerprints, evaluation seed range, git commit, wall times). ``curves.jsonl`` holds
+the validation-seed checkpoint curves. ``fusiondrive report STUDY_DIR`` reads only these files.
+
+This module is in ``eval`` (not beside the pipeline) so that ``fusiondrive report`` can read a
+registry without importing the layer that writes it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import shutil
+import tempfile
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from fusiondrive.errors import UserError
+from fusiondrive.eval.metrics import SAFETY_METRICS, SUMMED_QUANTITIES, mean_std, ordered_roads
+from fusiondrive.eval.tables import (
+    TABLE_ONE_ORDER,
+    TABLE_TWO_ORDER,
+    build_table,
+    display_name,
+    order_methods,
+    to_csv,
+    to_latex,
+    to_markdown,
+)
+
+RESULTS_JSONL = "results.jsonl"
+RESULTS_CSV = "results.csv"
+CURVES_JSONL = "curves.jsonl"
+STUDY_FILE = "study.json"
+PAPER_SETTINGS = ("policy-mismatch", "dynamics-mismatch")
+SHIFT_SETTINGS = ("stress", "road-shift", "style-shift")
+STUDY_SETTINGS = PAPER_SETTINGS + SHIFT_SETTINGS
+# Quantities with a mean and std per evaluation (episode sums) plus the success rate.
+_MEAN_STD = (*SUMMED_QUANTITIES, "success_rate")
+# Row columns that change between two runs of the same study (excluded when comparing results).
+TIMING_COLUMNS = ("train_wall_s", "eval_wall_s", "env_steps_per_s", "recorded_at")
+
+
+def _flatten_aggregate(agg: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {"episodes": int(agg["episodes"])}
+    for name in _MEAN_STD:
+        out[f"{name}_mean"] = agg[name]["mean"]
+        out[f"{name}_std"] = agg[name]["std"]
+    out["retries"] = int(agg.get("retries", 0))
+    for metric in SAFETY_METRICS:
+        out[metric] = agg["safety"][metric]
+    return out
+
+
+def registry_row(evaluation: dict[str, Any], setting: str, provenance: dict[str, Any]) -> dict[str, Any]:
+    """One registry row from an evaluation output; ``setting`` is the study setting's name."""
+    config = evaluation["config"]
+    seeds = config["seeds"]
+    row: dict[str, Any] = {
+        "method": config["method"],
+        "training_seed": config.get("training_seed"),
+        "setting": setting,
+        "evaluate_setting": config["setting"],
+        "density_factor": config.get("density_factor"),
+        "traffic_density": config["traffic_density"],
+        "roads": list(config["roads"]),
+        "eval_seed_start": int(seeds[0]),
+        "eval_seed_end": int(seeds[-1]),
+        "checkpoint_fingerprint": config.get("checkpoint_fingerprint"),
+        "dataset_fingerprint": config.get("dataset_fingerprint"),
+        "target_return": config.get("target_return"),
+        "cost_budget": config.get("cost_budget"),
+        "horizon": config["horizon"],
+        "package_version": config.get("package_version"),
+        **provenance,
+    }
+    row.update(_flatten_aggregate(evaluation["aggregates"]["overall"]))
+    row["per_road"] = {
+        road: _flatten_aggregate(agg) for road, agg in evaluation["aggregates"]["per_road"].items()
+    }
+    row["eval_wall_s"] = evaluation.get("throughput", {}).get("wall_seconds")
+    row["env_steps_per_s"] = evaluation.get("throughput", {}).get("env_steps_per_s")
+    return row
+
+
+def sort_rows(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    def key(row: dict[str, Any]) -> tuple:
+        setting = row["setting"]
+        order = STUDY_SETTINGS.index(setting) if setting in STUDY_SETTINGS else len(STUDY_SETTINGS)
+        seed = row.get("training_seed")
+        return (row["method"], -1 if seed is None else int(seed), order, setting)
+
+    return sorted(rows, key=key)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    from fusiondrive.eval.evaluate import atomic_write_bytes
+
+    atomic_write_bytes(path, text.encode())
+
+
+def _json_value(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def registry_csv(rows: Sequence[dict[str, Any]]) -> str:
+    """The rows flattened: per-road metrics become ``<road>.<metric>`` columns; lists join with ','."""
+    flat_rows = []
+    for row in rows:
+        flat = {k: v for k, v in row.items() if k != "per_road"}
+        flat["roads"] = ",".join(row.get("roads", []))
+        for road, values in row.get("per_road", {}).items():
+            for name, value in values.items():
+                flat[f"{road}.{name}"] = value
+        flat_rows.append(flat)
+    columns: dict[str, None] = {}
+    for flat in flat_rows:
+        columns.update(dict.fromkeys(flat))
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(columns), extrasaction="ignore")
+    writer.writeheader()
+    for flat in flat_rows:
+        writer.writerow({k: "" if flat.get(k) is None else flat.get(k) for k in columns})
+    return buffer.getvalue()
+
+
+def write_jsonl(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    text = "".join(
+        json.dumps({k: _json_value(v) for k, v in row.items()}, sort_keys=True) + "\n" for row in rows
+    )
+    _atomic_write_text(path, text)
+
+
+def write_registry(study_dir: Path, rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    rows = sort_rows(rows)
+    write_jsonl(study_dir / RESULTS_JSONL, rows)
+    _atomic_write_text(study_dir / RESULTS_CSV, registry_csv(rows))
+    return rows
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as err:
+            raise UserError(
+                f"{path} line {number} is not JSON ({err}); re-run `fusiondrive study run`"
+            ) from err
+    return rows
+
+
+def is_study_dir(path: str | Path) -> bool:
+    path = Path(path)
+    return path.is_dir() and (path / STUDY_FILE).is_file()
+
+
+def comparable(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows without the columns that differ between two runs of the same study (wall times)."""
+    return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows]
+
+
+# --------------------------------------------------------------------------------------------
+# rows -> the combined cells of the tables (same numbers as metrics.combine_seeds)
+
+
+def combine_rows(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Rows of one (method, setting), one per training seed -> ``metrics.combine_seeds``' form.
+
+    A table cell is the mean ± std over seeds of each seed's episode mean; a single seed shows
+    its std over episodes (``std_over``). Per-road safety rates pool every seed's episodes
+    (episode-weighted means of the per-seed rates, which is exactly the pooled rate).
+    """
+    if not rows:
+        raise ValueError("combine_rows needs at least one row")
+    out: dict[str, Any] = {"seeds": len(rows), "episodes": int(sum(r["episodes"] for r in rows))}
+    names = ("reward", "cost", "success_rate", "cost_collision", "cost_out_of_road", "cost_overspeed")
+    if len(rows) == 1:
+        out["std_over"] = "episodes"
+        for name in names:
+            out[name] = {"mean": rows[0][f"{name}_mean"], "std": rows[0][f"{name}_std"]}
+    else:
+        out["std_over"] = "training seeds"
+        for name in names:
+            out[name] = mean_std([float(r[f"{name}_mean"]) for r in rows])
+    per_road: dict[str, dict[str, float]] = {}
+    roads = ordered_roads(road for r in rows for road in r.get("per_road", {}))
+    for road in roads:
+        entries = [r["per_road"][road] for r in rows if road in r.get("per_road", {})]
+        total = sum(e["episodes"] for e in entries)
+        per_road[road] = {m: sum(e[m] * e["episodes"] for e in entries) / total for m in SAFETY_METRICS}
+    out["safety_per_road"] = per_road
+    return out
+
+
+def combined_cells(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str], dict[str, Any]]:
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        groups[(row["method"], row["setting"])].append(row)
+    return {key: combine_rows(group) for key, group in groups.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# the report of a study directory
+
+
+def _check_report_out(out: Path, study_dir: Path) -> None:
+    if out.resolve() == study_dir.resolve():
+        raise UserError(
+            f"--out {out} is the study directory itself; pass a subdirectory such as {out}/report"
+        )
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "index.md").is_file())):
+        raise UserError(f"--out {out} exists and is not a report directory; choose a new or empty directory")
+
+
+def build_study_report(
+    study_dir: str | Path, out: str | Path | None = None, docs: str | Path | None = None
+) -> Path:
+    """Tables I, II (and the shift table), radars and validation curves from a study's registry.
+
+    Writes ``out`` (default ``STUDY/report``) atomically and returns its ``index.md``. With
+    ``docs``, also writes that markdown file (e.g. docs/results.md) with links relative to it.
+    """
+    from fusiondrive.eval import plots
+
+    study_dir = Path(study_dir)
+    if not is_study_dir(study_dir):
+        raise UserError(
+            f"{study_dir} is not a study directory (no {STUDY_FILE}); run `fusiondrive study run`"
+        )
+    rows = read_jsonl(study_dir / RESULTS_JSONL)
+    if not rows:
+        raise UserError(
+            f"{study_dir / RESULTS_JSONL} holds no results yet; finish the study with `fusiondrive study run`"
+        )
+    curves = read_jsonl(study_dir / CURVES_JSONL)
+    study = json.loads((study_dir / STUDY_FILE).read_text())
+    out = Path(out) if out is not None else study_dir / "report"
+    _check_report_out(out, study_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial."))
+    try:
+        body = _study_report(rows, curves, study, study_dir, staging, plots)
+        index = staging / "index.md"
+        index.write_text(body.replace("{FIG}", ""))
+        if out.exists():
+            shutil.rmtree(out)
+        staging.rename(out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    if docs is not None:
+        docs = Path(docs)
+        import os
+
+        prefix = Path(os.path.relpath(out.resolve(), docs.resolve().parent)).as_posix() + "/"
+        _atomic_write_text(docs, body.replace("{FIG}", prefix))
+    return out / "index.md"
+
+
+def _study_report(
+    rows: list[dict[str, Any]],
+    curves: list[dict[str, Any]],
+    study: dict[str, Any],
+    study_dir: Path,
+    staging: Path,
+    plots: Any,
+) -> str:
+    spec = study.get("spec", {})
+    combined = combined_cells(rows)
+    methods = list(dict.fromkeys(m for m, _ in combined))
+    settings = [s for s in STUDY_SETTINGS if any(k[1] == s for k in combined)]
+    settings += sorted({s for _, s in combined} - set(settings))
+    commits = sorted({str(r.get("git_commit")) for r in rows})
+    lines = [
+        f"# Results of study `{spec.get('name', study_dir.name)}`",
+        "",
+        "Generated by `fusiondrive report` from the study's results registry "
+        f"(`{RESULTS_JSONL}`, {len(rows)} rows); do not edit by hand. Produced by:",
+        "",
+        "```",
+        *study.get("commands", [f"fusiondrive study run ... --out {study_dir}"]),
+        f"fusiondrive report {study_dir}",
+        "```",
+        "",
+        f"Code: fusiondrive {', '.join(sorted({str(r.get('package_version')) for r in rows}))}, "
+        f"git {', '.join(c[:12] for c in commits)}. Test seeds: "
+        f"{min(r['eval_seed_start'] for r in rows)}..{max(r['eval_seed_end'] for r in rows)}.",
+        "",
+        "Cells: mean ± std over training seeds of each seed's episode mean; † = a single seed, so the std "
+        "is over episodes. Bold = best in the row. Definitions: docs/evaluation.md and docs/study.md.",
+        "",
+    ]
+    tables = (
+        ("table1", "Table I form: all methods", TABLE_ONE_ORDER, PAPER_SETTINGS, "tab:main_results"),
+        (
+            "table2",
+            "Table II form: FUSION, its ablations and the IDM expert",
+            TABLE_TWO_ORDER,
+            PAPER_SETTINGS,
+            "tab:ablation",
+        ),
+        ("table3", "Held-out shifts: all methods", TABLE_ONE_ORDER, SHIFT_SETTINGS, "tab:shifts"),
+    )
+    for stem, title, preferred, table_settings, label in tables:
+        chosen = order_methods(methods, preferred)
+        if stem == "table2":
+            chosen = [m for m in chosen if m in TABLE_TWO_ORDER or m.startswith("expert:")]
+        chosen = [m for m in chosen if any((m, s) in combined for s in table_settings)]
+        if not chosen:
+            continue
+        table = build_table(combined, chosen, table_settings)
+        markdown = to_markdown(table)
+        (staging / f"{stem}.md").write_text(markdown)
+        (staging / f"{stem}.csv").write_text(to_csv(table))
+        (staging / f"{stem}.tex").write_text(to_latex(table, title, label))
+        lines += [f"## {title}", "", markdown]
+    lines += ["## Safety metrics per road (radar)", ""]
+    for setting in settings:
+        safety = {m: combined[(m, s)]["safety_per_road"] for (m, s) in combined if s == setting}
+        ordered = {m: safety[m] for m in order_methods(list(safety), TABLE_ONE_ORDER)}
+        plots.radar(ordered, setting, staging / f"radar_{setting}")
+        lines += [f"![radar {setting}]({{FIG}}radar_{setting}.png)", ""]
+    if curves and plots.validation_curves(curves, staging / "validation_curves") is not None:
+        starts = sorted({int(c["eval_seed_start"]) for c in curves})
+        lines += [
+            "## Checkpoints on validation seeds",
+            "",
+            f"Online success at each checkpoint on validation scenario seeds from {starts[0]} (their own "
+            "range, never the test seeds); a curve still rising at its last checkpoint means the budget "
+            "stops that method early.",
+            "",
+            "![validation curves]({FIG}validation_curves.png)",
+            "",
+            "| method | training seed | step | episodes | success | reward | cost |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for c in sorted(curves, key=lambda c: (c["method"], c["training_seed"], c["step"])):
+            lines.append(
+                f"| {display_name(c['method'])} | {c['training_seed']} | {c['step']} | {c['episodes']} "
+                f"| {c['success_rate']:.2f} | {c['reward']:.2f} | {c['cost']:.2f} |"
+            )
+        lines.append("")
+    lines += [
+        "## Budgets and provenance",
+        "",
+        "| method | training seed | setting | steps | config hash | dataset | episodes | train s | eval s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        train_s = r.get("train_wall_s")
+        eval_s = r.get("eval_wall_s")
+        lines.append(
+            f"| {display_name(r['method'])} | {r.get('training_seed')} | {r['setting']} "
+            f"| {r.get('steps') or '–'} "
+            f"| {(r.get('config_hash') or '–')[:12]} | {(r.get('dataset_fingerprint') or '–')[:16]} "
+            f"| {r['episodes']} | {'–' if train_s is None else f'{train_s:.0f}'} "
+            f"| {'–' if eval_s is None else f'{eval_s:.0f}'} |"
+        )
+    lines.append("")
+    return "\n".join(lines)

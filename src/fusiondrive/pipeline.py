@@ -1,0 +1,1568 @@
+"""The top floor: whole pipelines over collect -> train -> evaluate -> report (docs/study.md).
+
+``fusiondrive study run SPEC --out DIR`` runs a *study*: a dataset (a collect preset, or an
+existing directory), methods x training seeds trained on it, every (run, setting) evaluated on
+test seeds, validation-seed checkpoint curves, then the results registry
+(``DIR/results.jsonl`` / ``results.csv``) and the report built from it.
+
+Every unit of work is a *job* with an id, a directory of its own and a state file
+``DIR/jobs/<id>.json``. A job is trusted as finished only if its state says ``done`` *and* the
+hash of its inputs (dataset fingerprint, config hash, code version, the fingerprint of the
+checkpoint it evaluates, its seeds) still matches; otherwise it runs again, from scratch (or,
+for an interrupted training with unchanged inputs, from its last checkpoint). So a study can
+be killed anywhere (SIGKILL included) and rerun with the same command: it redoes nothing that
+finished and only what depends on a changed input. A failing job is recorded with its one-line
+error and does not stop the others; jobs that depend on it are marked blocked.
+
+Jobs run on ``fusiondrive.executor``: local worker processes (``--workers N``; each training job
+single-threaded) or Ray actors (``--backend ray --address HOST:PORT``). ``fusiondrive demo``
+(``run_demo``) lives here too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+import yaml
+
+import fusiondrive
+from fusiondrive.errors import UserError
+from fusiondrive.eval.registry import (
+    CURVES_JSONL,
+    PAPER_SETTINGS,
+    RESULTS_JSONL,
+    STUDY_FILE,
+    STUDY_SETTINGS,
+    write_jsonl,
+    write_registry,
+)
+
+SPEC_DIR = Path(__file__).resolve().parent / "configs" / "study"
+BUILTIN_SPECS = ("smoke", "quick", "standard", "paper")
+TEST_SEED_START = 1_000_000  # = fusiondrive.data.collect.EVAL_SEED_START: above every data seed
+VALIDATION_SEED_START = 2_000_000  # checkpoint curves: their own range, never the test seeds
+DEFAULT_EXPERTS = ("expert:cautious", "expert:normal")
+JOBS_DIR = "jobs"
+STAGES = ("collect", "train", "evaluate")
+# Time estimate (--dry-run) on one core of the 2-core reference machine; rough by design.
+EST_COLLECT_STEPS_PER_S = {"bev": 20.0, "no_bev": 45.0}
+EST_TRAIN_UPDATES_PER_S = {("transition", "quick"): 35.0, ("sequence", "quick"): 12.0}
+EST_PAPER_SLOWDOWN = 4.0  # paper presets: bigger nets and batches
+EST_EVAL_STEPS_PER_S = 40.0
+EST_JOB_STARTUP_S = 8.0
+EST_EPISODE_FRACTION = 0.6  # an episode lasts about this fraction of the horizon
+
+
+# ============================================================================================
+# the spec
+
+
+@dataclass(frozen=True)
+class MethodBudget:
+    steps: int  # resolved: preset's unless the spec sets it
+    overrides: dict[str, Any]
+    config: dict[str, Any]  # the full resolved training config
+    config_hash: str
+    sampler_kind: str
+
+
+@dataclass(frozen=True)
+class StudySpec:
+    name: str
+    description: str
+    dataset: dict[str, Any]  # {"preset", "episodes", "seed"} or {"path"}
+    methods: tuple[str, ...]  # learned methods (registry names)
+    experts: tuple[str, ...]  # expert:<level>
+    seeds: tuple[int, ...]
+    train_preset: str
+    budgets: dict[str, MethodBudget]
+    settings: tuple[str, ...]
+    episodes: int
+    start_seed: int
+    curve_methods: tuple[str, ...]
+    curve_checkpoints: int
+    curve_episodes: int
+    curve_start_seed: int
+    train_roads: tuple[str, ...]
+    drop_level: str
+    stress_density_factor: float
+    shift_episodes: int | None
+    workers: int
+    source: str  # the built-in name or the YAML path
+    raw: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["budgets"] = {m: dataclasses.asdict(b) for m, b in self.budgets.items()}
+        return out
+
+
+_TOP_KEYS = {
+    "name",
+    "description",
+    "dataset",
+    "methods",
+    "exclude",
+    "experts",
+    "seeds",
+    "train",
+    "evaluate",
+    "curves",
+    "shift",
+    "workers",
+}
+
+
+def _fail(source: str, message: str) -> UserError:
+    return UserError(f"study spec {source}: {message}")
+
+
+def _count(source: str, what: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise _fail(source, f"{what} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _mapping(source: str, what: str, value: Any, keys: set[str]) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise _fail(source, f"{what} must be a mapping, got {value!r}")
+    unknown = sorted(set(value) - keys)
+    if unknown:
+        raise _fail(source, f"unknown key(s) {unknown} in {what}; known: {', '.join(sorted(keys))}")
+    return value
+
+
+def _read_spec_file(spec: str | Path) -> tuple[dict[str, Any], str]:
+    text_spec = str(spec)
+    if text_spec in BUILTIN_SPECS and not Path(text_spec).exists():
+        path = SPEC_DIR / f"{text_spec}.yaml"
+    else:
+        path = Path(text_spec)
+        if not path.is_file():
+            raise UserError(
+                f"study spec {text_spec!r} is neither a built-in ({', '.join(BUILTIN_SPECS)}) nor a YAML file"
+            )
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as err:
+        raise UserError(f"cannot read study spec {path}: {' '.join(str(err).split())}") from err
+    if not isinstance(data, dict):
+        raise UserError(f"study spec {path} must be a YAML mapping")
+    return data, text_spec
+
+
+def load_spec(spec: str | Path) -> StudySpec:
+    """A built-in name or a YAML path -> a checked ``StudySpec``; any mistake is a one-line UserError."""
+    data, source = _read_spec_file(spec)
+    return parse_spec(data, source)
+
+
+def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
+    from fusiondrive.algos.registry import list_algorithms
+    from fusiondrive.envs import DRIVER_LEVELS
+    from fusiondrive.envs.config import ROADS
+
+    _mapping(source, "the spec", data, _TOP_KEYS)
+    name = str(data.get("name") or Path(source).stem)
+    # ---- dataset
+    dataset = dict(_mapping(source, "dataset", data.get("dataset"), {"preset", "episodes", "seed", "path"}))
+    if "path" in dataset:
+        if set(dataset) != {"path"}:
+            raise _fail(source, "dataset: give either path or preset/episodes/seed, not both")
+    else:
+        from fusiondrive.data.collect import PRESETS as COLLECT_PRESETS
+
+        dataset.setdefault("preset", "quick")
+        if dataset["preset"] not in COLLECT_PRESETS:
+            raise _fail(
+                source, f"unknown collect preset {dataset['preset']!r}; choose {', '.join(COLLECT_PRESETS)}"
+            )
+        if dataset.get("episodes") is not None:
+            _count(source, "dataset.episodes", dataset["episodes"])
+        if dataset.get("seed") is not None:
+            _count(source, "dataset.seed", dataset["seed"], 0)
+    # ---- methods
+    algorithms = list_algorithms()
+    raw_methods = data.get("methods", "all")
+    experts = data.get("experts", list(DEFAULT_EXPERTS))
+    if not isinstance(experts, list):
+        raise _fail(source, f"experts must be a list of expert:<level>, got {experts!r}")
+    if raw_methods == "all":
+        names = list(algorithms) + list(experts)
+    elif isinstance(raw_methods, list) and raw_methods:
+        names = [str(m) for m in raw_methods]
+    else:
+        raise _fail(source, f"methods must be 'all' or a non-empty list, got {raw_methods!r}")
+    exclude = data.get("exclude") or []
+    names = [m for m in names if m not in exclude]
+    learned, expert_names = [], []
+    for method in dict.fromkeys(names):
+        if method.startswith("expert:"):
+            level = method.split(":", 1)[1]
+            if level not in DRIVER_LEVELS:
+                raise _fail(source, f"unknown expert {method!r}; use expert:<{'|'.join(DRIVER_LEVELS)}>")
+            expert_names.append(method)
+        elif method in algorithms:
+            learned.append(method)
+        else:
+            raise _fail(source, f"unknown method {method!r}; known: {', '.join(algorithms)}, expert:<level>")
+    if not learned and not expert_names:
+        raise _fail(source, "no methods left to run")
+    # ---- seeds
+    seeds = data.get("seeds", [0])
+    if isinstance(seeds, int) and not isinstance(seeds, bool):
+        seeds = list(range(_count(source, "seeds", seeds)))
+    if not isinstance(seeds, list) or not seeds:
+        raise _fail(source, f"seeds must be a count or a non-empty list of training seeds, got {seeds!r}")
+    for seed in seeds:
+        _count(source, "each training seed", seed, 0)
+    if len(set(seeds)) != len(seeds):
+        raise _fail(source, f"training seeds {seeds} repeat a seed; each seed must appear once")
+    # ---- training budgets
+    train = _mapping(source, "train", data.get("train"), {"preset", "steps", "overrides", "methods"})
+    preset = train.get("preset", "quick")
+    budgets = _resolve_budgets(source, learned, preset, train, algorithms)
+    # ---- evaluation
+    evaluate = _mapping(source, "evaluate", data.get("evaluate"), {"settings", "episodes", "start_seed"})
+    settings = evaluate.get("settings", list(PAPER_SETTINGS))
+    if settings == "all":
+        settings = list(STUDY_SETTINGS)
+    if not isinstance(settings, list) or not settings:
+        raise _fail(source, f"evaluate.settings must be a non-empty list or 'all', got {settings!r}")
+    for setting in settings:
+        if setting not in STUDY_SETTINGS:
+            raise _fail(source, f"unknown setting {setting!r}; choose from {', '.join(STUDY_SETTINGS)}")
+    settings = list(dict.fromkeys(settings))
+    episodes = _count(source, "evaluate.episodes", evaluate.get("episodes", 60))
+    start_seed = _count(source, "evaluate.start_seed", evaluate.get("start_seed", TEST_SEED_START), 0)
+    # ---- checkpoint curves on validation seeds
+    curves = _mapping(
+        source, "curves", data.get("curves"), {"methods", "checkpoints", "episodes", "start_seed"}
+    )
+    checkpoints = _count(source, "curves.checkpoints", curves.get("checkpoints", 0), 0)
+    curve_methods = curves.get("methods", "all")
+    curve_methods = learned if curve_methods == "all" else list(curve_methods or [])
+    for method in curve_methods:
+        if method not in learned:
+            raise _fail(
+                source, f"curves.methods names {method!r}, which is not a learned method of this study"
+            )
+    if checkpoints == 0:
+        curve_methods = []
+    curve_episodes = _count(source, "curves.episodes", curves.get("episodes", 6))
+    curve_start = _count(source, "curves.start_seed", curves.get("start_seed", VALIDATION_SEED_START), 0)
+    # ---- shifts
+    shift = _mapping(
+        source, "shift", data.get("shift"), {"train_roads", "drop_level", "stress_density_factor", "episodes"}
+    )
+    train_roads = tuple(shift.get("train_roads", ["straight", "curve", "ramp", "intersection"]))
+    unknown_roads = [r for r in train_roads if r not in ROADS]
+    if unknown_roads or not train_roads:
+        raise _fail(
+            source, f"shift.train_roads {list(train_roads)} must be a non-empty subset of {', '.join(ROADS)}"
+        )
+    drop_level = str(shift.get("drop_level", "cautious"))
+    if drop_level not in DRIVER_LEVELS:
+        raise _fail(
+            source, f"shift.drop_level {drop_level!r} is not a driver level ({', '.join(DRIVER_LEVELS)})"
+        )
+    factor = shift.get("stress_density_factor", 2.0)
+    if (
+        isinstance(factor, bool)
+        or not isinstance(factor, (int, float))
+        or not math.isfinite(factor)
+        or factor <= 0
+    ):
+        raise _fail(source, f"shift.stress_density_factor must be a positive number, got {factor!r}")
+    shift_episodes = shift.get("episodes")
+    if shift_episodes is not None:
+        _count(source, "shift.episodes", shift_episodes)
+    if "path" in dataset and {"road-shift", "style-shift"} & set(settings):
+        raise _fail(
+            source, "road-shift and style-shift collect their own datasets: give dataset.preset, not a path"
+        )
+    workers = _count(source, "workers", data.get("workers", 2))
+    _check_seed_ranges(source, start_seed, episodes, curve_start, curve_episodes if curve_methods else 0)
+    return StudySpec(
+        name=name,
+        description=str(data.get("description", "")),
+        dataset=dataset,
+        methods=tuple(learned),
+        experts=tuple(expert_names),
+        seeds=tuple(int(s) for s in seeds),
+        train_preset=preset,
+        budgets=budgets,
+        settings=tuple(settings),
+        episodes=episodes,
+        start_seed=start_seed,
+        curve_methods=tuple(curve_methods),
+        curve_checkpoints=checkpoints,
+        curve_episodes=curve_episodes,
+        curve_start_seed=curve_start,
+        train_roads=train_roads,
+        drop_level=drop_level,
+        stress_density_factor=float(factor),
+        shift_episodes=shift_episodes,
+        workers=workers,
+        source=source,
+        raw=data,
+    )
+
+
+def _check_seed_ranges(source: str, start: int, episodes: int, vstart: int, vepisodes: int) -> None:
+    test = range(start, start + episodes)
+    if start < TEST_SEED_START:
+        raise _fail(
+            source,
+            f"evaluate.start_seed {start} overlaps the data seeds (< {TEST_SEED_START}); test seeds start at "
+            f"{TEST_SEED_START}",
+        )
+    if vepisodes:
+        validation = range(vstart, vstart + vepisodes)
+        if vstart < TEST_SEED_START:
+            raise _fail(source, f"curves.start_seed {vstart} overlaps the data seeds (< {TEST_SEED_START})")
+        if validation.start < test.stop and test.start < validation.stop:
+            raise _fail(
+                source,
+                f"validation seeds {vstart}..{validation.stop - 1} overlap the test seeds "
+                f"{start}..{test.stop - 1}; "
+                f"validation seeds start at {VALIDATION_SEED_START}",
+            )
+
+
+def _resolve_budgets(
+    source: str, learned: list[str], preset: str, train: dict[str, Any], algorithms: dict[str, Any]
+) -> dict[str, MethodBudget]:
+    from fusiondrive.algos.presets import PRESETS, build_config, config_to_dict
+
+    if preset not in PRESETS:
+        raise _fail(source, f"unknown train.preset {preset!r}; choose {', '.join(PRESETS)}")
+    global_steps = train.get("steps")
+    if global_steps is not None:
+        _count(source, "train.steps", global_steps)
+    global_overrides = train.get("overrides") or {}
+    per_method = train.get("methods") or {}
+    if not isinstance(per_method, dict):
+        raise _fail(source, "train.methods must map method names to {steps, overrides}")
+    for method in per_method:
+        if method not in algorithms:
+            raise _fail(source, f"train.methods names unknown method {method!r}")
+    budgets = {}
+    for method in learned:
+        entry = algorithms[method]
+        own = _mapping(source, f"train.methods.{method}", per_method.get(method), {"steps", "overrides"})
+        steps = own.get("steps", global_steps)
+        if steps is not None:
+            _count(source, f"train steps of {method}", steps)
+        fields = {f.name for f in dataclasses.fields(entry.cls.config_cls)}
+        overrides = {k: v for k, v in global_overrides.items() if k in fields}
+        overrides.update(own.get("overrides") or {})
+        try:
+            config = config_to_dict(build_config(entry, preset, overrides, steps))
+        except UserError as err:
+            raise _fail(source, f"training config of {method}: {err}") from err
+        except (TypeError, ValueError) as err:
+            raise _fail(source, f"training config of {method}: {err}") from err
+        digest = hashlib.sha256(
+            json.dumps({"method": method, "config": config}, sort_keys=True, default=str).encode()
+        ).hexdigest()[:16]
+        budgets[method] = MethodBudget(
+            int(config["steps"]), overrides, config, digest, entry.cls.sampler_kind
+        )
+    return budgets
+
+
+# ============================================================================================
+# the plan: jobs
+
+
+@dataclass
+class Job:
+    id: str
+    stage: str  # collect | train | evaluate
+    kind: str  # collect | dataset | train | evaluate | curve
+    deps: tuple[str, ...]
+    params: dict[str, Any]
+    estimate_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Job:
+        return cls(
+            data["id"], data["stage"], data["kind"], tuple(data["deps"]), data["params"], data["estimate_s"]
+        )
+
+
+def _slug(text: str) -> str:
+    return text.replace(":", "-").replace("/", "-")
+
+
+def _collect_spec_dict(spec: StudySpec, variant: str) -> dict[str, Any]:
+    from fusiondrive.data.collect import build_spec
+
+    d = spec.dataset
+    episodes = d.get("episodes")
+    if variant != "main" and spec.shift_episodes is not None:
+        episodes = spec.shift_episodes
+    kwargs: dict[str, Any] = {"episodes": episodes, "seed": d.get("seed")}
+    base = build_spec(d["preset"], **kwargs)
+    if variant == "road-shift":
+        outside = [r for r in spec.train_roads if r not in base.env_config["roads"]]
+        if outside:
+            raise _fail(spec.source, f"shift.train_roads {outside} are not roads of the dataset")
+        kwargs["roads"] = list(spec.train_roads)
+    elif variant == "style-shift":
+        levels = [lv for lv in base.level_mixture if lv != spec.drop_level]
+        if not levels:
+            raise _fail(spec.source, f"dropping {spec.drop_level!r} leaves no driver level to collect")
+        kwargs["levels"] = levels
+    collection = build_spec(d["preset"], **kwargs)
+    return dataclasses.asdict(collection)
+
+
+def _held_out_roads(spec: StudySpec, main_roads: list[str]) -> list[str]:
+    held = [r for r in main_roads if r not in spec.train_roads]
+    if not held:
+        raise _fail(spec.source, "shift.train_roads covers every road of the dataset; leave at least one out")
+    return held
+
+
+def make_plan(spec: StudySpec, out: Path) -> list[Job]:
+    """Every job of the study, in stage order; ids are stable (they name the job directories)."""
+    jobs: list[Job] = []
+    variants = ["main"]
+    if "road-shift" in spec.settings:
+        variants.append("road-shift")
+    if "style-shift" in spec.settings:
+        variants.append("style-shift")
+    dataset_jobs: dict[str, Job] = {}
+    main_roads: list[str]
+    for variant in variants:
+        data_dir = out / "data" / variant
+        if variant == "main" and "path" in spec.dataset:
+            from fusiondrive.data.storage import read_manifest
+
+            manifest = read_manifest(Path(spec.dataset["path"]))
+            job = Job(
+                f"dataset.{variant}", "collect", "dataset", (), {"path": str(Path(spec.dataset["path"]))}
+            )
+            main_roads = list(manifest["env_config"]["roads"])
+        else:
+            collection = _collect_spec_dict(spec, variant)
+            env = collection["env_config"]
+            steps = collection["episodes"] * env["horizon"] * EST_EPISODE_FRACTION
+            rate = EST_COLLECT_STEPS_PER_S["bev" if "bev" in env["modalities"] else "no_bev"] * spec.workers
+            job = Job(
+                f"collect.{variant}",
+                "collect",
+                "collect",
+                (),
+                {"path": str(data_dir), "collection": collection, "workers": spec.workers},
+                EST_JOB_STARTUP_S + steps / rate,
+            )
+            if variant == "main":
+                main_roads = list(env["roads"])
+        dataset_jobs[variant] = job
+        jobs.append(job)
+    horizon = _dataset_horizon(spec, dataset_jobs["main"])
+
+    def train_job(method: str, seed: int, variant: str) -> Job:
+        budget = spec.budgets[method]
+        name = f"{method}-seed{seed}" + ("" if variant == "main" else f"-{variant}")
+        points = [budget.steps]
+        if variant == "main" and method in spec.curve_methods:
+            n = spec.curve_checkpoints
+            points = sorted({max(1, round(budget.steps * i / n)) for i in range(1, n + 1)})
+        rate = EST_TRAIN_UPDATES_PER_S[(budget.sampler_kind, "quick")]
+        if spec.train_preset != "quick":
+            rate /= EST_PAPER_SLOWDOWN
+        return Job(
+            f"train.{name}",
+            "train",
+            "train",
+            (dataset_jobs[variant].id,),
+            {
+                "method": method,
+                "seed": seed,
+                "variant": variant,
+                "run_dir": str(out / "runs" / name),
+                "data_dir": dataset_jobs[variant].params["path"],
+                "preset": spec.train_preset,
+                "overrides": budget.overrides,
+                "steps": budget.steps,
+                "checkpoints": points,
+                "config_hash": budget.config_hash,
+            },
+            EST_JOB_STARTUP_S + budget.steps / rate,
+        )
+
+    eval_estimate = EST_JOB_STARTUP_S + spec.episodes * horizon * EST_EPISODE_FRACTION / EST_EVAL_STEPS_PER_S
+    trains: dict[tuple[str, int, str], Job] = {}
+    for method in spec.methods:
+        for seed in spec.seeds:
+            for variant in variants:
+                needs = {
+                    "main": any(
+                        s in spec.settings for s in ("policy-mismatch", "dynamics-mismatch", "stress")
+                    )
+                    or method in spec.curve_methods,
+                    "road-shift": True,
+                    "style-shift": True,
+                }[variant]
+                if needs:
+                    trains[(method, seed, variant)] = job = train_job(method, seed, variant)
+                    jobs.append(job)
+
+    def evaluation(setting: str) -> dict[str, Any]:
+        params: dict[str, Any] = {
+            "setting": setting,
+            "evaluate_setting": setting,
+            "density_factor": None,
+            "roads": None,
+            "episodes": spec.episodes,
+            "start_seed": spec.start_seed,
+        }
+        if setting == "stress":
+            params.update(evaluate_setting="dynamics-mismatch", density_factor=spec.stress_density_factor)
+        elif setting == "road-shift":
+            params.update(
+                evaluate_setting="dynamics-mismatch",
+                density_factor=1.0,
+                roads=_held_out_roads(spec, main_roads),
+            )
+        elif setting == "style-shift":
+            params.update(evaluate_setting="policy-mismatch")
+        return params
+
+    def variant_of(setting: str) -> str:
+        return setting if setting in ("road-shift", "style-shift") else "main"
+
+    for setting in spec.settings:
+        for method in spec.methods:
+            for seed in spec.seeds:
+                train = trains[(method, seed, variant_of(setting))]
+                params = {
+                    **evaluation(setting),
+                    "method": method,
+                    "training_seed": seed,
+                    "target": train.params["run_dir"],
+                    "data": None,
+                    "out": str(out / "evals" / f"{method}-seed{seed}" / f"{setting}.json"),
+                }
+                jobs.append(
+                    Job(
+                        f"evaluate.{method}-seed{seed}.{setting}",
+                        "evaluate",
+                        "evaluate",
+                        (train.id,),
+                        params,
+                        eval_estimate,
+                    )
+                )
+        for expert in spec.experts:
+            dataset = dataset_jobs[variant_of(setting)]
+            params = {
+                **evaluation(setting),
+                "method": expert,
+                "training_seed": None,
+                "target": expert,
+                "data": dataset.params["path"],
+                "out": str(out / "evals" / _slug(expert) / f"{setting}.json"),
+            }
+            jobs.append(
+                Job(
+                    f"evaluate.{_slug(expert)}.{setting}",
+                    "evaluate",
+                    "evaluate",
+                    (dataset.id,),
+                    params,
+                    eval_estimate,
+                )
+            )
+    curve_estimate = (
+        EST_JOB_STARTUP_S + spec.curve_episodes * horizon * EST_EPISODE_FRACTION / EST_EVAL_STEPS_PER_S
+    )
+    for method in spec.curve_methods:
+        for seed in spec.seeds:
+            train = trains[(method, seed, "main")]
+            for step in train.params["checkpoints"]:
+                view = out / "curves" / f"{method}-seed{seed}" / f"step{step}"
+                params = {
+                    "method": method,
+                    "training_seed": seed,
+                    "step": step,
+                    "run_dir": train.params["run_dir"],
+                    "view_dir": str(view),
+                    "episodes": spec.curve_episodes,
+                    "start_seed": spec.curve_start_seed,
+                    "out": str(view.with_suffix(".json")),
+                }
+                jobs.append(
+                    Job(
+                        f"curve.{method}-seed{seed}.step{step}",
+                        "evaluate",
+                        "curve",
+                        (train.id,),
+                        params,
+                        curve_estimate,
+                    )
+                )
+    return jobs
+
+
+def _dataset_horizon(spec: StudySpec, job: Job) -> int:
+    if job.kind == "collect":
+        return int(job.params["collection"]["env_config"]["horizon"])
+    from fusiondrive.data.storage import read_manifest
+
+    return int(read_manifest(Path(job.params["path"]))["env_config"].get("horizon", 1000))
+
+
+# ============================================================================================
+# job state
+
+
+def _now() -> str:
+    return _dt.datetime.now().isoformat(timespec="seconds")
+
+
+def _state_path(out: Path, job_id: str) -> Path:
+    return out / JOBS_DIR / f"{job_id}.json"
+
+
+def read_state(out: Path, job_id: str) -> dict[str, Any] | None:
+    path = _state_path(out, job_id)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _write_state(out: Path, job_id: str, state: dict[str, Any]) -> None:
+    from fusiondrive.eval.evaluate import atomic_write_bytes
+
+    atomic_write_bytes(
+        _state_path(out, job_id), (json.dumps(state, indent=1, sort_keys=True) + "\n").encode()
+    )
+
+
+def _hash(inputs: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def job_inputs(job: Job, dep_states: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Everything a job's result depends on; its hash decides whether a finished job is still valid."""
+    code = fusiondrive.__version__
+    p = job.params
+    if job.kind == "collect":
+        return {"kind": "collect", "collection": p["collection"], "code": code}
+    if job.kind == "dataset":
+        return {"kind": "dataset", "path": p["path"]}
+    dep = dep_states[job.deps[0]]["output"]
+    if job.kind == "train":
+        return {
+            "kind": "train",
+            "method": p["method"],
+            "seed": p["seed"],
+            "config_hash": p["config_hash"],
+            "checkpoints": p["checkpoints"],
+            "dataset_fingerprint": dep["dataset_fingerprint"],
+            "code": code,
+        }
+    if job.kind == "evaluate":
+        target = dep.get("checkpoint_fingerprint") or dep.get("dataset_fingerprint")
+        keys = ("setting", "evaluate_setting", "density_factor", "roads", "episodes", "start_seed", "method")
+        return {"kind": "evaluate", "target": target, **{k: p[k] for k in keys}, "code": code}
+    if job.kind == "curve":
+        fingerprint = dep["snapshots"][str(p["step"])]
+        return {
+            "kind": "curve",
+            "snapshot": fingerprint,
+            "episodes": p["episodes"],
+            "start_seed": p["start_seed"],
+            "code": code,
+        }
+    raise ValueError(f"unknown job kind {job.kind!r}")
+
+
+def _output_exists(job: Job, state: dict[str, Any]) -> bool:
+    output = state.get("output") or {}
+    if job.kind in ("collect", "dataset"):
+        return (Path(job.params["path"]) / "manifest.json").is_file()
+    if job.kind == "train":
+        return (Path(job.params["run_dir"]) / "checkpoints" / "final.pt").is_file()
+    return Path(output.get("eval_file", job.params["out"])).is_file()
+
+
+def _lock_is_held(path: Path) -> bool:
+    import fcntl
+
+    if not path.exists():
+        return False
+    with path.open("a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        fcntl.flock(handle, fcntl.LOCK_UN)
+    return False
+
+
+@dataclass
+class JobStatus:
+    job: Job
+    status: str  # done | running | failed | blocked | to do
+    note: str = ""
+    state: dict[str, Any] | None = None
+    inputs: dict[str, Any] | None = None
+
+
+def job_statuses(out: Path, jobs: list[Job]) -> dict[str, JobStatus]:
+    """The effective status of every job: its state file checked against its current inputs."""
+    result: dict[str, JobStatus] = {}
+    for job in jobs:
+        state = read_state(out, job.id)
+        if _lock_is_held(out / JOBS_DIR / f"{job.id}.lock"):
+            result[job.id] = JobStatus(job, "running", "", state)
+            continue
+        deps = [result[d] for d in job.deps]
+        if any(d.status != "done" for d in deps):
+            waiting = [d.job.id for d in deps if d.status != "done"]
+            bad = [d.job.id for d in deps if d.status in ("failed", "blocked")]
+            if bad:
+                result[job.id] = JobStatus(job, "blocked", f"needs {bad[0]}", state)
+            else:
+                note = "interrupted" if state and state.get("status") == "running" else ""
+                result[job.id] = JobStatus(job, "to do", note or f"after {waiting[0]}", state)
+            continue
+        inputs = job_inputs(job, {d.job.id: d.state for d in deps if d.state})
+        digest = _hash(inputs)
+        if state is None:
+            result[job.id] = JobStatus(job, "to do", "", None, inputs)
+        elif state.get("inputs_hash") != digest:
+            result[job.id] = JobStatus(job, "to do", "inputs changed", state, inputs)
+        elif state.get("status") == "done" and _output_exists(job, state):
+            result[job.id] = JobStatus(job, "done", "", state, inputs)
+        elif state.get("status") == "failed":
+            result[job.id] = JobStatus(job, "failed", state.get("error", ""), state, inputs)
+        else:
+            note = "interrupted" if state.get("status") == "running" else "output missing"
+            result[job.id] = JobStatus(job, "to do", note, state, inputs)
+    return result
+
+
+# ============================================================================================
+# running one job (in a worker: a local process or a Ray actor)
+
+
+def _init_job_worker(threads: int) -> dict[str, Any]:
+    """Executor ``init_fn``: single-threaded torch; allowed to start the episode workers of its jobs."""
+    import multiprocessing as mp
+
+    process = mp.current_process()
+    if process.daemon:
+        # Local executor workers are daemonic, and daemonic processes may not start children;
+        # collection and evaluation jobs start their own simulator workers. Those die with this
+        # worker (the executor arms a parent-death signal in every worker it starts).
+        process.daemon = False
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+    import torch
+
+    torch.set_num_threads(threads)
+    return {"threads": threads}
+
+
+def _one_line(err: BaseException) -> str:
+    if isinstance(err, UserError):
+        return str(err)
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text}"[:500]
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return "sha256:" + digest.hexdigest()
+
+
+def run_job(worker: dict[str, Any], task: dict[str, Any]) -> dict[str, Any]:
+    """Executor ``task_fn``: run one job under its lock, record its state; never raises."""
+    import fcntl
+
+    out = Path(task["out"])
+    job = Job.from_dict(task["job"])
+    lock_path = out / JOBS_DIR / f"{job.id}.lock"
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with lock_path.open("a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return {"id": job.id, "status": "failed", "error": "the job is running in another process"}
+        previous = read_state(out, job.id) or {}
+        same_inputs = previous.get("inputs_hash") == task["inputs_hash"]
+        state = {
+            "id": job.id,
+            "kind": job.kind,
+            "status": "running",
+            "inputs": task["inputs"],
+            "inputs_hash": task["inputs_hash"],
+            "started": _now(),
+            "attempt": int(previous.get("attempt", 0)) + 1 if same_inputs else 1,
+            "pid": os.getpid(),
+        }
+        _write_state(out, job.id, state)
+        started = time.perf_counter()
+        try:
+            fail_pattern = os.environ.get("FUSIONDRIVE_STUDY_FAIL")  # testing hook: make matching jobs fail
+            if fail_pattern and re.fullmatch(fail_pattern, job.id):
+                raise RuntimeError(f"failure injected by FUSIONDRIVE_STUDY_FAIL={fail_pattern}")
+            output = _RUNNERS[job.kind](job, worker, resume=same_inputs)
+        except Exception as err:  # a failed job is recorded and the study goes on
+            state.update(
+                status="failed", error=_one_line(err), finished=_now(), seconds=time.perf_counter() - started
+            )
+            _write_state(out, job.id, state)
+            return {"id": job.id, "status": "failed", "error": state["error"], "seconds": state["seconds"]}
+        state.update(status="done", output=output, finished=_now(), seconds=time.perf_counter() - started)
+        state.pop("error", None)
+        _write_state(out, job.id, state)
+        return {"id": job.id, "status": "done", "seconds": state["seconds"]}
+
+
+def _run_collect(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+    from fusiondrive.data import OfflineDataset
+    from fusiondrive.data.collect import CollectionSpec, collect
+    from fusiondrive.executor import ExecutorConfig
+
+    path = Path(job.params["path"])
+    if not resume and path.exists():
+        shutil.rmtree(path)  # another collection spec: start over (collect resumes only the same one)
+    spec = CollectionSpec(**job.params["collection"])
+    collect(
+        spec,
+        path,
+        executor=ExecutorConfig(workers=job.params["workers"]),
+        created_by=f"fusiondrive study ({job.id})",
+        progress=False,
+    )
+    return {"dataset_fingerprint": str(OfflineDataset(path).fingerprint), "path": str(path)}
+
+
+def _run_dataset(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+    from fusiondrive.data import OfflineDataset
+
+    return {
+        "dataset_fingerprint": str(OfflineDataset(job.params["path"]).fingerprint),
+        "path": job.params["path"],
+    }
+
+
+def _copy_atomic(source: Path, target: Path) -> None:
+    tmp = target.with_name(f".{target.name}.tmp")
+    shutil.copyfile(source, tmp)
+    os.replace(tmp, target)
+
+
+def _run_train(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+    from fusiondrive.algos.trainer import train
+
+    p = job.params
+    run = Path(p["run_dir"])
+    ckpt = run / "checkpoints"
+    data_dir = job_dep_path(job)
+    if run.exists() and (not resume or not (run / "run.json").is_file() or not (ckpt / "last.pt").is_file()):
+        shutil.rmtree(run)  # inputs changed, or killed before the first checkpoint: start over
+    snapshots = {}
+    for step in p["checkpoints"]:
+        snapshot = ckpt / f"step{step}.pt"
+        if not snapshot.is_file():
+            has_run = (run / "run.json").is_file()
+            train(
+                p["method"],
+                data_dir,
+                run,
+                preset=p["preset"],
+                steps=step,
+                seed=p["seed"],
+                device=worker.get("device", "cpu"),
+                resume=has_run,
+                overrides=None if has_run else dict(p["overrides"]),
+                progress=False,
+                threads=worker["threads"],
+            )
+            # Each segment ends on the weights an uninterrupted run has at that step (resume-exact).
+            _copy_atomic(ckpt / "final.pt", snapshot)
+        snapshots[str(step)] = _sha256(snapshot)
+    return {"run_dir": str(run), "checkpoint_fingerprint": _sha256(ckpt / "final.pt"), "snapshots": snapshots}
+
+
+def job_dep_path(job: Job) -> str:
+    return job.params["data_dir"]
+
+
+def _run_evaluate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+    from fusiondrive.eval.evaluate import evaluate
+
+    p = job.params
+    evaluate(
+        p["target"],
+        p["evaluate_setting"],
+        p["episodes"],
+        p["start_seed"],
+        roads=p["roads"],
+        workers=1,
+        out=p["out"],
+        data=p["data"],
+        density_factor=p["density_factor"],
+        verbose=False,
+        in_process=True,
+    )
+    return {"eval_file": p["out"]}
+
+
+def _run_curve(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+    from fusiondrive.eval.evaluate import evaluate
+
+    p = job.params
+    view = Path(p["view_dir"])
+    if view.exists():
+        shutil.rmtree(view)
+    (view / "checkpoints").mkdir(parents=True)
+    # A run directory whose final weights are this checkpoint: evaluate loads it like any run.
+    shutil.copyfile(Path(p["run_dir"]) / "run.json", view / "run.json")
+    snapshot = Path(p["run_dir"]) / "checkpoints" / f"step{p['step']}.pt"
+    try:
+        os.link(snapshot, view / "checkpoints" / "final.pt")
+    except OSError:
+        shutil.copyfile(snapshot, view / "checkpoints" / "final.pt")
+    evaluate(
+        str(view),
+        "policy-mismatch",
+        p["episodes"],
+        p["start_seed"],
+        workers=1,
+        out=p["out"],
+        verbose=False,
+        in_process=True,
+    )
+    return {"eval_file": p["out"]}
+
+
+_RUNNERS = {
+    "collect": _run_collect,
+    "dataset": _run_dataset,
+    "train": _run_train,
+    "evaluate": _run_evaluate,
+    "curve": _run_curve,
+}
+
+
+# ============================================================================================
+# running a study
+
+
+@dataclass
+class StudyResult:
+    out: Path
+    done: int
+    failed: list[str]
+    blocked: list[str]
+    rows: int
+    seconds: float
+    report: Path | None
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.failed or self.blocked else 0
+
+
+def _git_commit() -> str | None:
+    root = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("-dirty" if dirty else "")
+
+
+@contextlib.contextmanager
+def _study_lock(out: Path):
+    import fcntl
+
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / ".study.lock").open("a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            raise UserError(
+                f"another `fusiondrive study run` is using {out}; wait for it or stop it"
+            ) from err
+        yield
+
+
+def _format_seconds(seconds: float) -> str:
+    seconds = int(round(seconds))
+    if seconds >= 3600:
+        return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
+    if seconds >= 60:
+        return f"{seconds // 60} min {seconds % 60:02d} s"
+    return f"{seconds} s"
+
+
+def estimate_wall_seconds(
+    jobs: list[Job], workers: int, statuses: dict[str, JobStatus] | None = None
+) -> float:
+    """Stage by stage: the jobs still to run, spread over ``workers`` (longest first)."""
+    total = 0.0
+    for stage in STAGES:
+        todo = sorted(
+            (
+                j.estimate_s
+                for j in jobs
+                if j.stage == stage and (statuses is None or statuses[j.id].status != "done")
+            ),
+            reverse=True,
+        )
+        lanes = [0.0] * max(1, min(workers, len(todo) or 1))
+        for seconds in todo:
+            lanes[lanes.index(min(lanes))] += seconds
+        total += max(lanes)
+    return total
+
+
+def print_plan(spec: StudySpec, jobs: list[Job], out: Path, workers: int) -> None:
+    statuses = job_statuses(out, jobs) if out.exists() else None
+    print(f"study {spec.name} ({spec.source}) -> {out}")
+    if spec.description:
+        print(f"  {spec.description}")
+    print(f"  methods: {', '.join(spec.methods + spec.experts)}")
+    print(
+        f"  training seeds: {list(spec.seeds)}; preset {spec.train_preset}; "
+        f"settings: {', '.join(spec.settings)}"
+    )
+    print(
+        f"  test seeds {spec.start_seed}..{spec.start_seed + spec.episodes - 1} ({spec.episodes} per setting)"
+        + (
+            f"; validation seeds {spec.curve_start_seed}.."
+            f"{spec.curve_start_seed + spec.curve_episodes - 1} at "
+            f"{spec.curve_checkpoints} checkpoints of {', '.join(spec.curve_methods)}"
+            if spec.curve_methods
+            else ""
+        )
+    )
+    print(f"{'job':<52}{'status':<10}{'estimate':>12}")
+    for job in jobs:
+        status = "to do" if statuses is None else statuses[job.id].status
+        print(f"{job.id:<52}{status:<10}{_format_seconds(job.estimate_s):>12}")
+    counts = {stage: sum(1 for j in jobs if j.stage == stage) for stage in STAGES}
+    remaining = estimate_wall_seconds(jobs, workers, statuses)
+    print(
+        f"{len(jobs)} jobs ({', '.join(f'{n} {s}' for s, n in counts.items())}); estimated wall time with "
+        f"{workers} workers: {_format_seconds(remaining)} (rough: per-job rates measured on a 2-core machine)"
+    )
+
+
+def run_study(
+    spec_arg: str | Path,
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    threads: int = 1,
+    device: str = "cpu",
+    dry_run: bool = False,
+    report: bool = True,
+) -> StudyResult | None:
+    """Run (or finish) a study; returns None for ``dry_run``. Bad specs fail before any job runs."""
+    from fusiondrive.executor import ExecutorConfig
+
+    spec = load_spec(spec_arg)
+    out = Path(out)
+    workers = spec.workers if workers is None else workers
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise UserError(f"--workers must be a positive integer, got {workers!r}")
+    if threads < 1:
+        raise UserError(f"--threads must be >= 1, got {threads}")
+    ExecutorConfig(backend=backend, workers=workers, address=address).validate()
+    jobs = make_plan(spec, out)
+    if dry_run:
+        print_plan(spec, jobs, out, workers)
+        return None
+    started = time.perf_counter()
+    with _study_lock(out):
+        command = f"fusiondrive study run {spec.source} --out {out} --workers {workers}" + (
+            f" --backend ray --address {address}" if backend == "ray" else ""
+        )
+        previous = _read_study(out)
+        commands = list(dict.fromkeys([*(previous or {}).get("commands", []), command]))
+        study = {
+            "schema": "fusiondrive.study",
+            "schema_version": 1,
+            "spec": spec.to_dict(),
+            "jobs": [j.to_dict() for j in jobs],
+            "commands": commands,
+            "updated": _now(),
+        }
+        from fusiondrive.eval.evaluate import atomic_write_bytes
+
+        atomic_write_bytes(out / STUDY_FILE, (json.dumps(study, indent=1, default=str) + "\n").encode())
+        print(f"study {spec.name}: {len(jobs)} jobs -> {out}", flush=True)
+        worker = {"threads": threads, "device": device}
+        for stage in STAGES:
+            _run_stage(stage, jobs, out, workers, backend, address, worker)
+        statuses = job_statuses(out, jobs)
+        rows = _write_results(out, jobs, statuses)
+        failed = [i for i, s in statuses.items() if s.status == "failed"]
+        blocked = [i for i, s in statuses.items() if s.status == "blocked"]
+        done = sum(1 for s in statuses.values() if s.status == "done")
+        index = None
+        if report and rows:
+            from fusiondrive.eval.registry import build_study_report
+
+            index = build_study_report(out, out / "report")
+        seconds = time.perf_counter() - started
+        print(
+            f"study {spec.name}: {done}/{len(jobs)} jobs done, {len(failed)} failed, {len(blocked)} blocked; "
+            f"{rows} result rows in {out / RESULTS_JSONL}; {_format_seconds(seconds)}",
+            flush=True,
+        )
+        for job_id in failed:
+            print(f"  failed: {job_id}: {statuses[job_id].note}", flush=True)
+        if index is not None:
+            print(f"report: {index}", flush=True)
+        return StudyResult(out, done, failed, blocked, rows, seconds, index)
+
+
+def _read_study(out: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads((out / STUDY_FILE).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _run_stage(
+    stage: str, jobs: list[Job], out: Path, workers: int, backend: str, address: str | None, worker: dict
+) -> None:
+    from fusiondrive.executor import ExecutorConfig, WorkerCrashError, run_tasks
+
+    statuses = job_statuses(out, jobs)
+    tasks = []
+    for job in jobs:
+        if job.stage != stage:
+            continue
+        status = statuses[job.id]
+        if status.status == "done":
+            continue
+        if status.status == "blocked":
+            print(f"  blocked: {job.id} ({status.note})", flush=True)
+            continue
+        if status.status == "running":
+            print(f"  skipped: {job.id} is running in another process", flush=True)
+            continue
+        assert status.inputs is not None
+        tasks.append(
+            {
+                "out": str(out),
+                "job": job.to_dict(),
+                "inputs": status.inputs,
+                "inputs_hash": _hash(status.inputs),
+            }
+        )
+    if not tasks:
+        return
+    print(f"== {stage}: {len(tasks)} jobs on {min(workers, len(tasks))} {backend} workers", flush=True)
+    import functools
+
+    init = functools.partial(_init_job_worker, worker["threads"])
+    done = 0
+    while tasks:
+        config = ExecutorConfig(
+            backend=backend, workers=min(workers, len(tasks)), address=address, max_retries=1
+        )
+        finished: set[int] = set()
+        try:
+            with run_tasks(init, functools.partial(_run_job_with, worker), tasks, config) as task_run:
+                for index, result in task_run:
+                    finished.add(index)
+                    done += 1
+                    status = result["status"]
+                    note = (
+                        f" in {result.get('seconds', 0):.0f} s"
+                        if status == "done"
+                        else f": {result['error']}"
+                    )
+                    print(f"  [{stage}] {result['id']}: {status}{note}", flush=True)
+        except WorkerCrashError as err:
+            match = re.search(r"task (\d+) killed", str(err))
+            crashed = int(match.group(1)) if match else None
+            if crashed is None or crashed in finished:
+                raise
+            job_id = tasks[crashed]["job"]["id"]
+            state = read_state(out, job_id) or {"id": job_id}
+            state.update(
+                status="failed",
+                error=f"its worker process died: {_one_line(err)}",
+                finished=_now(),
+                inputs_hash=tasks[crashed]["inputs_hash"],
+                inputs=tasks[crashed]["inputs"],
+            )
+            _write_state(out, job_id, state)
+            print(f"  [{stage}] {job_id}: failed: worker died", flush=True)
+            finished.add(crashed)
+        tasks = [t for i, t in enumerate(tasks) if i not in finished]
+
+
+def _run_job_with(
+    worker_extra: dict[str, Any], worker: dict[str, Any], task: dict[str, Any]
+) -> dict[str, Any]:
+    return run_job({**worker, **worker_extra}, task)
+
+
+def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -> int:
+    from fusiondrive.eval.evaluate import load_evaluation
+    from fusiondrive.eval.registry import registry_row
+
+    commit = _git_commit()
+    by_id = {j.id: j for j in jobs}
+    rows, curves = [], []
+    for job in jobs:
+        status = statuses[job.id]
+        if job.kind not in ("evaluate", "curve") or status.status != "done":
+            continue
+        evaluation = load_evaluation(status.state["output"]["eval_file"])
+        dep = statuses[job.deps[0]]
+        dep_job = by_id[job.deps[0]]
+        if job.kind == "curve":
+            overall = evaluation["aggregates"]["overall"]
+            seeds = evaluation["config"]["seeds"]
+            curves.append(
+                {
+                    "method": job.params["method"],
+                    "training_seed": job.params["training_seed"],
+                    "step": job.params["step"],
+                    "episodes": overall["episodes"],
+                    "success_rate": overall["success_rate"]["mean"],
+                    "reward": overall["reward"]["mean"],
+                    "cost": overall["cost"]["mean"],
+                    "eval_seed_start": seeds[0],
+                    "eval_seed_end": seeds[-1],
+                }
+            )
+            continue
+        provenance: dict[str, Any] = {
+            "git_commit": commit,
+            "job": job.id,
+            "eval_file": status.state["output"]["eval_file"],
+            "recorded_at": status.state.get("finished"),
+        }
+        if dep_job.kind == "train":
+            provenance.update(
+                config_hash=dep_job.params["config_hash"],
+                preset=dep_job.params["preset"],
+                steps=dep_job.params["steps"],
+                overrides=json.dumps(dep_job.params["overrides"], sort_keys=True),
+                train_job=dep_job.id,
+                train_wall_s=dep.state.get("seconds"),
+                data_variant=dep_job.params["variant"],
+            )
+        else:
+            provenance.update(
+                config_hash=None,
+                preset=None,
+                steps=None,
+                overrides=None,
+                train_job=None,
+                train_wall_s=None,
+                data_variant=dep_job.id.split(".", 1)[1],
+            )
+        rows.append(registry_row(evaluation, job.params["setting"], provenance))
+    write_registry(out, rows)
+    write_jsonl(
+        out / CURVES_JSONL, sorted(curves, key=lambda c: (c["method"], c["training_seed"], c["step"]))
+    )
+    return len(rows)
+
+
+# ============================================================================================
+# status
+
+
+def study_status(out: str | Path) -> str:
+    """The job table of a study directory: done / running / failed / blocked / to do, with times."""
+    out = Path(out)
+    study = _read_study(out)
+    if study is None:
+        raise UserError(
+            f"{out} is not a study directory (no readable {STUDY_FILE}); start one with `study run`"
+        )
+    jobs = [Job.from_dict(j) for j in study["jobs"]]
+    statuses = job_statuses(out, jobs)
+    lines = [
+        f"study {study['spec']['name']} in {out}",
+        f"{'job':<52}{'status':<10}{'time':>10}  started / note",
+    ]
+    counts: dict[str, int] = {}
+    for job in jobs:
+        s = statuses[job.id]
+        counts[s.status] = counts.get(s.status, 0) + 1
+        state = s.state or {}
+        seconds = state.get("seconds")
+        when = state.get("started", "") if s.status in ("done", "running", "failed") else ""
+        timing = _format_seconds(seconds) if seconds is not None and s.status in ("done", "failed") else ""
+        note = f"  {s.note}" if s.note else ""
+        lines.append(f"{job.id:<52}{s.status:<10}{timing:>10}  {when}{note}")
+    remaining = estimate_wall_seconds(jobs, int(study["spec"].get("workers", 1)), statuses)
+    lines.append(
+        ", ".join(f"{n} {k}" for k, n in sorted(counts.items())) + f"; about {_format_seconds(remaining)} "
+        f"of work left at the spec's worker count"
+    )
+    return "\n".join(lines)
+
+
+# ============================================================================================
+# the demo: collect -> train FUSION -> evaluate both settings (+ the IDM expert) -> report
+
+DEMO_ALGORITHM = "fusion"
+DEMO_TRAINING_SEED = 0
+
+
+@dataclass
+class DemoConfig:
+    """What the demo runs; ``fusiondrive demo`` uses the defaults (tests shrink them)."""
+
+    collect_preset: str = "quick"
+    collect_episodes: int | None = None  # None: the preset's
+    train_preset: str = "quick"
+    train_steps: int | None = None  # None: the preset's
+    train_overrides: dict[str, Any] = field(default_factory=dict)
+    # Two episodes per road per setting: every road exercised, small enough for 2 cores.
+    episodes_per_road: int = 2
+    eval_roads: tuple[str, ...] | None = None  # None: the dataset's roads
+    expert: str = "expert:normal"
+
+
+@dataclass
+class DemoPaths:
+    root: Path
+
+    @property
+    def data(self) -> Path:
+        return self.root / "data"
+
+    @property
+    def run(self) -> Path:
+        return self.root / "runs" / f"{DEMO_ALGORITHM}-seed{DEMO_TRAINING_SEED}"
+
+    @property
+    def evals(self) -> Path:
+        return self.root / "evals"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report"
+
+
+def _stage(name: str) -> float:
+    print(f"== {name}", flush=True)
+    return time.perf_counter()
+
+
+def _done(name: str, started: float, note: str = "") -> None:
+    print(f"   {name}: {time.perf_counter() - started:.0f} s{note}", flush=True)
+
+
+def _finished_evaluation(path: Path) -> bool:
+    from fusiondrive.eval.evaluate import SCHEMA_VERSION, load_evaluation
+
+    if not path.is_file():
+        return False
+    try:
+        return load_evaluation(path)["schema_version"] == SCHEMA_VERSION
+    except UserError:
+        return False
+
+
+def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | None = None) -> Path:
+    """Run (or finish) every stage of the demo; returns the report's ``index.md``.
+
+    Each stage leaves its output under ``out`` and is skipped when rerun if that output is
+    complete, so an interrupted demo continues where it stopped.
+    """
+    from fusiondrive.algos.trainer import train
+    from fusiondrive.data import OfflineDataset
+    from fusiondrive.data.collect import build_spec, collect
+    from fusiondrive.eval.evaluate import DEFAULT_START_SEED, evaluate
+    from fusiondrive.eval.report import build_report
+    from fusiondrive.executor import ExecutorConfig
+
+    if workers < 1:
+        raise UserError(f"--workers must be a positive integer, got {workers}")
+    config = config or DemoConfig()
+    paths = DemoPaths(Path(out))
+    paths.root.mkdir(parents=True, exist_ok=True)
+    total = time.perf_counter()
+
+    started = _stage(f"collect ({config.collect_preset} preset) -> {paths.data}")
+    result = collect(
+        build_spec(config.collect_preset, episodes=config.collect_episodes),
+        paths.data,
+        executor=ExecutorConfig(workers=workers),
+        created_by=f"fusiondrive demo --out {paths.root} --workers {workers}",
+    )
+    _done("collect", started, " (already complete)" if result.units_run == 0 else "")
+
+    started = _stage(f"train {DEMO_ALGORITHM} ({config.train_preset} preset) -> {paths.run}")
+    final = paths.run / "checkpoints" / "final.pt"
+    if final.is_file():
+        _done("train", started, " (already trained)")
+    else:
+        resume = (paths.run / "checkpoints" / "last.pt").is_file()
+        train(
+            DEMO_ALGORITHM,
+            paths.data,
+            paths.run,
+            preset=config.train_preset,
+            steps=config.train_steps,
+            seed=DEMO_TRAINING_SEED,
+            device="cpu",
+            resume=resume,
+            overrides=None if resume else dict(config.train_overrides),
+        )
+        _done("train", started, " (resumed)" if resume else "")
+
+    dataset = OfflineDataset(paths.data)
+    roads = config.eval_roads or tuple(dataset.env_config.roads)
+    episodes = config.episodes_per_road * len(roads)
+    start_seed = DEFAULT_START_SEED  # above every collected seed; the same for every evaluation
+    evaluations = [
+        (str(paths.run), "policy-mismatch", paths.evals / "fusion_policy-mismatch.json", True),
+        (str(paths.run), "dynamics-mismatch", paths.evals / "fusion_dynamics-mismatch.json", False),
+        (config.expert, "policy-mismatch", paths.evals / "expert_policy-mismatch.json", False),
+        (config.expert, "dynamics-mismatch", paths.evals / "expert_dynamics-mismatch.json", False),
+    ]
+    for target, setting, eval_out, record_frames in evaluations:
+        started = _stage(f"evaluate {target} ({setting}, {episodes} episodes) -> {eval_out}")
+        if _finished_evaluation(eval_out):
+            _done("evaluate", started, " (already done)")
+            continue
+        evaluate(
+            target,
+            setting,
+            episodes,
+            start_seed,
+            roads=config.eval_roads,
+            workers=workers,
+            out=eval_out,
+            data=str(paths.data) if target.startswith("expert:") else None,
+            record_frames=record_frames,
+        )
+        _done("evaluate", started)
+
+    started = _stage(f"report -> {paths.report}")
+    index = build_report([str(paths.run), str(paths.evals)], paths.report)
+    _done("report", started)
+    print(f"demo finished in {time.perf_counter() - total:.0f} s; the report is at {index}", flush=True)
+    return index
+
+
+# ============================================================================================
+# commands
+
+
+def register(app: Any) -> None:
+    """Add ``study run``, ``study status`` and ``demo`` to the root app."""
+    study_app = typer.Typer(
+        help="Studies: every method x seed x setting, resumable, into a results registry.",
+        no_args_is_help=True,
+    )
+    app.add_typer(study_app, name="study")
+
+    @study_app.command("run")
+    def study_run_command(
+        spec: Annotated[
+            str, typer.Argument(help=f"A built-in spec ({', '.join(BUILTIN_SPECS)}) or a YAML file.")
+        ],
+        out: Annotated[
+            Path, typer.Option(help="Study directory (jobs, runs, evaluations, registry, report).")
+        ],
+        workers: Annotated[int | None, typer.Option(help="Jobs run at once (default: the spec's).")] = None,
+        backend: Annotated[str, typer.Option(help="local (processes) or ray.")] = "local",
+        address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
+        threads: Annotated[int, typer.Option(help="Torch threads per training job.")] = 1,
+        device: Annotated[str, typer.Option(help="Training device: cpu, cuda or auto.")] = "cpu",
+        dry_run: Annotated[
+            bool, typer.Option(help="Print the plan and a time estimate; run nothing.")
+        ] = False,
+    ) -> None:
+        """Run (or resume) a study: collect -> train every (method, seed) -> evaluate -> report."""
+        result = run_study(
+            spec,
+            out,
+            workers=workers,
+            backend=backend,
+            address=address,
+            threads=threads,
+            device=device,
+            dry_run=dry_run,
+        )
+        if result is not None and result.exit_code:
+            raise typer.Exit(result.exit_code)
+
+    @study_app.command("status")
+    def study_status_command(
+        out: Annotated[Path, typer.Argument(help="A study directory.")],
+    ) -> None:
+        """The job table of a study: done / running / failed / blocked / to do, with times."""
+        print(study_status(out))
+
+    @app.command("demo")
+    def demo_command(
+        out: Annotated[Path, typer.Option(help="Directory for every stage's output.")] = Path("demo"),
+        workers: Annotated[int, typer.Option(help="Simulator processes for collection and evaluation.")] = 2,
+    ) -> None:
+        """The whole quick pipeline: collect -> train FUSION -> evaluate both settings -> report."""
+        run_demo(out, workers=workers)
+
+
+__all__ = [
+    "BUILTIN_SPECS",
+    "DemoConfig",
+    "DemoPaths",
+    "StudySpec",
+    "load_spec",
+    "make_plan",
+    "run_demo",
+    "run_study",
+    "study_status",
+]
