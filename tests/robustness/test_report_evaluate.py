@@ -136,5 +136,5 @@ def test_empty_road_name_is_refused() -> None:
 
 def test_density_error_says_it_is_the_factor_times_the_dataset() -> None:
     base = fake_target(density=0.9).env_config
-    with pytest.raises(UserError, match=r"1\.35 is 1\.5x the dataset's 0\.9"):
+    with pytest.raises(UserError, match=r"traffic_density 1\.35 is 1\.5x the dataset's 0\.9"):
         setting_env_config(base, "dynamics-mismatch", None)

@@ -222,8 +222,14 @@ def setting_env_config(
         config["roads"] = list(roads)
     if setting == "dynamics-mismatch":
         config["traffic_density"] = float(base["traffic_density"]) * factor
-    from fusiondrive.envs.config import EnvConfig
+    from fusiondrive.envs.config import MAX_TRAFFIC_DENSITY, EnvConfig
 
+    if setting == "dynamics-mismatch" and config["traffic_density"] > MAX_TRAFFIC_DENSITY:
+        raise UserError(
+            f"dynamics-mismatch traffic_density {config['traffic_density']:.3g} is {factor:g}x the dataset's "
+            f"{float(base['traffic_density']):.3g} and above the maximum {MAX_TRAFFIC_DENSITY:g}; use a "
+            f"dataset collected at density <= {MAX_TRAFFIC_DENSITY / factor:.3g}"
+        )
     return EnvConfig.from_dict(config).to_dict()  # validates (e.g. density <= 1)
 
 
