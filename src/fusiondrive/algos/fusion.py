@@ -33,7 +33,7 @@ from fusiondrive.models.distributions import gaussian_nll
 from fusiondrive.models.encoders import LIDAR_ENCODERS, EncoderConfig, StateEncoder
 from fusiondrive.models.heads import GaussianHead, PolicyHead, bisimulation_distance, bisimulation_loss
 from fusiondrive.models.normalize import ObsNormalizer
-from fusiondrive.models.optim import adamw, clip_and_step, set_lr, warmup_lr
+from fusiondrive.models.optim import adamw, clip_and_step, scheduled_lr, set_lr
 from fusiondrive.models.transformer import CausalTransformer, KVCache
 from fusiondrive.policy import Policy
 
@@ -44,6 +44,7 @@ TOKEN_UPDATES = ("auto", "fusion", "dt")
 ACTION_LOSSES = ("nll", "mse")
 BISIM_SCALES = ("per_dim", "sum")
 COST_TOKENS = ("ctg", "budget")
+LR_DECAYS = ("none", "cosine")
 TOKEN_TRANSFORMS = ("linear", "log1p")
 EPISODE_WEIGHTINGS = ("uniform", "cost")
 # The paper's text, switch by switch: `fusion-paper` registers these on top of any preset.
@@ -102,6 +103,7 @@ class FusionConfig(AlgoConfig):
     encoder_lr: float | None = None  # None: same as lr
     weight_decay: float = 1e-4
     warmup_steps: int = 1000
+    lr_decay: str = "none"  # "cosine": down to lr/10 at the last step (models.optim.scheduled_lr)
     grad_clip: float = 0.25
     # online policy (Algorithm 2)
     token_update: str = "auto"  # "fusion": max/min with critics; "dt": plain decrement; auto: fusion iff CEWM
@@ -141,6 +143,7 @@ class FusionConfig(AlgoConfig):
             (self.token_update in TOKEN_UPDATES, f"token_update must be one of {TOKEN_UPDATES}"),
             (self.action_loss in ACTION_LOSSES, f"action_loss must be one of {ACTION_LOSSES}"),
             (self.bisim_every >= 1, "bisim_every must be >= 1"),
+            (self.lr_decay in LR_DECAYS, f"lr_decay must be one of {LR_DECAYS}"),
             (self.bisim_scale in BISIM_SCALES, f"bisim_scale must be one of {BISIM_SCALES}"),
             (len(self.modalities) > 0, "modalities must not be empty"),
             (not (self.token_update == "fusion" and not self.use_cewm), "token_update=fusion needs use_cewm"),
@@ -462,9 +465,9 @@ class FusionAlgorithm(Algorithm):
     def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
         cfg = self.config
         self.model.train()
-        lr = warmup_lr(cfg.lr, step, cfg.warmup_steps)
+        lr = scheduled_lr(cfg.lr, step, cfg.warmup_steps, cfg.steps, cfg.lr_decay)
         set_lr(self.opt_theta, lr)
-        set_lr(self.opt_phi, warmup_lr(self.encoder_lr, step, cfg.warmup_steps))
+        set_lr(self.opt_phi, scheduled_lr(self.encoder_lr, step, cfg.warmup_steps, cfg.steps, cfg.lr_decay))
         losses = self.compute_losses(
             batch, with_bisim=cfg.use_cbl and step % cfg.bisim_every == 0, augment=True
         )

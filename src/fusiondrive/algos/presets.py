@@ -18,6 +18,7 @@ from fusiondrive.algos.base import AlgoConfig
 from fusiondrive.algos.registry import AlgoEntry
 from fusiondrive.errors import UserError
 
+# Every algorithm has these two; a preset file may add its own (fusion.yaml adds "cpu").
 PRESETS = ("quick", "paper")
 
 
@@ -31,17 +32,29 @@ def _preset_file_text(stem: str) -> str | None:
 
 def preset_values(entry: AlgoEntry, preset: str) -> dict[str, Any]:
     """The ``preset`` section for this entry (empty when no YAML file exists)."""
-    if preset not in PRESETS:
-        raise UserError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     for stem in dict.fromkeys((entry.name, entry.cls.name)):
         text = _preset_file_text(stem)
         if text is None:
             continue
         data = yaml.safe_load(text) or {}
-        if not isinstance(data, dict) or not all(isinstance(data.get(p, {}), dict) for p in PRESETS):
-            raise ValueError(f"configs/train/{stem}.yaml must map each of {PRESETS} to a mapping")
+        if not isinstance(data, dict) or not all(isinstance(v, dict | None) for v in data.values()):
+            raise ValueError(f"configs/train/{stem}.yaml must map each preset name to a mapping")
+        known = list(dict.fromkeys([*PRESETS, *data]))
+        if preset not in known:
+            raise UserError(f"unknown preset {preset!r} for {entry.name}; choose one of {', '.join(known)}")
         return dict(data.get(preset) or {})
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     return {}
+
+
+def preset_names(entry: AlgoEntry) -> tuple[str, ...]:
+    """Every preset this entry accepts: quick, paper and any its YAML adds."""
+    for stem in dict.fromkeys((entry.name, entry.cls.name)):
+        text = _preset_file_text(stem)
+        if text is not None:
+            return tuple(dict.fromkeys([*PRESETS, *(yaml.safe_load(text) or {})]))
+    return PRESETS
 
 
 def _coerce(field: dataclasses.Field, value: Any) -> Any:

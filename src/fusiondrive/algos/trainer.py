@@ -45,13 +45,30 @@ class StepBatchSampler(Sampler[list[int]]):
     """Yields the minibatch indices of steps ``start..end-1``; step ``k``'s batch depends only on
     ``(seed, k)``, never on how many batches were drawn before (resume-exact)."""
 
-    def __init__(self, num_items: int, batch_size: int, seed: int, start_step: int, end_step: int):
+    def __init__(
+        self,
+        num_items: int,
+        batch_size: int,
+        seed: int,
+        start_step: int,
+        end_step: int,
+        weights: np.ndarray | None = None,
+    ):
         self.num_items, self.batch_size = num_items, batch_size
         self.seed, self.start_step, self.end_step = seed, start_step, end_step
+        self.cumulative = None
+        if weights is not None:
+            weights = np.asarray(weights, dtype=np.float64)
+            if weights.shape != (num_items,) or not np.all(np.isfinite(weights)) or weights.min() < 0:
+                raise ValueError("sampling weights must be finite, non-negative, one per item")
+            self.cumulative = np.cumsum(weights) / weights.sum()
 
     def indices(self, step: int) -> list[int]:
         rng = np.random.default_rng([self.seed, step])
-        return rng.integers(0, self.num_items, size=self.batch_size).tolist()
+        if self.cumulative is None:
+            return rng.integers(0, self.num_items, size=self.batch_size).tolist()
+        draws = np.searchsorted(self.cumulative, rng.random(self.batch_size), side="right")
+        return np.minimum(draws, self.num_items - 1).tolist()
 
     def __iter__(self) -> Iterator[list[int]]:
         for step in range(self.start_step, self.end_step):
@@ -370,7 +387,14 @@ def _train(
     metrics_path = out_dir / runs.METRICS_FILE
     _truncate_metrics(metrics_path, start)
 
-    batch_sampler = StepBatchSampler(len(train_set), config.batch_size, seed, start, config.steps)
+    episode_weights = entry.cls.sample_weights(dataset, config, train_set.episodes)
+    item_weights = None
+    if episode_weights is not None:
+        # Each item is one step (window end) of the selected episodes, in train_set.episodes order.
+        item_weights = np.repeat(episode_weights, dataset.episode_lengths[train_set.episodes])
+    batch_sampler = StepBatchSampler(
+        len(train_set), config.batch_size, seed, start, config.steps, item_weights
+    )
     loader = DataLoader(
         train_set,
         batch_sampler=batch_sampler,

@@ -37,9 +37,15 @@ def register(app: typer.Typer) -> None:
         backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
         address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
         target_return: Annotated[
-            float | None, typer.Option(help="Return-to-go target R0 for return-conditioned policies.")
+            str | None,
+            typer.Option(help="Return target R0 of conditioned policies; a list (100,200,300) runs a sweep."),
         ] = None,
-        cost_budget: Annotated[float | None, typer.Option(help="Cost-to-go budget C0 (episodic).")] = None,
+        cost_budget: Annotated[
+            str | None,
+            typer.Option(
+                help="Cost budget C0 (episodic); a list (0,0.5,1,2,5,10) runs a sweep into --out DIR."
+            ),
+        ] = None,
         data: Annotated[
             str | None, typer.Option(help="Dataset directory: contexts and seeds for an expert target.")
         ] = None,
@@ -59,7 +65,27 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Evaluate a trained run or the IDM expert online, on new scenario seeds."""
         from fusiondrive.eval.evaluate import evaluate
+        from fusiondrive.eval.sweep import parse_values, run_sweep, sweep_dir
 
+        budgets = parse_values(cost_budget, "--cost-budget")
+        returns = parse_values(target_return, "--target-return")
+        if len(budgets) > 1 or len(returns) > 1:
+            run_sweep(
+                target,
+                setting,
+                episodes,
+                start_seed,
+                budgets,
+                returns,
+                out if out is not None else sweep_dir(target, setting, start_seed, episodes),
+                roads=roads,
+                workers=workers,
+                backend=backend,
+                address=address,
+                data=data,
+                allow_seed_overlap=allow_seed_overlap,
+            )
+            return
         evaluate(
             target,
             setting,
@@ -68,8 +94,8 @@ def register(app: typer.Typer) -> None:
             roads=roads,
             workers=workers,
             backend=backend,
-            target_return=target_return,
-            cost_budget=cost_budget,
+            target_return=returns[0],
+            cost_budget=budgets[0],
             out=out,
             address=address,
             data=data,

@@ -24,6 +24,10 @@ SWEEP_SCHEMA = "fusiondrive.sweep"
 SWEEP_FILE = "sweep.json"
 
 
+def _label(value: float | None) -> str:
+    return "default" if value is None else f"{value:g}"
+
+
 def parse_values(text: str | None, flag: str) -> list[float | None]:
     """``"0,0.5,1"`` -> ``[0.0, 0.5, 1.0]``; ``None`` -> ``[None]`` (the policy's default)."""
     if text is None:
@@ -112,7 +116,7 @@ def run_sweep(
     pairs = [(c, r) for c in cost_budgets for r in target_returns]
     rows = []
     for cost_budget, target_return in pairs:
-        name = f"C{'default' if cost_budget is None else f'{cost_budget:g}'}_R{'default' if target_return is None else f'{target_return:g}'}.json"
+        name = f"C{_label(cost_budget)}_R{_label(target_return)}.json"
         path = out_dir / name
         if path.is_file():
             result = load_evaluation(path)  # a finished point of an interrupted sweep is kept

@@ -6,6 +6,7 @@ needs no scheduler state and lands on exactly the rate an uninterrupted run woul
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import torch
@@ -22,6 +23,16 @@ def warmup_lr(base_lr: float, step: int, warmup_steps: int) -> float:
     if warmup_steps <= 0:
         return base_lr
     return base_lr * min(1.0, (step + 1) / warmup_steps)
+
+
+def scheduled_lr(base_lr: float, step: int, warmup_steps: int, total_steps: int, decay: str) -> float:
+    """``warmup_lr``, then for ``decay == "cosine"`` a cosine from ``base_lr`` down to a tenth of
+    it at ``total_steps`` (the authors drop their lr about 10x late in training)."""
+    lr = warmup_lr(base_lr, step, warmup_steps)
+    if decay == "none" or step < warmup_steps:
+        return lr
+    progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+    return base_lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:

@@ -18,6 +18,24 @@ quick:
   latent_dim: 32
   encoder_hidden: 64
   lidar_encoder: mlp  # ~0.3 ms cheaper per action than the 1-D conv at batch 1 on CPU
+cpu:
+  # The CPU preset of docs/results.md: the quick model trained 3x longer with a cosine lr decay,
+  # about 12 minutes on one idle core of a 2-core Xeon (docs/results.md has the measured times).
+  steps: 6000
+  batch_size: 64
+  lr: 1.0e-3
+  warmup_steps: 300
+  lr_decay: cosine
+  modalities: [state, lidar]
+  context_length: 20
+  embed_dim: 64
+  n_layers: 2
+  n_heads: 2
+  dropout: 0.1
+  feature_dim: 32
+  latent_dim: 32
+  encoder_hidden: 64
+  lidar_encoder: mlp
 paper:
   # Decision-transformer sizes (3 layers, width 128, H = 20), all three modalities.
   steps: 100000
