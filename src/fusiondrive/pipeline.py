@@ -834,11 +834,11 @@ def run_job(worker: dict[str, Any], task: dict[str, Any]) -> dict[str, Any]:
         _write_state(out, job.id, state)
         started = time.perf_counter()
         try:
-            fail_pattern = os.environ.get("FUSIONDRIVE_STUDY_FAIL")  # testing hook: make matching jobs fail
-            if fail_pattern and re.fullmatch(fail_pattern, job.id):
-                raise RuntimeError(f"failure injected by FUSIONDRIVE_STUDY_FAIL={fail_pattern}")
             output = _RUNNERS[job.kind](job, worker, resume=same_inputs)
         except Exception as err:  # a failed job is recorded and the study goes on
+            if job.kind in ("evaluate", "curve"):
+                with contextlib.suppress(Exception):
+                    _drop_cached_env()  # it may be in a bad state after a failure
             state.update(
                 status="failed", error=_one_line(err), finished=_now(), seconds=time.perf_counter() - started
             )
@@ -921,6 +921,50 @@ def job_dep_path(job: Job) -> str:
     return job.params["data_dir"]
 
 
+class _KeptEnv:
+    """A simulator the job worker keeps between evaluation jobs: ``close`` is left to the cache."""
+
+    def __init__(self, env: Any):
+        self._env = env
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+    def close(self) -> None:
+        pass
+
+
+_ENV_CACHE: dict[str, Any] = {}
+
+
+def _cached_env(env_config: dict[str, Any]) -> Any:
+    """One simulator per job worker, rebuilt only when the env config changes.
+
+    An episode is a pure function of (env config, scenario seed, road, policy), so reusing the
+    simulator of the previous evaluation job gives the same records and saves its start-up
+    (several seconds per job, most of a small evaluation). MetaDrive allows one engine per
+    process: the old one is closed before another is built.
+    """
+    from fusiondrive.eval.rollout import make_safe_drive_env
+
+    key = json.dumps(env_config, sort_keys=True)
+    if _ENV_CACHE.get("key") != key:
+        old = _ENV_CACHE.pop("env", None)
+        _ENV_CACHE.pop("key", None)
+        if old is not None:
+            old.close()
+        _ENV_CACHE["env"] = make_safe_drive_env(env_config)
+        _ENV_CACHE["key"] = key
+    return _KeptEnv(_ENV_CACHE["env"])
+
+
+def _drop_cached_env() -> None:
+    old = _ENV_CACHE.pop("env", None)
+    _ENV_CACHE.pop("key", None)
+    if old is not None:
+        old.close()
+
+
 def _run_evaluate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
     from fusiondrive.eval.evaluate import evaluate
 
@@ -937,6 +981,7 @@ def _run_evaluate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, A
         density_factor=p["density_factor"],
         verbose=False,
         in_process=True,
+        env_factory=_cached_env,
     )
     return {"eval_file": p["out"]}
 
@@ -965,6 +1010,7 @@ def _run_curve(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]
         out=p["out"],
         verbose=False,
         in_process=True,
+        env_factory=_cached_env,
     )
     return {"eval_file": p["out"]}
 

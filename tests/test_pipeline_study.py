@@ -1,0 +1,191 @@
+"""Studies end to end on a tiny dataset: SIGKILL resume, invalidation, failures, a Ray cluster.
+
+Every study here trains two small baselines for a few steps and evaluates them and the IDM
+expert on two episodes of the smoke dataset (horizon 30), so each takes well under a minute.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from fusiondrive.eval.registry import RESULTS_JSONL, comparable, read_jsonl
+from fusiondrive.pipeline import JOBS_DIR, run_study, study_status
+
+pytestmark = pytest.mark.metadrive
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from fusiondrive.data.collect import build_spec, collect
+    from fusiondrive.executor import ExecutorConfig
+
+    out = tmp_path_factory.mktemp("study-data") / "data"
+    collect(build_spec("smoke", episodes=2), out, executor=ExecutorConfig(workers=1), progress=False)
+    return out
+
+
+def write_spec(path: Path, dataset: Path, **changes) -> Path:
+    spec = {
+        "name": "tiny",
+        "dataset": {"path": str(dataset)},
+        "methods": ["bc-safe", "gsa", "expert:normal"],
+        "seeds": [0],
+        "train": {"preset": "quick", "steps": 6, "overrides": {"batch_size": 8}},
+        "evaluate": {"settings": ["policy-mismatch"], "episodes": 2},
+        "curves": {"methods": ["bc-safe"], "checkpoints": 2, "episodes": 1},
+        "workers": 1,
+    }
+    spec.update(changes)
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def states(out: Path) -> dict[str, dict]:
+    return {p.stem: json.loads(p.read_text()) for p in sorted((out / JOBS_DIR).glob("*.json"))}
+
+
+def results(out: Path) -> list[dict]:
+    # Paths name the study directory and wall times vary; everything else must match.
+    return [
+        {k: v for k, v in row.items() if k != "eval_file"}
+        for row in comparable(read_jsonl(out / RESULTS_JSONL))
+    ]
+
+
+def test_a_study_killed_with_sigkill_resumes_to_the_same_registry(tmp_path, dataset):
+    spec = write_spec(tmp_path / "spec.yaml", dataset)
+    whole = run_study(spec, tmp_path / "whole", workers=1)
+    assert whole.exit_code == 0 and whole.rows == 3
+    assert (tmp_path / "whole" / "results.csv").is_file()
+    assert (tmp_path / "whole" / "report" / "table1.md").is_file()
+
+    killed = tmp_path / "killed"
+    command = [sys.executable, "-m", "fusiondrive.cli", "study", "run", str(spec), "--out", str(killed)]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first_train = killed / JOBS_DIR / "train.bc-safe-seed0.json"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:
+        with contextlib.suppress(OSError, json.JSONDecodeError):
+            if json.loads(first_train.read_text())["status"] == "done":
+                break
+        time.sleep(0.2)
+    assert process.poll() is None, "the study ended before it could be killed"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert not (killed / RESULTS_JSONL).exists()  # killed midway: some jobs had not run
+    unfinished = [s for s in states(killed).values() if s["status"] != "done"]
+    finished = {k for k, s in states(killed).items() if s["status"] == "done"}
+
+    resumed = run_study(spec, killed, workers=1)
+    assert resumed.exit_code == 0
+    assert results(killed) == results(tmp_path / "whole")
+    after = states(killed)
+    # Nothing that had finished ran again (same start time, first attempt).
+    for job_id in finished:
+        assert after[job_id]["attempt"] == 1, job_id
+    assert len(after) == 8 and (unfinished or len(finished) < 8)
+
+    # Rerunning a finished study redoes nothing.
+    before = states(killed)
+    again = run_study(spec, killed, workers=1)
+    assert again.exit_code == 0 and states(killed) == before
+    assert "8 done" in study_status(killed)
+
+
+def test_a_changed_config_reruns_only_the_jobs_that_depend_on_it(tmp_path, dataset):
+    out = tmp_path / "study"
+    run_study(write_spec(tmp_path / "a.yaml", dataset, curves={"checkpoints": 0}), out, workers=1)
+    before = states(out)
+    rows_before = {r["method"]: r for r in read_jsonl(out / RESULTS_JSONL)}
+
+    train = {"preset": "quick", "steps": 6, "overrides": {"batch_size": 8}, "methods": {"gsa": {"steps": 8}}}
+    spec = write_spec(tmp_path / "b.yaml", dataset, curves={"checkpoints": 0}, train=train)
+    assert run_study(spec, out, workers=1).exit_code == 0
+    after = states(out)
+    rerun = {job_id for job_id in after if after[job_id] != before[job_id]}
+    assert rerun == {"train.gsa-seed0", "evaluate.gsa-seed0.policy-mismatch"}
+    rows_after = {r["method"]: r for r in read_jsonl(out / RESULTS_JSONL)}
+    assert rows_after["gsa"]["config_hash"] != rows_before["gsa"]["config_hash"]
+    assert rows_after["gsa"]["steps"] == 8
+    assert comparable([rows_after["bc-safe"]]) == comparable([rows_before["bc-safe"]])
+
+
+def test_a_failing_job_does_not_stop_the_others(tmp_path, dataset):
+    out = tmp_path / "study"
+    (out / "runs").mkdir(parents=True)
+    (out / "runs" / "gsa-seed0").write_text("a file where the run directory goes")  # training fails
+    spec = write_spec(tmp_path / "spec.yaml", dataset, curves={"checkpoints": 0})
+    result = run_study(spec, out, workers=2)
+    assert result.exit_code == 1
+    assert result.failed == ["train.gsa-seed0"]
+    assert result.blocked == ["evaluate.gsa-seed0.policy-mismatch"]
+    assert {r["method"] for r in read_jsonl(out / RESULTS_JSONL)} == {"bc-safe", "expert:normal"}
+    status = study_status(out)
+    failed_line = next(line for line in status.splitlines() if line.startswith("train.gsa-seed0"))
+    assert " failed " in failed_line and "NotADirectoryError" in failed_line
+    assert "blocked" in next(line for line in status.splitlines() if line.startswith("evaluate.gsa"))
+
+    (out / "runs" / "gsa-seed0").unlink()  # fix the cause; the rerun runs only what is missing
+    done = states(out)["train.bc-safe-seed0"]
+    fixed = run_study(spec, out, workers=2)
+    assert fixed.exit_code == 0 and fixed.rows == 3
+    assert states(out)["train.bc-safe-seed0"] == done
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.ray
+def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset):
+    pytest.importorskip("ray")
+    ray_bin = Path(sys.executable).with_name("ray")
+    if not ray_bin.exists():
+        pytest.skip("the ray command is not installed next to this Python")
+    port = _free_port()
+    temp_dir = tempfile.mkdtemp(prefix="/tmp/rt")  # short: Ray's socket paths have a length limit
+    head = subprocess.Popen(
+        [str(ray_bin), "start", "--head", "--port", str(port), "--node-ip-address", "127.0.0.1",
+         "--num-cpus", "2", "--object-store-memory", "100000000", "--include-dashboard", "false",
+         "--temp-dir", temp_dir, "--block"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+                break
+            assert head.poll() is None, "ray start --head exited"
+            time.sleep(0.5)
+        time.sleep(3)  # the GCS accepts connections before the raylet has registered
+        spec = write_spec(tmp_path / "spec.yaml", dataset, curves={"checkpoints": 0})
+        local = run_study(spec, tmp_path / "local", workers=1)
+        assert local.exit_code == 0
+        on_ray = run_study(spec, tmp_path / "ray", workers=2, backend="ray", address=f"127.0.0.1:{port}")
+        assert on_ray.exit_code == 0 and on_ray.rows == 3
+        assert results(tmp_path / "ray") == results(tmp_path / "local")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(head.pid, signal.SIGKILL)
+            head.wait(timeout=10)
