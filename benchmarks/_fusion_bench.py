@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import torch
 
-from fusiondrive.algos.base import DataSpec
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
+from fusiondrive.spec import DataSpec
 
 STATE_DIM = 19  # any width works; this is about the size of the ego/navigation vector
 SHAPES = {"state": (STATE_DIM,), "lidar": (240,), "bev": (84, 84, 5)}

@@ -20,10 +20,11 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
-from fusiondrive.algos.base import DataSpec
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
-from fusiondrive.algos.trainer import build_sampler, flatten_batch, timesteps_per_update
+from fusiondrive.algos.trainer import build_sampler, timesteps_per_update
+from fusiondrive.data.batch import flatten_batch
+from fusiondrive.spec import DataSpec
 
 ALGORITHMS = ("fusion", "bc-safe", "bcq-lag", "bear-lag", "cpq", "icil", "bnn", "gsa", "cdt")
 

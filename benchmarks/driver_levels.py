@@ -24,15 +24,14 @@ from fusiondrive.envs import (
     run_episode,
     sample_driver,
 )
-
-SAFE_COST_LIMIT = 1.0  # an episode is safe when its cost is strictly below the limit
+from fusiondrive.spec import COST_LIMIT
 
 
 def _row(name: str, episodes: list[dict]) -> str:
     def mean(key):
         return float(np.mean([float(e[key]) for e in episodes]))
 
-    safe = np.mean([e["cost"] < SAFE_COST_LIMIT for e in episodes])
+    safe = np.mean([e["cost"] < COST_LIMIT for e in episodes])
     return (
         f"{name:<28}{len(episodes):>4}{mean('success'):>9.2f}{mean('collision'):>8.2f}{mean('out_of_road'):>8.2f}"
         f"{mean('overspeed_fraction'):>10.2f}{mean('mean_speed_kph'):>8.1f}{mean('cost'):>9.2f}{safe:>7.2f}"
@@ -92,7 +91,7 @@ def main() -> None:
     print("\nmix of all levels per road: safe / unsafe episodes (cost < 1 is safe)")
     for road in roads:
         episodes = [e for level in DRIVER_LEVELS for e in results[(level, road)]]
-        safe = sum(e["cost"] < SAFE_COST_LIMIT for e in episodes)
+        safe = sum(e["cost"] < COST_LIMIT for e in episodes)
         print(f"  {road:<14} safe {safe:>3}  unsafe {len(episodes) - safe:>3}")
 
 

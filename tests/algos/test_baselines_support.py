@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from fusiondrive.algos.base import DataSpec
+from fusiondrive.spec import DataSpec
 
 STATE_DIM = 6
 LIDAR_DIM = 8

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fusiondrive.algos.base import DataSpec
 from fusiondrive.data.schema import SHARD_PATTERN
 from fusiondrive.data.storage import write_manifest, write_shard
 from fusiondrive.data.synthetic import SYNTHETIC_STATE_DIM, SyntheticSpec, synthetic_episode
+from fusiondrive.spec import DataSpec
 
 torch.set_num_threads(1)  # the CI box is shared; OpenMP threads thrash under contention
 

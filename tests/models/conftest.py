@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from fusiondrive.algos.base import DataSpec
+from fusiondrive.spec import DataSpec
 
 torch.set_num_threads(1)
 

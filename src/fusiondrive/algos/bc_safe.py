@@ -17,9 +17,8 @@ from typing import Any
 
 import torch
 
-from fusiondrive.algos.base import Algorithm, DataSpec
+from fusiondrive.algos.base import Algorithm
 from fusiondrive.algos.nets import (
-    DEFAULT_COST_LIMIT,
     DeterministicActor,
     FeedForwardPolicy,
     ObsEncoder,
@@ -32,8 +31,9 @@ from fusiondrive.algos.nets import (
 from fusiondrive.algos.registry import register
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
+from fusiondrive.spec import DataSpec
 
-__all__ = ["DEFAULT_COST_LIMIT", "BCSafe", "BCSafeConfig", "safe_episodes"]
+__all__ = ["BCSafe", "BCSafeConfig", "safe_episodes"]
 
 
 @dataclass

@@ -27,7 +27,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from fusiondrive.algos.base import Algorithm, DataSpec
+from fusiondrive.algos.base import Algorithm
 from fusiondrive.algos.nets import (
     VAE,
     FeedForwardPolicy,
@@ -45,6 +45,7 @@ from fusiondrive.algos.nets import (
 from fusiondrive.algos.registry import register
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
+from fusiondrive.spec import DataSpec
 
 
 @dataclass

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
+from fusiondrive.algos.base import AlgoConfig, Algorithm
 from fusiondrive.algos.registry import register
 from fusiondrive.errors import UserError
 from fusiondrive.models.encoders import LIDAR_ENCODERS, EncoderConfig, StateEncoder
@@ -47,6 +47,7 @@ from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.models.optim import adamw, clip_and_step, minimize, set_lr, warmup_lr
 from fusiondrive.models.transformer import CausalTransformer
 from fusiondrive.policy import Policy
+from fusiondrive.spec import DataSpec
 
 # atanh is infinite at |a| = 1 and expert data brakes fully; take the likelihood just inside.
 ACTION_LIKELIHOOD_LIMIT = 0.999

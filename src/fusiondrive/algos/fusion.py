@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import IMAGE_MODALITIES, AlgoConfig, Algorithm, DataSpec
+from fusiondrive.algos.base import AlgoConfig, Algorithm
 from fusiondrive.algos.registry import register
 from fusiondrive.errors import UserError
 from fusiondrive.models.distributions import gaussian_nll
@@ -36,6 +36,7 @@ from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.models.optim import adamw, clip_and_step, scheduled_lr, set_lr
 from fusiondrive.models.transformer import CausalTransformer, KVCache
 from fusiondrive.policy import Policy
+from fusiondrive.spec import IMAGE_MODALITIES, DataSpec
 
 # The tanh-Gaussian density explodes at |a| = 1 (atanh -> inf); expert data hits the limits often
 # (full brake), so the likelihood is taken at actions pulled this far inside.
@@ -489,7 +490,7 @@ class FusionAlgorithm(Algorithm):
     @torch.no_grad()
     def attention_maps(self, batch: dict[str, torch.Tensor]) -> list[np.ndarray]:
         """Per layer ``[B, heads, L, L]`` (rows = query token), ``L = H * tokens per step``."""
-        from fusiondrive.algos.trainer import flatten_batch, to_device
+        from fusiondrive.data.batch import flatten_batch, to_device
 
         self.model.eval()
         out = self.model(to_device(flatten_batch(batch), self.device), return_attention=True)

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import Algorithm, DataSpec
+from fusiondrive.algos.base import Algorithm
 from fusiondrive.algos.nets import (
     FeedForwardPolicy,
     ObsEncoder,
@@ -33,6 +33,7 @@ from fusiondrive.models.distributions import TanhGaussian, clamp_log_std
 from fusiondrive.models.mlp import mlp
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
+from fusiondrive.spec import DataSpec
 
 
 @dataclass

@@ -40,7 +40,7 @@ from typing import Any
 import torch
 from torch.func import functional_call
 
-from fusiondrive.algos.base import Algorithm, DataSpec
+from fusiondrive.algos.base import Algorithm
 from fusiondrive.algos.nets import (
     DeterministicActor,
     FeedForwardPolicy,
@@ -56,6 +56,7 @@ from fusiondrive.models.distributions import clamp_log_std, gaussian_log_prob
 from fusiondrive.models.mlp import mlp
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
+from fusiondrive.spec import DataSpec
 
 
 @dataclass

@@ -22,13 +22,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import IMAGE_MODALITIES, VECTOR_MODALITIES, AlgoConfig, DataSpec
+from fusiondrive.algos.base import AlgoConfig
 from fusiondrive.errors import UserError
 from fusiondrive.models.distributions import TanhGaussian, clamp_log_std
 from fusiondrive.models.encoders import BevEncoder, EncoderConfig
 from fusiondrive.models.mlp import mlp
 from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.policy import Policy
+from fusiondrive.spec import IMAGE_MODALITIES, VECTOR_MODALITIES, DataSpec, manifest_cost_limit
 
 BEV_CHANNELS = EncoderConfig().bev_channels  # the same CNN widths as FUSION's BEV encoder
 
@@ -58,11 +59,6 @@ def per_step_cost_threshold(cost_limit: float, horizon: int, gamma: float) -> fl
 
 # ---------------------------------------------------------------------------------------------
 # Observations
-
-
-def obs_from_batch(batch: dict[str, torch.Tensor], modalities: Sequence[str], prefix: str = "obs") -> dict:
-    """``{"obs/state": x, ...}`` -> ``{"state": x, ...}`` for the requested modalities."""
-    return {m: batch[f"{prefix}/{m}"] for m in modalities}
 
 
 class ObsEncoder(nn.Module):
@@ -383,9 +379,6 @@ def cost_threshold(spec: DataSpec, gamma: float) -> float:
 # ---------------------------------------------------------------------------------------------
 # Safe-episode selection shared by the safe imitation baselines (bc-safe, icil, bnn, gsa)
 
-DEFAULT_COST_LIMIT = 1.0  # the paper's kappa, used when the dataset manifest does not name one
-
-
 def safe_episodes(episode_costs: np.ndarray, episodes: np.ndarray, cost_limit: float) -> np.ndarray:
     """The subset of ``episodes`` whose episodic cost is strictly below ``cost_limit``.
 
@@ -417,5 +410,5 @@ class SafeEpisodeSelection:
             raise UserError(f"safe_episodes_only must be true or false, got {config.safe_episodes_only!r}")
         if not config.safe_episodes_only:
             return np.asarray(episodes, dtype=np.int64)
-        cost_limit = float((getattr(dataset, "manifest", None) or {}).get("cost_limit", DEFAULT_COST_LIMIT))
+        cost_limit = manifest_cost_limit(getattr(dataset, "manifest", None))
         return safe_episodes(dataset.episode_costs, episodes, cost_limit)

@@ -22,11 +22,12 @@ from typing import Any
 import torch
 
 from fusiondrive import fsio
-from fusiondrive.algos.base import Algorithm, DataSpec
+from fusiondrive.algos.base import Algorithm
 from fusiondrive.algos.presets import config_from_dict
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.errors import UserError
 from fusiondrive.policy import Policy
+from fusiondrive.spec import DataSpec
 
 log = logging.getLogger(__name__)
 

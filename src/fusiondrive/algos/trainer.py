@@ -32,11 +32,13 @@ from torch.utils.data import DataLoader, Sampler
 
 from fusiondrive import __version__, locks
 from fusiondrive.algos import runs
-from fusiondrive.algos.base import AlgoConfig, Algorithm, DataSpec
+from fusiondrive.algos.base import AlgoConfig, Algorithm
 from fusiondrive.algos.presets import build_config, config_from_dict, config_to_dict
 from fusiondrive.algos.registry import AlgoEntry, get_algorithm
+from fusiondrive.data.batch import flatten_batch, to_device
 from fusiondrive.data.info import verify_dataset
 from fusiondrive.errors import Interrupted, UserError
+from fusiondrive.spec import DataSpec, manifest_cost_limit
 
 VALIDATION_BATCHES = 4
 
@@ -76,22 +78,6 @@ class StepBatchSampler(Sampler[list[int]]):
 
     def __len__(self) -> int:
         return max(0, self.end_step - self.start_step)
-
-
-def flatten_batch(batch: dict[str, Any], prefix: str = "") -> dict[str, torch.Tensor]:
-    """``{"obs": {"state": t}}`` -> ``{"obs/state": t}``; flat keys pass through."""
-    out: dict[str, torch.Tensor] = {}
-    for key, value in batch.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(flatten_batch(value, f"{name}/"))
-        else:
-            out[name] = value
-    return out
-
-
-def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
 def open_dataset(data_dir: str | Path | Any) -> Any:
@@ -330,7 +316,8 @@ def _train(
         record["config"] = config_to_dict(config)
     else:
         config = build_config(entry, preset, overrides, steps)
-        spec = DataSpec.from_dataset(dataset, tuple(config.modalities), cost_limit=_cost_limit(dataset))
+        kappa = manifest_cost_limit(getattr(dataset, "manifest", None))
+        spec = DataSpec.from_dataset(dataset, tuple(config.modalities), cost_limit=kappa)
         if val_fraction > 0:
             from fusiondrive.data import split_episodes
 
@@ -443,12 +430,6 @@ def _train(
         bar.close()
         writer.close()
     return out_dir
-
-
-def _cost_limit(dataset: Any) -> float:
-    # The episodic cost limit kappa (paper: 1); a dataset may record another in its manifest.
-    manifest = getattr(dataset, "manifest", {}) or {}
-    return float(manifest.get("cost_limit", 1.0))
 
 
 @torch.no_grad()

@@ -27,6 +27,7 @@ from fusiondrive.data.sampler import OfflineDataset
 from fusiondrive.data.storage import atomic_path, open_shard, read_field
 from fusiondrive.errors import UserError
 from fusiondrive.fsio import WriteFailure, device_of, write_errors
+from fusiondrive.spec import IMAGE_MODALITIES
 
 FORMATS = ("dsrl", "minari")
 MINARI_EXTRA_HINT = "install the 'minari' extra: pip install 'fusiondrive[minari]'"
@@ -53,7 +54,7 @@ def _check_out(out: Path) -> None:
 def export_dsrl(dataset: OfflineDataset, out: Path) -> Path:
     out = Path(out)
     _check_out(out)
-    vectors = [m for m in dataset.modalities if m not in schema.IMAGE_MODALITIES]
+    vectors = [m for m in dataset.modalities if m not in IMAGE_MODALITIES]
     layout: dict[str, list[int]] = {}
     column = 0
     for m in vectors:
@@ -81,7 +82,7 @@ def export_dsrl(dataset: OfflineDataset, out: Path) -> Path:
             )
         for name in schema.STEP_FIELDS:
             h5.create_dataset(name, data=dataset.steps[name], compression=schema.VECTOR_COMPRESSION)
-        for image in (m for m in dataset.modalities if m in schema.IMAGE_MODALITIES):
+        for image in (m for m in dataset.modalities if m in IMAGE_MODALITIES):
             _export_images(dataset, h5, image)
     return out
 
@@ -125,7 +126,7 @@ def export_minari(dataset: OfflineDataset, out: Path, dataset_id: str = "fusiond
     _check_out(out)
     spaces = {}
     for m in dataset.modalities:
-        if m in schema.IMAGE_MODALITIES:
+        if m in IMAGE_MODALITIES:
             spaces[m] = gym.spaces.Box(0, 255, shape=dataset.obs_shapes[m], dtype=np.uint8)
         else:
             spaces[m] = gym.spaces.Box(-np.inf, np.inf, shape=dataset.obs_shapes[m], dtype=np.float32)

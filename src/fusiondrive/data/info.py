@@ -17,8 +17,8 @@ import numpy as np
 from fusiondrive.data import schema
 from fusiondrive.data.storage import file_sha256, fingerprint_of, open_shard, read_manifest
 from fusiondrive.errors import UserError
+from fusiondrive.spec import COST_LIMIT
 
-SAFE_COST_LIMIT = 1.0  # kappa; safe = episodic cost < kappa
 READ_BLOCK_ROWS = 2048  # validate big fields block by block to bound memory
 
 
@@ -201,7 +201,7 @@ def _group_stats(mask: np.ndarray, table: dict[str, np.ndarray]) -> dict[str, fl
         "collision_rate": float(table["collision"][mask].mean()) if count else 0.0,
         "out_of_road_rate": float(table["out_of_road"][mask].mean()) if count else 0.0,
         "overspeed_step_fraction": float(table["overspeed_steps"][mask].sum() / max(1, lengths.sum())),
-        "safe_fraction": float((table["costs"][mask] < SAFE_COST_LIMIT).mean()) if count else 0.0,
+        "safe_fraction": float((table["costs"][mask] < COST_LIMIT).mean()) if count else 0.0,
         "mean_length": float(lengths.mean()) if count else 0.0,
     }
 
@@ -223,7 +223,7 @@ def summarize(dataset: Any) -> dict[str, Any]:
         "shards": len(dataset.shard_files),
         "bytes": int(sum(e.get("bytes", 0) for e in dataset.manifest["shards"])),
         "scenario_seed_range": dataset.manifest.get("scenario_seed_range"),
-        "safe_definition": f"episodic cost < {SAFE_COST_LIMIT:g}",
+        "safe_definition": f"episodic cost < {COST_LIMIT:g}",
         "overall": _group_stats(everything, table),
         "by_road": {road: _group_stats(dataset.episode_roads == road, table) for road in roads},
         "by_level": {level: _group_stats(dataset.episode_levels == level, table) for level in levels},

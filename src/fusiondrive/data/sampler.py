@@ -23,6 +23,7 @@ from torch.utils.data import Dataset
 from fusiondrive.data import schema
 from fusiondrive.data.storage import open_shard, read_field, read_manifest, shard_metadata
 from fusiondrive.errors import UserError
+from fusiondrive.spec import IMAGE_MODALITIES
 
 # Open shard handles per process; past this many the least recently used one is closed. The paper
 # preset has 375 shards: all stay open, so random windows never pay for re-opening a file.
@@ -48,7 +49,7 @@ class OfflineDataset:
     # -- loading -------------------------------------------------------------------------
     def _load(self) -> None:
         steps: dict[str, list[np.ndarray]] = {name: [] for name in schema.STEP_FIELDS}
-        vectors = [m for m in self.modalities if m not in schema.IMAGE_MODALITIES]
+        vectors = [m for m in self.modalities if m not in IMAGE_MODALITIES]
         obs: dict[str, list[np.ndarray]] = {m: [] for m in vectors}
         finals: dict[str, list[np.ndarray]] = {m: [] for m in self.modalities}
         episodes: dict[str, list[np.ndarray]] = {name: [] for name in schema.EPISODE_FIELDS}
@@ -74,7 +75,7 @@ class OfflineDataset:
                     obs[m].append(read_field(h5, path, f"{schema.OBS_GROUP}/{m}"))
                 for m in self.modalities:
                     finals[m].append(read_field(h5, path, f"{schema.FINAL_OBS_GROUP}/{m}"))
-                for m in schema.IMAGE_MODALITIES:
+                for m in IMAGE_MODALITIES:
                     if m in self.modalities and h5[f"{schema.OBS_GROUP}/{m}"].shape[0] != num_steps:
                         raise UserError(
                             f"shard {name} is damaged (field {schema.OBS_GROUP}/{m}: wrong "

@@ -29,7 +29,6 @@ OBS_DTYPES: dict[str, np.dtype] = {
     "lidar": np.dtype(np.float32),
     "bev": np.dtype(np.uint8),
 }
-IMAGE_MODALITIES = ("bev",)  # read lazily from disk; everything else may be loaded into RAM
 
 
 @dataclass(frozen=True)
@@ -94,10 +93,3 @@ BEV_COMPRESSION_LEVEL = 1
 VECTOR_CHUNK_STEPS = 4096
 VECTOR_COMPRESSION = "lzf"
 
-
-def dataset_fields(modalities: tuple[str, ...]) -> list[str]:
-    """Every HDF5 path a shard with these modalities must hold."""
-    paths = [f"{OBS_GROUP}/{m}" for m in modalities] + [f"{FINAL_OBS_GROUP}/{m}" for m in modalities]
-    paths += list(STEP_FIELDS)
-    paths += [f"{EPISODES_GROUP}/{name}" for name in EPISODE_FIELDS]
-    return paths

@@ -22,6 +22,7 @@ from fusiondrive.errors import UserError
 
 # The one atomic-write implementation lives in fusiondrive.fsio; re-exported for this package.
 from fusiondrive.fsio import atomic_path, remove_stale_temp_files, write_json_atomic  # noqa: F401
+from fusiondrive.spec import IMAGE_MODALITIES
 
 
 @dataclass
@@ -80,9 +81,9 @@ def write_shard(path: Path, episodes: list[EpisodeRecord], metadata: dict[str, A
         for m in modalities:
             dtype = schema.OBS_DTYPES[m]
             stacked = np.concatenate([np.asarray(ep.observations[m], dtype=dtype) for ep in episodes])
-            _create(obs_group, m, stacked, image=m in schema.IMAGE_MODALITIES)
+            _create(obs_group, m, stacked, image=m in IMAGE_MODALITIES)
             finals = np.stack([np.asarray(ep.final_observation[m], dtype=dtype) for ep in episodes])
-            _create(final_group, m, finals, image=m in schema.IMAGE_MODALITIES)
+            _create(final_group, m, finals, image=m in IMAGE_MODALITIES)
         for name, spec in schema.STEP_FIELDS.items():
             stacked = np.concatenate([np.asarray(ep.steps[name], dtype=spec.dtype) for ep in episodes])
             _create(h5, name, stacked, image=False)

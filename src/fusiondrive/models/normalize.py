@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import IMAGE_MODALITIES, DataSpec
+from fusiondrive.spec import IMAGE_MODALITIES, DataSpec
 
 # Lidar beams and padding dims can be constant in the data; never divide by ~0.
 _MIN_STD = 1e-3

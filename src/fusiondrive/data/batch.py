@@ -1,0 +1,20 @@
+"""Sampler batches on their way to a model.
+
+A batch is what a ``DataLoader`` over ``SequenceSampler`` / ``TransitionSampler`` yields: a dict
+of tensors under flat string keys (``"obs/state"``, ``"next_obs/bev"``, ``"actions"``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+
+
+def flatten_batch(batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The batch as a plain dict (a collated batch's keys are already flat)."""
+    return dict(batch)
+
+
+def to_device(batch: Mapping[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}

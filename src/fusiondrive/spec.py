@@ -1,0 +1,114 @@
+"""The facts every layer shares, on the ground floor (imports nothing above ``errors``).
+
+- the observation modalities (which are vectors, which are images);
+- ``COST_LIMIT``: the episodic cost limit kappa a dataset manifest falls back to;
+- ``EVAL_SEED_START``: data scenario seeds stay below it, evaluation seeds start at it;
+- the run-directory layout (file and folder names; ``algos/runs.py`` reads and writes it);
+- ``DataSpec``: what an algorithm knows about its dataset to build its networks.
+
+This module needs only numpy, so the evaluator and the report can read these facts without
+importing torch or h5py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fusiondrive.errors import UserError
+
+VECTOR_MODALITIES = ("state", "lidar")
+IMAGE_MODALITIES = ("bev",)  # uint8 images, read lazily from disk; vectors may be loaded into RAM
+
+# The paper's episodic cost limit kappa; a dataset manifest may record another as "cost_limit".
+COST_LIMIT = 1.0
+
+# Collected scenario seeds are seed * 100_000 + i, all below this; evaluation draws from here up.
+EVAL_SEED_START = 1_000_000
+
+# A run directory (docs/training.md):
+#   RUN/run.json               algo, config, seed, data spec, dataset fingerprint, env_config, seeds
+#   RUN/checkpoints/last.pt    latest checkpoint (resume point), written atomically
+#   RUN/checkpoints/final.pt   the weights at the last step (what evaluation loads)
+#   RUN/metrics.jsonl          one JSON object per logged step
+#   RUN/tb/                    TensorBoard events
+RUN_FILE = "run.json"
+CHECKPOINT_DIR = "checkpoints"
+LAST_CHECKPOINT = "last.pt"
+FINAL_CHECKPOINT = "final.pt"
+METRICS_FILE = "metrics.jsonl"
+TB_DIR = "tb"
+
+
+def manifest_cost_limit(manifest: dict[str, Any] | None) -> float:
+    """The kappa a dataset manifest records, ``COST_LIMIT`` when it records none."""
+    return float((manifest or {}).get("cost_limit", COST_LIMIT))
+
+
+@dataclass
+class DataSpec:
+    """What an algorithm needs to know about its dataset to build its networks."""
+
+    modalities: tuple[str, ...]
+    obs_shapes: dict[str, tuple[int, ...]]
+    # Per vector modality (mean, std) from the training data: observation normalization.
+    obs_mean: dict[str, np.ndarray] = field(default_factory=dict)
+    obs_std: dict[str, np.ndarray] = field(default_factory=dict)
+    action_dim: int = 2
+    horizon: int = 1000  # the env's episode step limit
+    max_episode_return: float = 1.0
+    max_episode_cost: float = 1.0
+    cost_limit: float = COST_LIMIT  # kappa, episodic
+    # Per road, every episode's [cost, return]: conditioned policies pick feasible targets from it.
+    episode_outcomes: dict[str, list[list[float]]] = field(default_factory=dict)
+
+    @classmethod
+    def from_dataset(
+        cls, dataset: Any, modalities: tuple[str, ...], cost_limit: float = COST_LIMIT
+    ) -> DataSpec:
+        missing = [m for m in modalities if m not in dataset.modalities]
+        if missing:
+            raise UserError(
+                f"the config needs modalities {missing} but the dataset has only {list(dataset.modalities)}; "
+                "collect with them (e.g. drop --no-bev) or switch them off in the config"
+            )
+        stats = dataset.obs_stats()
+        vec = [m for m in modalities if m in VECTOR_MODALITIES]
+        return cls(
+            modalities=tuple(modalities),
+            obs_shapes={m: tuple(dataset.obs_shapes[m]) for m in modalities},
+            obs_mean={m: np.asarray(stats[m][0], dtype=np.float32) for m in vec},
+            obs_std={m: np.asarray(stats[m][1], dtype=np.float32) for m in vec},
+            horizon=int(dataset.env_config.horizon),
+            max_episode_return=float(np.max(dataset.episode_returns)),
+            max_episode_cost=float(np.max(dataset.episode_costs)),
+            cost_limit=cost_limit,
+            episode_outcomes=_episode_outcomes(dataset),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["obs_mean"] = {k: v.tolist() for k, v in self.obs_mean.items()}
+        out["obs_std"] = {k: v.tolist() for k, v in self.obs_std.items()}
+        out["obs_shapes"] = {k: list(v) for k, v in self.obs_shapes.items()}
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DataSpec:
+        data = dict(data)
+        data["modalities"] = tuple(data["modalities"])
+        data["obs_shapes"] = {k: tuple(v) for k, v in data["obs_shapes"].items()}
+        data["obs_mean"] = {k: np.asarray(v, dtype=np.float32) for k, v in data["obs_mean"].items()}
+        data["obs_std"] = {k: np.asarray(v, dtype=np.float32) for k, v in data["obs_std"].items()}
+        return cls(**data)
+
+
+def _episode_outcomes(dataset: Any) -> dict[str, list[list[float]]]:
+    table: dict[str, list[list[float]]] = {}
+    roads = [r.decode() if isinstance(r, bytes) else str(r) for r in dataset.episode_roads]
+    for road, cost, ret in zip(roads, dataset.episode_costs, dataset.episode_returns, strict=True):
+        table.setdefault(road, []).append([round(float(cost), 4), round(float(ret), 4)])
+    return table
