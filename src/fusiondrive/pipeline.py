@@ -50,10 +50,17 @@ from fusiondrive.eval.registry import (
     write_jsonl,
     write_registry,
 )
+from fusiondrive.spec import (
+    CHECKPOINT_DIR,
+    EVAL_SEED_START,
+    FINAL_CHECKPOINT,
+    LAST_CHECKPOINT,
+    RUN_FILE,
+)
 
 SPEC_DIR = Path(__file__).resolve().parent / "configs" / "study"
 BUILTIN_SPECS = ("smoke", "quick", "standard", "paper")
-TEST_SEED_START = 1_000_000  # = fusiondrive.data.collect.EVAL_SEED_START: above every data seed
+TEST_SEED_START = EVAL_SEED_START  # above every data seed
 VALIDATION_SEED_START = 2_000_000  # checkpoint curves: their own range, never the test seeds
 DEFAULT_EXPERTS = ("expert:cautious", "expert:normal")
 JOBS_DIR = "jobs"
@@ -708,7 +715,7 @@ def _output_exists(job: Job, state: dict[str, Any]) -> bool:
     if job.kind in ("collect", "dataset"):
         return (Path(job.params["path"]) / "manifest.json").is_file()
     if job.kind == "train":
-        return (Path(job.params["run_dir"]) / "checkpoints" / "final.pt").is_file()
+        return (Path(job.params["run_dir"]) / CHECKPOINT_DIR / FINAL_CHECKPOINT).is_file()
     return Path(output.get("eval_file", job.params["out"])).is_file()
 
 
@@ -889,15 +896,17 @@ def _run_train(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]
 
     p = job.params
     run = Path(p["run_dir"])
-    ckpt = run / "checkpoints"
+    ckpt = run / CHECKPOINT_DIR
     data_dir = job_dep_path(job)
-    if run.exists() and (not resume or not (run / "run.json").is_file() or not (ckpt / "last.pt").is_file()):
+    if run.exists() and (
+        not resume or not (run / RUN_FILE).is_file() or not (ckpt / LAST_CHECKPOINT).is_file()
+    ):
         shutil.rmtree(run)  # inputs changed, or killed before the first checkpoint: start over
     snapshots = {}
     for step in p["checkpoints"]:
         snapshot = ckpt / f"step{step}.pt"
         if not snapshot.is_file():
-            has_run = (run / "run.json").is_file()
+            has_run = (run / RUN_FILE).is_file()
             train(
                 p["method"],
                 data_dir,
@@ -912,9 +921,13 @@ def _run_train(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]
                 threads=worker["threads"],
             )
             # Each segment ends on the weights an uninterrupted run has at that step (resume-exact).
-            _copy_atomic(ckpt / "final.pt", snapshot)
+            _copy_atomic(ckpt / FINAL_CHECKPOINT, snapshot)
         snapshots[str(step)] = _sha256(snapshot)
-    return {"run_dir": str(run), "checkpoint_fingerprint": _sha256(ckpt / "final.pt"), "snapshots": snapshots}
+    return {
+        "run_dir": str(run),
+        "checkpoint_fingerprint": _sha256(ckpt / FINAL_CHECKPOINT),
+        "snapshots": snapshots,
+    }
 
 
 def job_dep_path(job: Job) -> str:
@@ -993,14 +1006,14 @@ def _run_curve(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]
     view = Path(p["view_dir"])
     if view.exists():
         shutil.rmtree(view)
-    (view / "checkpoints").mkdir(parents=True)
+    (view / CHECKPOINT_DIR).mkdir(parents=True)
     # A run directory whose final weights are this checkpoint: evaluate loads it like any run.
-    shutil.copyfile(Path(p["run_dir"]) / "run.json", view / "run.json")
-    snapshot = Path(p["run_dir"]) / "checkpoints" / f"step{p['step']}.pt"
+    shutil.copyfile(Path(p["run_dir"]) / RUN_FILE, view / RUN_FILE)
+    snapshot = Path(p["run_dir"]) / CHECKPOINT_DIR / f"step{p['step']}.pt"
     try:
-        os.link(snapshot, view / "checkpoints" / "final.pt")
+        os.link(snapshot, view / CHECKPOINT_DIR / FINAL_CHECKPOINT)
     except OSError:
-        shutil.copyfile(snapshot, view / "checkpoints" / "final.pt")
+        shutil.copyfile(snapshot, view / CHECKPOINT_DIR / FINAL_CHECKPOINT)
     evaluate(
         str(view),
         "policy-mismatch",
@@ -1468,7 +1481,7 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     from fusiondrive.algos.trainer import train
     from fusiondrive.data import OfflineDataset
     from fusiondrive.data.collect import build_spec, collect
-    from fusiondrive.eval.evaluate import DEFAULT_START_SEED, evaluate
+    from fusiondrive.eval.evaluate import evaluate
     from fusiondrive.eval.report import build_report
     from fusiondrive.executor import ExecutorConfig
 
@@ -1489,11 +1502,11 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     _done("collect", started, " (already complete)" if result.units_run == 0 else "")
 
     started = _stage(f"train {DEMO_ALGORITHM} ({config.train_preset} preset) -> {paths.run}")
-    final = paths.run / "checkpoints" / "final.pt"
+    final = paths.run / CHECKPOINT_DIR / FINAL_CHECKPOINT
     if final.is_file():
         _done("train", started, " (already trained)")
     else:
-        resume = (paths.run / "checkpoints" / "last.pt").is_file()
+        resume = (paths.run / CHECKPOINT_DIR / LAST_CHECKPOINT).is_file()
         train(
             DEMO_ALGORITHM,
             paths.data,
@@ -1510,7 +1523,7 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     dataset = OfflineDataset(paths.data)
     roads = config.eval_roads or tuple(dataset.env_config.roads)
     episodes = config.episodes_per_road * len(roads)
-    start_seed = DEFAULT_START_SEED  # above every collected seed; the same for every evaluation
+    start_seed = EVAL_SEED_START  # above every collected seed; the same for every evaluation
     evaluations = [
         (str(paths.run), "policy-mismatch", paths.evals / "fusion_policy-mismatch.json", True),
         (str(paths.run), "dynamics-mismatch", paths.evals / "fusion_dynamics-mismatch.json", False),

@@ -166,7 +166,8 @@ def test_output_schema_and_atomic_write(tmp_path):
             ep["cost_collision"] + ep["cost_out_of_road"] + ep["cost_overspeed"]
         )
     assert set(data["aggregates"]["per_road"]) == set(DATASET_ROADS)
-    assert data["throughput"]["policy_ms_per_step"] >= 0.0
+    # the policy was timed: a positive time per step, and the fake policy is far below a second
+    assert 0.0 < data["throughput"]["policy_ms_per_step"] < 1000.0
     assert result["aggregates"] == json.loads(out.read_text())["aggregates"]
 
 
@@ -243,10 +244,3 @@ def test_record_frames_without_bev_in_the_dataset_hides_the_bev_from_the_policy(
     assert "bev" in result["config"]["env_config"]["modalities"]
     with np.load(tmp_path / result["config"]["frames_file"]) as frames:
         assert frames["curve/bev"].ndim == 4
-
-
-def test_default_start_seed_is_above_every_collected_seed():
-    from fusiondrive.data.collect import EVAL_SEED_START
-    from fusiondrive.eval.evaluate import DEFAULT_START_SEED
-
-    assert DEFAULT_START_SEED == EVAL_SEED_START

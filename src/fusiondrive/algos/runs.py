@@ -1,12 +1,8 @@
 """Run directories: ``run.json``, checkpoints, and loading a trained algorithm or its policy.
 
-Layout (docs/training.md)::
-
-    RUN/run.json               algo, config, seed, data spec, dataset fingerprint, env_config, scenario_seeds
-    RUN/checkpoints/last.pt    latest checkpoint (resume point), written atomically
-    RUN/checkpoints/final.pt   the weights at the last step (what evaluation loads)
-    RUN/metrics.jsonl          one JSON object per logged step
-    RUN/tb/                    TensorBoard events
+The layout's names (``RUN_FILE``, ``CHECKPOINT_DIR``, ``LAST_CHECKPOINT``, ``FINAL_CHECKPOINT``,
+``METRICS_FILE``, ``TB_DIR``; docs/training.md) live in ``fusiondrive.spec`` so that evaluation
+and the report can read them without importing torch; this module reads and writes them.
 """
 
 from __future__ import annotations
@@ -27,19 +23,19 @@ from fusiondrive.algos.presets import config_from_dict
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.errors import UserError
 from fusiondrive.policy import Policy
-from fusiondrive.spec import DataSpec
+from fusiondrive.spec import (
+    CHECKPOINT_DIR,
+    FINAL_CHECKPOINT,
+    LAST_CHECKPOINT,
+    RUN_FILE,
+    DataSpec,
+)
 
 log = logging.getLogger(__name__)
 
 RUN_SCHEMA_VERSION = 1
 CHECKPOINT_SCHEMA_VERSION = 2  # 2: the file carries a sha256 trailer that loading verifies
 LEGACY_CHECKPOINT_VERSION = 1  # written before checksums: still read, with a warning
-RUN_FILE = "run.json"
-CHECKPOINT_DIR = "checkpoints"
-LAST_CHECKPOINT = "last.pt"
-FINAL_CHECKPOINT = "final.pt"
-METRICS_FILE = "metrics.jsonl"
-TB_DIR = "tb"
 
 
 @dataclass
@@ -165,7 +161,10 @@ def read_run_info(run_dir: str | Path) -> RunInfo:
     path = run_dir / RUN_FILE
     if not path.is_file():
         raise UserError(f"{run_dir} is not a run directory (no {RUN_FILE}); pass the --out of a train run")
-    data = json.loads(path.read_text())
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise UserError(f"cannot read {path}: {err}; is the run complete?") from err
     if data.get("schema_version") != RUN_SCHEMA_VERSION:
         raise UserError(
             f"{path} has schema version {data.get('schema_version')!r}, expected {RUN_SCHEMA_VERSION}; "

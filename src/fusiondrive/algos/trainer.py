@@ -38,7 +38,16 @@ from fusiondrive.algos.registry import AlgoEntry, get_algorithm
 from fusiondrive.data.batch import flatten_batch, to_device
 from fusiondrive.data.info import verify_dataset
 from fusiondrive.errors import Interrupted, UserError
-from fusiondrive.spec import DataSpec, manifest_cost_limit
+from fusiondrive.spec import (
+    CHECKPOINT_DIR,
+    FINAL_CHECKPOINT,
+    LAST_CHECKPOINT,
+    METRICS_FILE,
+    RUN_FILE,
+    TB_DIR,
+    DataSpec,
+    manifest_cost_limit,
+)
 
 VALIDATION_BATCHES = 4
 
@@ -143,15 +152,15 @@ def _check_finite(metrics: dict[str, float], step: int, run_dir: Path) -> None:
         if not math.isfinite(value):
             raise UserError(
                 f"loss term {term!r} became {value} at step {step}; stopped, the last good checkpoint is "
-                f"{run_dir / runs.CHECKPOINT_DIR / runs.LAST_CHECKPOINT} (checkpoints are only written "
+                f"{run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT} (checkpoints are only written "
                 "with finite weights; lower the lr or check the data, then --resume)"
             )
 
 
 def _prepare_run_dir(out_dir: Path, resume: bool) -> None:
-    has_run = (out_dir / runs.RUN_FILE).is_file()
+    has_run = (out_dir / RUN_FILE).is_file()
     if resume and not has_run:
-        raise UserError(f"--resume given but {out_dir} holds no run ({runs.RUN_FILE} missing); drop --resume")
+        raise UserError(f"--resume given but {out_dir} holds no run ({RUN_FILE} missing); drop --resume")
     if not resume and has_run:
         raise UserError(
             f"{out_dir} already holds a run; pass --resume to continue it or choose another --out"
@@ -235,7 +244,7 @@ def train(*args: Any, **kwargs: Any) -> Path:
     out_dir = Path(a["out_dir"])
     with locks.hold(out_dir, "train"):
         existed = out_dir.exists()
-        last = out_dir / runs.CHECKPOINT_DIR / runs.LAST_CHECKPOINT
+        last = out_dir / CHECKPOINT_DIR / LAST_CHECKPOINT
         try:
             return _train(*bound.args, **bound.kwargs)
         except BaseException as err:
@@ -312,7 +321,7 @@ def _train(
         seed, preset, spec = info.seed, info.preset, info.data_spec
         val_eps = np.asarray(info.validation_episodes, dtype=np.int64)
         train_eps = np.setdiff1d(np.arange(dataset.num_episodes), val_eps) if len(val_eps) else None
-        record = json.loads((out_dir / runs.RUN_FILE).read_text())
+        record = json.loads((out_dir / RUN_FILE).read_text())
         record["config"] = config_to_dict(config)
     else:
         config = build_config(entry, preset, overrides, steps)
@@ -337,8 +346,8 @@ def _train(
 
     seed_everything(seed)
     algo = entry.cls(config, spec, torch_device)
-    ckpt_dir = out_dir / runs.CHECKPOINT_DIR
-    last_path = ckpt_dir / runs.LAST_CHECKPOINT
+    ckpt_dir = out_dir / CHECKPOINT_DIR
+    last_path = ckpt_dir / LAST_CHECKPOINT
     start = 0
     if resume:
         payload = runs.load_checkpoint(last_path, torch_device)
@@ -351,7 +360,7 @@ def _train(
             raise UserError(f"the run is already at step {start} > --steps {config.steps}; raise --steps")
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    runs.write_json_atomic(out_dir / runs.RUN_FILE, record)
+    runs.write_json_atomic(out_dir / RUN_FILE, record)
 
     def checkpoint(step: int, path: Path) -> None:
         runs.save_checkpoint(
@@ -371,7 +380,7 @@ def _train(
 
     if not resume:
         checkpoint(0, last_path)
-    metrics_path = out_dir / runs.METRICS_FILE
+    metrics_path = out_dir / METRICS_FILE
     _truncate_metrics(metrics_path, start)
 
     episode_weights = entry.cls.sample_weights(dataset, config, train_set.episodes)
@@ -394,7 +403,7 @@ def _train(
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    writer = SummaryWriter(str(out_dir / runs.TB_DIR), purge_step=start + 1 if resume else None)
+    writer = SummaryWriter(str(out_dir / TB_DIR), purge_step=start + 1 if resume else None)
     per_update = timesteps_per_update(entry.cls, config)
     sums: dict[str, float] = {}
     count, window_start = 0, time.perf_counter()
@@ -425,7 +434,7 @@ def _train(
                     checkpoint(done, last_path)
                 bar.update(1)
         checkpoint(config.steps, last_path)
-        checkpoint(config.steps, ckpt_dir / runs.FINAL_CHECKPOINT)
+        checkpoint(config.steps, ckpt_dir / FINAL_CHECKPOINT)
     finally:
         bar.close()
         writer.close()

@@ -41,6 +41,7 @@ from fusiondrive.data.storage import (
 from fusiondrive.errors import Interrupted, UserError
 from fusiondrive.executor import ExecutorConfig, run_tasks
 from fusiondrive.fsio import write_errors
+from fusiondrive.spec import EVAL_SEED_START
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +51,6 @@ PRESETS = ("smoke", "quick", "paper")
 SEED_BLOCK = 100_000
 MAX_COLLECTION_SEED = 9
 MAX_EPISODES = SEED_BLOCK
-EVAL_SEED_START = 1_000_000
 
 
 @dataclass(frozen=True)

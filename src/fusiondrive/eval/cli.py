@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from fusiondrive.eval.evaluate import DEFAULT_START_SEED
+from fusiondrive.spec import EVAL_SEED_START
 
 
 def register(app: typer.Typer) -> None:
@@ -29,7 +29,7 @@ def register(app: typer.Typer) -> None:
         ] = 60,
         start_seed: Annotated[
             int, typer.Option(help="First scenario seed; seeds start..start+N-1 must be new to the dataset.")
-        ] = DEFAULT_START_SEED,
+        ] = EVAL_SEED_START,
         roads: Annotated[
             str | None, typer.Option(help="Comma-separated roads (default: the dataset's).")
         ] = None,

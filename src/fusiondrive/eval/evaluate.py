@@ -42,16 +42,14 @@ from fusiondrive.eval.rollout import (
 from fusiondrive.executor import BACKENDS, ExecutorConfig
 from fusiondrive.fsio import WriteFailure, check_writable, describe, write_bytes_atomic
 from fusiondrive.policy import Policy
+from fusiondrive.spec import CHECKPOINT_DIR, FINAL_CHECKPOINT
 
 SCHEMA_VERSION = 1
 SCHEMA_NAME = "fusiondrive.evaluation"
 SETTINGS = ("policy-mismatch", "dynamics-mismatch")
 DYNAMICS_DENSITY_FACTOR = 1.5
-# Collected data keeps its scenario seeds below fusiondrive.data.collect.EVAL_SEED_START (a test
-# checks the two agree); evaluation seeds start there by default.
-DEFAULT_START_SEED = 1_000_000
 # load_policy(run_dir) loads the final weights; their hash identifies what was evaluated.
-EVALUATED_CHECKPOINT = Path("checkpoints") / "final.pt"
+EVALUATED_CHECKPOINT = Path(CHECKPOINT_DIR) / FINAL_CHECKPOINT
 
 
 @dataclass
@@ -101,19 +99,6 @@ def _dataset_contexts(data_dir: str) -> tuple[dict[str, Any], set[int], str]:
     return dataset.env_config.to_dict(), {int(s) for s in dataset.scenario_seeds}, str(dataset.fingerprint)
 
 
-def read_run_json(run_dir: Path) -> dict[str, Any]:
-    """``run.json`` of a run directory; UserError if absent or unreadable."""
-    path = run_dir / "run.json"
-    if not path.is_file():
-        raise UserError(
-            f"{str(run_dir)!r} is not a training run (no run.json); pass a run directory or expert:<level>"
-        )
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise UserError(f"cannot read {path}: {err}; is the run complete?") from err
-
-
 def resolve_target(target: str, data: str | None = None) -> TargetInfo:
     """A run directory or ``expert:<level>`` -> ``TargetInfo``; UserError on anything unusable."""
     level = parse_expert_target(target)
@@ -139,7 +124,6 @@ def resolve_target(target: str, data: str | None = None) -> TargetInfo:
         raise UserError(
             f"run directory {target!r} does not exist; pass a training run directory or expert:<level>"
         )
-    read_run_json(run_dir)
     # Load once here so a broken checkpoint is a one-line error before any worker starts.
     try:
         from fusiondrive.algos import load_policy

@@ -34,12 +34,11 @@ from fusiondrive.eval.tables import (
     to_latex,
     to_markdown,
 )
+from fusiondrive.spec import CHECKPOINT_DIR, FINAL_CHECKPOINT, METRICS_FILE, RUN_FILE
 
 log = logging.getLogger(__name__)
 
-RUN_FILE = "run.json"
 REPORT_MARKER = ".fusiondrive-report"  # marks a directory `report` wrote (and may replace)
-METRICS_FILE = "metrics.jsonl"
 # Attention: the paper's figure compares FUSION with FUSION w/o CEWM; other transformers follow.
 ATTENTION_ORDER = ("fusion", "fusion-no-cewm", "fusion-no-cbl", "fusion-short", "cdt", "dt")
 # Case study: the clip of the first of these methods that recorded frames.
@@ -127,7 +126,7 @@ def _attention(run_dirs: list[Path], windows: int) -> list[Any]:
     for run_dir in run_dirs:
         info = json.loads((run_dir / RUN_FILE).read_text())
         method = info.get("algo", "")
-        if method in by_method or not (run_dir / "checkpoints" / "final.pt").is_file():
+        if method in by_method or not (run_dir / CHECKPOINT_DIR / FINAL_CHECKPOINT).is_file():
             continue  # one run per method: the first seed given
         _progress(f"attention maps of {run_dir} ({windows} windows)")
         summary = run_attention(run_dir, windows)
