@@ -221,13 +221,13 @@ def test_default_targets_are_documented_values():
     policy = algo.policy()
     policy.reset(2, envs=[_Road("straight"), _Road("curve")])
     assert policy.default_cost_budget == 1.0  # kappa
-    # R0: the 0.8 quantile of the returns of that road's episodes within the budget C0 = kappa ...
-    assert policy.target_returns[0] == pytest.approx(np.quantile([10.0, 20.0, 30.0], 0.8))
+    # R0: the median (quantile 0.5) of the returns of that road's episodes within the budget C0 = kappa ...
+    assert policy.target_returns[0] == pytest.approx(np.quantile([10.0, 20.0, 30.0], 0.5))
     # ... and, where no episode is within it, of the cheapest tenth of that road's episodes.
     assert policy.target_returns[1] == pytest.approx(50.0)
     assert policy.rtg[0, 0].item() == pytest.approx(policy.target_returns[0] * algo.config.reward_scale)
     policy.reset(1, cost_budget=10.0, envs=[_Road("straight")])
-    assert policy.target_returns[0] == pytest.approx(np.quantile([10.0, 20.0, 30.0, 90.0], 0.8))
+    assert policy.target_returns[0] == pytest.approx(np.quantile([10.0, 20.0, 30.0, 90.0], 0.5))
     # The paper's rule: the dataset's best episode return, whatever the budget.
     paper = make_algo(target_return_quantile=None).policy()
     paper.reset(2)

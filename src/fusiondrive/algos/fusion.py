@@ -134,7 +134,7 @@ class FusionConfig(AlgoConfig):
     # R0 when target_return is None: this quantile of the returns of the data's episodes on the same
     # road whose cost is <= C0 (a feasible target on the reward/cost frontier). None: the dataset's
     # best episode return (paper).
-    target_return_quantile: float | None = 0.8
+    target_return_quantile: float | None = 0.5
 
     def __post_init__(self) -> None:
         checks = [
