@@ -22,9 +22,9 @@ os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
 
 def main() -> None:
-    from fusiondrive.data.collect import _init_worker, build_spec, collect, drive_episode, plan_episode
+    from fusiondrive.data.collect import build_spec, collect, drive_episode, plan_episode
     from fusiondrive.data.storage import write_shard
-    from fusiondrive.envs import DriverSpec, IDMDriver
+    from fusiondrive.envs import DriverSpec, IDMDriver, make_safe_drive_env
     from fusiondrive.executor import ExecutorConfig
 
     parser = argparse.ArgumentParser()
@@ -35,7 +35,7 @@ def main() -> None:
     spec = build_spec("quick", episodes=args.episodes, bev=not args.no_bev)
     spec = dataclasses.replace(spec, env_config={**spec.env_config, "horizon": args.horizon})
     plans = [plan_episode(spec, i) for i in range(args.episodes)]
-    env = _init_worker(spec.env_config)
+    env = make_safe_drive_env(spec.env_config)
     env.reset(seed=10**6, options={"road": "straight"})  # warm-up outside the timings
 
     # Interleave raw and collector runs per episode so machine load affects both alike.

@@ -18,18 +18,17 @@ import time
 
 import numpy as np
 
-from fusiondrive.envs import EnvConfig, SafeDriveEnv
+from fusiondrive.envs import EnvConfig, SafeDriveEnv, make_safe_drive_env
 from fusiondrive.eval.expert import make_expert_policy
-from fusiondrive.eval.rollout import EpisodeTask, make_safe_drive_env, run_episodes
+from fusiondrive.eval.rollout import EpisodeTask, run_episodes
 from fusiondrive.executor import ExecutorConfig
-
-SEED_START = 1_000_000
+from fusiondrive.spec import EVAL_SEED_START
 
 
 def raw_steps_per_second(config: EnvConfig, steps: int) -> float:
     env = SafeDriveEnv(config)
     try:
-        done, seed, count = True, SEED_START, 0
+        done, seed, count = True, EVAL_SEED_START, 0
         start = time.perf_counter()
         while count < steps:
             if done:
@@ -45,7 +44,7 @@ def raw_steps_per_second(config: EnvConfig, steps: int) -> float:
 
 def evaluation(config: EnvConfig, policy_factory, episodes: int, workers: int) -> dict[str, float]:
     tasks = [
-        EpisodeTask(SEED_START + i, config.roads[i % len(config.roads)], config.horizon)
+        EpisodeTask(EVAL_SEED_START + i, config.roads[i % len(config.roads)], config.horizon)
         for i in range(episodes)
     ]
     env_factory = functools.partial(make_safe_drive_env, config.to_dict())

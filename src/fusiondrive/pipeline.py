@@ -958,7 +958,7 @@ def _cached_env(env_config: dict[str, Any]) -> Any:
     (several seconds per job, most of a small evaluation). MetaDrive allows one engine per
     process: the old one is closed before another is built.
     """
-    from fusiondrive.eval.rollout import make_safe_drive_env
+    from fusiondrive.envs import make_safe_drive_env
 
     key = json.dumps(env_config, sort_keys=True)
     if _ENV_CACHE.get("key") != key:

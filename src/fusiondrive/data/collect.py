@@ -192,12 +192,6 @@ def build_spec(
 # worker side
 
 
-def _init_worker(env_config: dict[str, Any]) -> Any:
-    from fusiondrive.envs import EnvConfig, SafeDriveEnv
-
-    return SafeDriveEnv(EnvConfig.from_dict(env_config))
-
-
 @dataclass(frozen=True)
 class UnitTask:
     unit: int
@@ -391,6 +385,8 @@ def _collect_locked(
 ) -> CollectResult:
     from tqdm import tqdm
 
+    from fusiondrive.envs import make_safe_drive_env
+
     started = time.perf_counter()
     complete = _prepare_directory(out, spec)
     if complete is not None:
@@ -411,7 +407,7 @@ def _collect_locked(
     done_episodes = sum(len(spec.unit_episodes(u)) for u in done)
     steps_run = 0
     units_finished = len(done)
-    run = run_tasks(functools.partial(_init_worker, spec.env_config), _run_unit, tasks, executor)
+    run = run_tasks(functools.partial(make_safe_drive_env, spec.env_config), _run_unit, tasks, executor)
     try:
         with tqdm(
             total=spec.episodes,

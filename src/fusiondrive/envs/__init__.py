@@ -27,7 +27,7 @@ from fusiondrive.envs.drivers import (
     sample_driver,
 )
 from fusiondrive.envs.reward_cost import CostTerms, RewardTerms, compute_cost, compute_reward, mps_to_kph
-from fusiondrive.envs.safe_drive import BEV_SHAPE, LIDAR_BEAMS, STATE_DIM, SafeDriveEnv
+from fusiondrive.envs.safe_drive import BEV_SHAPE, LIDAR_BEAMS, STATE_DIM, SafeDriveEnv, make_safe_drive_env
 
 ENV_ID = "fusiondrive/SafeDrive-v0"
 
@@ -58,6 +58,7 @@ __all__ = [
     "compute_cost",
     "compute_reward",
     "ensure_offline_assets",
+    "make_safe_drive_env",
     "mps_to_kph",
     "require_render_assets",
     "road_blocks",

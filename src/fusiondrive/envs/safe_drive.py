@@ -479,3 +479,9 @@ class SafeDriveEnv(gym.Env):
         if not self._closed:
             self._md.close()
             self._closed = True
+
+
+def make_safe_drive_env(env_config: dict[str, Any]) -> SafeDriveEnv:
+    """A ``SafeDriveEnv`` from a plain env-config dict (``EnvConfig.to_dict()``; picklable, so
+    collection and evaluation workers build their simulator from it)."""
+    return SafeDriveEnv(EnvConfig.from_dict(env_config))

@@ -29,13 +29,13 @@ import numpy as np
 
 import fusiondrive
 from fusiondrive import locks
+from fusiondrive.envs import make_safe_drive_env
 from fusiondrive.errors import Interrupted, UserError
 from fusiondrive.eval.expert import EXPERT_PREFIX, make_expert_policy, parse_expert_target
 from fusiondrive.eval.metrics import SAFETY_METRICS, aggregate
 from fusiondrive.eval.rollout import (
     EpisodeTask,
     RolloutResult,
-    make_safe_drive_env,
     run_episodes,
     run_episodes_in_process,
 )

@@ -71,13 +71,6 @@ class RolloutResult:
         return sum(r.length for r in self.records)
 
 
-def make_safe_drive_env(env_config: dict[str, Any]) -> Any:
-    """Default env factory: a ``SafeDriveEnv`` from a plain env-config dict (picklable input)."""
-    from fusiondrive.envs import EnvConfig, SafeDriveEnv
-
-    return SafeDriveEnv(EnvConfig.from_dict(env_config))
-
-
 def init_worker(env_factory: Callable[[], Any], policy_factory: Callable[[], Policy]) -> WorkerState:
     """Executor ``init_fn`` (bind the factories with ``functools.partial``)."""
     state = WorkerState(env=env_factory(), policy=policy_factory())

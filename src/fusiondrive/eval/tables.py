@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from fusiondrive.eval.evaluate import SETTINGS
+from fusiondrive.eval.expert import EXPERT_PREFIX
 
 TABLE_METRICS = (
     ("reward", "Reward (↑)", "max"),
@@ -48,7 +49,6 @@ DISPLAY_NAMES = {
 # Column order of Table I (the paper's: IL baselines, safe RL baselines, FUSION last).
 TABLE_ONE_ORDER = ("bc-safe", "icil", "bnn", "gsa", "bear-lag", "bcq-lag", "cpq", "dt", "cdt", "fusion")
 TABLE_TWO_ORDER = ("fusion-short", "fusion-no-cewm", "fusion-no-cbl", "fusion")
-EXPERT_PREFIX = "expert:"
 
 
 def display_name(method: str) -> str:
