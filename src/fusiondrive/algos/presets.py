@@ -4,12 +4,16 @@ A config is built as: the config class's defaults, then the preset section of th
 YAML file (``<name>.yaml``, falling back to the file of the class's base name so an ablation
 shares its parent's presets), then the registry entry's overrides (the ablation switch), then
 the caller's overrides. No YAML file means the class defaults are both presets.
+
+A preset file may start with ``inherit: <other>``: it then holds only what differs, each of its
+sections laid over the same section of ``<other>.yaml`` (and ``<other>``'s further sections are
+its own too). Adding a baseline therefore takes one algorithm file and one preset YAML.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
+from importlib import resources
 from typing import Any
 
 import yaml
@@ -20,41 +24,56 @@ from fusiondrive.errors import UserError
 
 # Every algorithm has these two; a preset file may add its own (fusion.yaml adds "cpu").
 PRESETS = ("quick", "paper")
+INHERIT_KEY = "inherit"
 
 
-PRESET_DIR = Path(__file__).resolve().parent.parent / "configs" / "train"
+def _preset_file(stem: str, seen: tuple[str, ...] = ()) -> dict[str, dict[str, Any]] | None:
+    """``configs/train/<stem>.yaml`` as ``{preset: values}`` with its ``inherit`` resolved, or
+    None when the package ships no such file."""
+    path = resources.files("fusiondrive") / "configs" / "train" / f"{stem}.yaml"
+    if not path.is_file():
+        return None
+    data = yaml.safe_load(path.read_text()) or {}
+    where = f"configs/train/{stem}.yaml"
+    if not isinstance(data, dict):
+        raise ValueError(f"{where} must map each preset name to a mapping")
+    parent_stem = data.pop(INHERIT_KEY, None)
+    if not all(isinstance(v, dict | None) for v in data.values()):
+        raise ValueError(f"{where} must map each preset name to a mapping")
+    sections = {name: dict(values or {}) for name, values in data.items()}
+    if parent_stem is None:
+        return sections
+    if parent_stem in (stem, *seen):
+        raise ValueError(f"{where}: inherit: {parent_stem} makes a cycle ({' -> '.join((*seen, stem))})")
+    parent = _preset_file(str(parent_stem), (*seen, stem))
+    if parent is None:
+        raise ValueError(
+            f"{where}: inherit: {parent_stem}, but configs/train/{parent_stem}.yaml does not exist"
+        )
+    return {name: {**parent.get(name, {}), **sections.get(name, {})} for name in {**parent, **sections}}
 
 
-def _preset_file_text(stem: str) -> str | None:
-    path = PRESET_DIR / f"{stem}.yaml"
-    return path.read_text() if path.is_file() else None
-
-
-def preset_values(entry: AlgoEntry, preset: str) -> dict[str, Any]:
-    """The ``preset`` section for this entry (empty when no YAML file exists)."""
+def _entry_presets(entry: AlgoEntry) -> dict[str, dict[str, Any]] | None:
     for stem in dict.fromkeys((entry.name, entry.cls.name)):
-        text = _preset_file_text(stem)
-        if text is None:
-            continue
-        data = yaml.safe_load(text) or {}
-        if not isinstance(data, dict) or not all(isinstance(v, dict | None) for v in data.values()):
-            raise ValueError(f"configs/train/{stem}.yaml must map each preset name to a mapping")
-        known = list(dict.fromkeys([*PRESETS, *data]))
-        if preset not in known:
-            raise UserError(f"unknown preset {preset!r} for {entry.name}; choose one of {', '.join(known)}")
-        return dict(data.get(preset) or {})
-    if preset not in PRESETS:
-        raise UserError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    return {}
+        sections = _preset_file(stem)
+        if sections is not None:
+            return sections
+    return None
 
 
 def preset_names(entry: AlgoEntry) -> tuple[str, ...]:
     """Every preset this entry accepts: quick, paper and any its YAML adds."""
-    for stem in dict.fromkeys((entry.name, entry.cls.name)):
-        text = _preset_file_text(stem)
-        if text is not None:
-            return tuple(dict.fromkeys([*PRESETS, *(yaml.safe_load(text) or {})]))
-    return PRESETS
+    return tuple(dict.fromkeys([*PRESETS, *(_entry_presets(entry) or {})]))
+
+
+def preset_values(entry: AlgoEntry, preset: str) -> dict[str, Any]:
+    """The ``preset`` section for this entry (empty when no YAML file exists)."""
+    sections = _entry_presets(entry)
+    known = preset_names(entry)
+    if preset not in known:
+        which = f" for {entry.name}" if sections is not None else ""
+        raise UserError(f"unknown preset {preset!r}{which}; choose one of {', '.join(known)}")
+    return dict((sections or {}).get(preset, {}))
 
 
 def _coerce(field: dataclasses.Field, value: Any) -> Any:
@@ -103,7 +122,6 @@ def config_from_dict(config_cls: type[AlgoConfig], values: dict[str, Any], *, ba
         )
     current = dataclasses.asdict(base) if base is not None else {}
     current.update({k: _coerce(fields[k], v) for k, v in values.items()})
-    current = {k: _coerce(fields[k], v) for k, v in current.items()}
     return config_cls(**current)
 
 
