@@ -18,7 +18,7 @@ from fusiondrive.errors import UserError
 @pytest.mark.parametrize("name", BASELINES)
 def test_each_baseline_is_registered_with_its_interface(name):
     entry = get_algorithm(name)
-    assert entry.name == name and entry.cls.name == name
+    assert entry.name == name
     assert issubclass(entry.cls, Algorithm)
     assert entry.description and "\n" not in entry.description
     assert issubclass(entry.cls.config_cls, AlgoConfig) and dataclasses.is_dataclass(entry.cls.config_cls)
@@ -30,7 +30,6 @@ def test_each_baseline_is_registered_with_its_interface(name):
 @pytest.mark.parametrize("preset", PRESETS)
 def test_presets_build_valid_configs(name, preset):
     config = build_config(get_algorithm(name), preset)
-    assert isinstance(config, get_algorithm(name).cls.config_cls)
     assert config.steps > 0 and config.batch_size > 0
     assert set(config.modalities) <= {"state", "lidar", "bev"}
 

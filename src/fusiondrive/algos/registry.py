@@ -53,13 +53,10 @@ def register(name: str, *, description: str | None = None, overrides: dict[str, 
 
 
 def _load_all() -> None:
+    # Every listed module must import: a typo or a removed file is an error, never a silently
+    # missing algorithm.
     for module in ALGORITHM_MODULES:
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as err:
-            # Tolerate only the algorithm module itself being absent, never a missing dependency.
-            if err.name != module:
-                raise
+        importlib.import_module(module)
 
 
 def get_algorithm(name: str) -> AlgoEntry:
