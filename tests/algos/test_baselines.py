@@ -8,15 +8,15 @@ import io
 import numpy as np
 import pytest
 import torch
-from test_baselines_support import (
+
+from fusiondrive.policy import Policy
+from tests.algos.helpers_baselines import (
     BASELINES,
     FALLING_LOSSES,
     batch_for,
     imitation_data,
     make_algorithm,
 )
-
-from fusiondrive.policy import Policy
 
 torch.set_num_threads(1)
 

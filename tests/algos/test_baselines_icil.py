@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_baselines_support import ToyData, make_algorithm
+
+from tests.algos.helpers_baselines import ToyData, make_algorithm
 
 torch.set_num_threads(1)
 

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_baselines_support import BASELINES, TINY_CONFIGS
-from test_fusion_support import write_learnable_dataset
 
 from fusiondrive.algos.runs import load_algorithm, load_policy
 from fusiondrive.algos.trainer import train
+from tests.algos.helpers_baselines import BASELINES, TINY_CONFIGS
+from tests.algos.helpers_fusion import write_learnable_dataset
 
 torch.set_num_threads(1)
 

@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_baselines_support import SAFE_ACTION, batch_for, make_algorithm, one_step_constrained
 
 from fusiondrive.algos.bc_safe import safe_episodes
+from tests.algos.helpers_baselines import SAFE_ACTION, batch_for, make_algorithm, one_step_constrained
 
 torch.set_num_threads(1)
 

@@ -2,11 +2,11 @@
 
 import numpy as np
 import torch
-from test_fusion_support import TINY, make_batch, tiny_spec
 
 from fusiondrive.algos.dt import DecisionTransformer, DTConfig
 from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig
 from fusiondrive.algos.registry import get_algorithm
+from tests.algos.helpers_fusion import TINY, make_batch, tiny_spec
 
 
 def test_dt_is_registered_with_three_tokens_per_step_and_mse_only():

@@ -6,13 +6,13 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from test_fusion_support import TINY, make_batch, tiny_spec
 
 from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig, FusionPolicy
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.errors import UserError
 from fusiondrive.models.distributions import gaussian_nll
+from tests.algos.helpers_fusion import TINY, make_batch, tiny_spec
 
 
 def make_algo(modalities=("state", "lidar"), **overrides) -> FusionAlgorithm:

@@ -4,10 +4,10 @@ import json
 
 import numpy as np
 import pytest
-from test_fusion_support import TINY, expert_action, write_learnable_dataset
 
 from fusiondrive.algos import load_policy
 from fusiondrive.algos.trainer import train
+from tests.algos.helpers_fusion import TINY, expert_action, write_learnable_dataset
 
 
 @pytest.mark.parametrize("name", ["fusion", "dt"])
@@ -48,3 +48,13 @@ def test_loss_falls_and_policy_imitates(tmp_path, name):
         errors.append(np.mean((action - target) ** 2))
         baseline.append(np.mean(target**2))  # the error of always acting 0
     assert np.mean(errors) < 0.3 * np.mean(baseline)
+
+
+def test_learnable_dataset_actions_follow_the_expert(tmp_path):
+    from fusiondrive.data import OfflineDataset
+
+    dataset = OfflineDataset(write_learnable_dataset(tmp_path / "d", episodes=5))
+    assert dataset.num_episodes == 5
+    np.testing.assert_allclose(
+        dataset.steps["actions"], expert_action(dataset.observations["state"]), atol=1e-6
+    )

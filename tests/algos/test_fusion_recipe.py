@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 import torch
-from test_fusion_support import TINY, make_batch, tiny_spec
 
 from fusiondrive.algos.fusion import PAPER_SWITCHES, FusionAlgorithm, FusionConfig
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.algos.trainer import StepBatchSampler
+from tests.algos.helpers_fusion import TINY, make_batch, tiny_spec
 
 
 def make_algo(**overrides) -> FusionAlgorithm:

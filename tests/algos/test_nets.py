@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_baselines_support import imitation_data
 
 from fusiondrive.algos.bear_lag import mmd_laplacian
 from fusiondrive.algos.nets import (
@@ -18,6 +17,7 @@ from fusiondrive.algos.nets import (
     soft_update,
 )
 from fusiondrive.errors import UserError
+from tests.algos.helpers_baselines import imitation_data
 
 torch.set_num_threads(1)
 

@@ -6,13 +6,13 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
-from test_baselines_support import BASELINES
 
 from fusiondrive.algos.base import AlgoConfig, Algorithm
 from fusiondrive.algos.presets import PRESETS, build_config
 from fusiondrive.algos.registry import get_algorithm, list_algorithms
 from fusiondrive.cli import main
 from fusiondrive.errors import UserError
+from tests.algos.helpers_baselines import BASELINES
 
 
 @pytest.mark.parametrize("name", BASELINES)

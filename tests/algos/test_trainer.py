@@ -6,7 +6,6 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import torch
-from test_fusion_support import TINY, write_learnable_dataset
 
 from fusiondrive.algos import load_algorithm, load_policy, registry
 from fusiondrive.algos.base import AlgoConfig, Algorithm
@@ -15,6 +14,7 @@ from fusiondrive.algos.trainer import train
 from fusiondrive.cli import main
 from fusiondrive.errors import UserError
 from fusiondrive.policy import Policy
+from tests.algos.helpers_fusion import TINY, write_learnable_dataset
 
 # Dropout on, so resume exactness also covers the RNG state.
 SMALL = {**TINY, "context_length": 4, "batch_size": 6, "warmup_steps": 5, "dropout": 0.1}

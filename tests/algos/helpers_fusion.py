@@ -57,7 +57,7 @@ def write_learnable_dataset(
             "modalities": list(modalities),
         },
         collection={"preset": "test", "seed": seed, "episodes": episodes},
-        created_by="tests/algos/test_fusion_support.py",
+        created_by="tests/algos/helpers_fusion.py",
     )
     return directory
 
@@ -99,13 +99,3 @@ def make_batch(
     batch["dones"] = torch.zeros(size, horizon, dtype=torch.bool)
     batch["timeouts"] = torch.zeros(size, horizon, dtype=torch.bool)
     return batch
-
-
-def test_learnable_dataset_actions_follow_the_expert(tmp_path):
-    from fusiondrive.data import OfflineDataset
-
-    dataset = OfflineDataset(write_learnable_dataset(tmp_path / "d", episodes=5))
-    assert dataset.num_episodes == 5
-    np.testing.assert_allclose(
-        dataset.steps["actions"], expert_action(dataset.observations["state"]), atol=1e-6
-    )
