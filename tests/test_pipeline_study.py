@@ -56,12 +56,15 @@ def states(out: Path) -> dict[str, dict]:
     return {p.stem: json.loads(p.read_text()) for p in sorted((out / JOBS_DIR).glob("*.json"))}
 
 
+# Differ between two runs of one study: the file paths name the study directory, torch.save's
+# bytes (checkpoint_fingerprint is the file's sha256; weights_fingerprint, compared, is the
+# content's), and the git commit when someone commits in between. Wall times are dropped too.
+UNSTABLE = ("eval_file", "checkpoint_fingerprint", "git_commit")
+
+
 def results(out: Path) -> list[dict]:
-    # Paths name the study directory and wall times vary; everything else must match.
-    return [
-        {k: v for k, v in row.items() if k != "eval_file"}
-        for row in comparable(read_jsonl(out / RESULTS_JSONL))
-    ]
+    rows = comparable(read_jsonl(out / RESULTS_JSONL))
+    return [{k: v for k, v in row.items() if k not in UNSTABLE} for row in rows]
 
 
 def test_a_study_killed_with_sigkill_resumes_to_the_same_registry(tmp_path, dataset):
@@ -91,6 +94,7 @@ def test_a_study_killed_with_sigkill_resumes_to_the_same_registry(tmp_path, data
     resumed = run_study(spec, killed, workers=1)
     assert resumed.exit_code == 0
     assert results(killed) == results(tmp_path / "whole")
+    assert all(r["weights_fingerprint"].startswith("weights:") for r in results(killed) if r["steps"])
     after = states(killed)
     # Nothing that had finished ran again (same start time, first attempt).
     for job_id in finished:

@@ -64,6 +64,7 @@ TEST_SEED_START = EVAL_SEED_START  # above every data seed
 VALIDATION_SEED_START = 2_000_000  # checkpoint curves: their own range, never the test seeds
 DEFAULT_EXPERTS = ("expert:cautious", "expert:normal")
 JOBS_DIR = "jobs"
+LOCK_GRACE_S = 15.0  # how long a job lock of a just-killed study may take to be released
 STAGES = ("collect", "train", "evaluate")
 # Time estimate (--dry-run) on one core of the 2-core reference machine; rough by design.
 EST_COLLECT_STEPS_PER_S = {"bev": 20.0, "no_bev": 45.0}
@@ -813,6 +814,42 @@ def _sha256(path: Path) -> str:
     return "sha256:" + digest.hexdigest()
 
 
+def weights_fingerprint(path: Path) -> str:
+    """A hash of a checkpoint's content (step, config, every tensor of the model and optimizers).
+
+    ``torch.save`` bytes differ between two processes saving identical state, so the file's
+    sha256 would call a bit-identical retraining "changed"; this hash does not.
+    """
+    import numpy as np
+    import torch
+
+    from fusiondrive.algos.runs import load_checkpoint
+
+    payload = load_checkpoint(path, "cpu")
+    digest = hashlib.sha256()
+
+    def feed(value: Any, name: str) -> None:
+        if isinstance(value, dict):
+            for key in sorted(value, key=str):
+                feed(value[key], f"{name}/{key}")
+        elif isinstance(value, (list, tuple)):
+            for i, item in enumerate(value):
+                feed(item, f"{name}[{i}]")
+        elif isinstance(value, torch.Tensor):
+            tensor = value.detach().cpu().contiguous()
+            digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)}".encode())
+            digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+        elif isinstance(value, np.ndarray):
+            digest.update(
+                f"{name}:{value.dtype}:{value.shape}".encode() + np.ascontiguousarray(value).tobytes()
+            )
+        else:
+            digest.update(f"{name}={value!r}".encode())
+
+    feed({k: payload[k] for k in ("step", "config", "algo_state") if k in payload}, "")
+    return "weights:" + digest.hexdigest()
+
+
 def run_job(worker: dict[str, Any], task: dict[str, Any]) -> dict[str, Any]:
     """Executor ``task_fn``: run one job under its lock, record its state; never raises."""
     import fcntl
@@ -922,11 +959,12 @@ def _run_train(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]
             )
             # Each segment ends on the weights an uninterrupted run has at that step (resume-exact).
             _copy_atomic(ckpt / FINAL_CHECKPOINT, snapshot)
-        snapshots[str(step)] = _sha256(snapshot)
+        snapshots[str(step)] = weights_fingerprint(snapshot)
     return {
         "run_dir": str(run),
-        "checkpoint_fingerprint": _sha256(ckpt / FINAL_CHECKPOINT),
+        "checkpoint_fingerprint": weights_fingerprint(ckpt / FINAL_CHECKPOINT),
         "snapshots": snapshots,
+        "git_commit": _git_commit(),
     }
 
 
@@ -996,7 +1034,7 @@ def _run_evaluate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, A
         in_process=True,
         env_factory=_cached_env,
     )
-    return {"eval_file": p["out"]}
+    return {"eval_file": p["out"], "git_commit": _git_commit()}
 
 
 def _run_curve(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
@@ -1025,7 +1063,7 @@ def _run_curve(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]
         in_process=True,
         env_factory=_cached_env,
     )
-    return {"eval_file": p["out"]}
+    return {"eval_file": p["out"], "git_commit": _git_commit()}
 
 
 _RUNNERS = {
@@ -1236,6 +1274,14 @@ def _run_stage(
     from fusiondrive.executor import ExecutorConfig, WorkerCrashError, run_tasks
 
     statuses = job_statuses(out, jobs)
+    # A study killed a moment ago: its workers get their parent-death signal at once, but the
+    # kernel may release their job locks a little later. Give them that moment.
+    deadline = time.monotonic() + LOCK_GRACE_S
+    while time.monotonic() < deadline and any(
+        s.status == "running" and s.job.stage == stage for s in statuses.values()
+    ):
+        time.sleep(0.5)
+        statuses = job_statuses(out, jobs)
     tasks = []
     for job in jobs:
         if job.stage != stage:
@@ -1249,7 +1295,9 @@ def _run_stage(
         if status.status == "running":
             print(f"  skipped: {job.id} is running in another process", flush=True)
             continue
-        assert status.inputs is not None
+        if status.inputs is None:  # a dependency did not finish in this run
+            print(f"  skipped: {job.id} ({status.note})", flush=True)
+            continue
         tasks.append(
             {
                 "out": str(out),
@@ -1340,13 +1388,14 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
             )
             continue
         provenance: dict[str, Any] = {
-            "git_commit": commit,
+            "git_commit": status.state["output"].get("git_commit", commit),  # when it was evaluated
             "job": job.id,
             "eval_file": status.state["output"]["eval_file"],
             "recorded_at": status.state.get("finished"),
         }
         if dep_job.kind == "train":
             provenance.update(
+                weights_fingerprint=dep.state["output"]["checkpoint_fingerprint"],
                 config_hash=dep_job.params["config_hash"],
                 preset=dep_job.params["preset"],
                 steps=dep_job.params["steps"],
@@ -1357,6 +1406,7 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
             )
         else:
             provenance.update(
+                weights_fingerprint=None,
                 config_hash=None,
                 preset=None,
                 steps=None,
