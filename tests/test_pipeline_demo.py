@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from fusiondrive.eval.demo import DemoConfig, DemoPaths, run_demo
+from fusiondrive.pipeline import DemoConfig, DemoPaths, run_demo
 
 SMOKE_DEMO = DemoConfig(
     collect_preset="smoke",
@@ -23,6 +23,7 @@ SMOKE_DEMO = DemoConfig(
         "latent_dim": 16,
         "encoder_hidden": 16,
     },
+    baseline_steps=2,
     episodes_per_road=1,
     eval_roads=("straight",),
 )
@@ -35,6 +36,8 @@ def test_demo_runs_every_stage_then_reuses_them(tmp_path, capsys):
     paths = DemoPaths(tmp_path / "demo")
     evaluations = sorted(p.name for p in paths.evals.glob("*.json"))
     assert evaluations == [
+        "bc-safe_dynamics-mismatch.json",
+        "bc-safe_policy-mismatch.json",
         "expert_dynamics-mismatch.json",
         "expert_policy-mismatch.json",
         "fusion_dynamics-mismatch.json",
@@ -45,7 +48,10 @@ def test_demo_runs_every_stage_then_reuses_them(tmp_path, capsys):
 
     run_demo(tmp_path / "demo", workers=1, config=SMOKE_DEMO)
     printed = capsys.readouterr().out
-    assert "already complete" in printed and "already trained" in printed
-    assert printed.count("(already done)") == 4
+    assert "already complete" in printed and printed.count("already trained") == 2
+    assert printed.count("(already done)") == 6
+    # The verdict line compares FUSION with Safe-BC in both settings.
+    verdict = next(line for line in printed.splitlines() if line.startswith("FUSION vs bc-safe:"))
+    assert "policy-mismatch success" in verdict and "dynamics-mismatch success" in verdict
     assert json.loads((paths.evals / "fusion_policy-mismatch.json").read_text()) == first  # not re-run
     assert "the report is at" in printed

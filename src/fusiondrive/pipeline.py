@@ -1423,6 +1423,81 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
     return len(rows)
 
 
+def import_evaluations(inputs: list[str], out: str | Path, name: str | None = None) -> int:
+    """A registry from evaluations run by hand (``fusiondrive evaluate``), for ``report DIR``.
+
+    ``inputs`` are evaluation JSON files or directories holding them. Each becomes one registry
+    row with the evaluation's own provenance (its command, the run's preset, steps and config
+    from ``run.json``). ``out`` must be new or a previous import: nothing else is overwritten.
+    Returns the number of rows.
+    """
+    from fusiondrive.algos import runs
+    from fusiondrive.eval.evaluate import load_evaluation
+    from fusiondrive.eval.registry import registry_row
+
+    out = Path(out)
+    marker = out / STUDY_FILE
+    if out.exists() and any(out.iterdir()):
+        previous = json.loads(marker.read_text()) if marker.is_file() else {}
+        if previous.get("imported") is not True:
+            raise UserError(f"--out {out} exists and is not an imported registry; choose a new directory")
+    files: list[Path] = []
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            files.extend(sorted(p for p in path.glob("*.json") if not p.name.startswith(".")))
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise UserError(f"{path} does not exist; pass evaluation JSON files or directories of them")
+    if not files:
+        raise UserError("no evaluation JSON files among the inputs")
+    commit = _git_commit()
+    rows, commands = [], []
+    for path in files:
+        evaluation = load_evaluation(path)
+        config = evaluation["config"]
+        provenance: dict[str, Any] = {
+            "git_commit": commit,
+            "job": None,
+            "eval_file": str(path.resolve()),
+            "recorded_at": None,
+            "weights_fingerprint": config.get("checkpoint_fingerprint"),
+            "config_hash": None,
+            "preset": None,
+            "steps": None,
+            "overrides": None,
+            "train_job": None,
+            "train_wall_s": None,
+            "data_variant": None,
+        }
+        run_dir = config.get("run_dir")
+        if run_dir and (Path(run_dir) / RUN_FILE).is_file():
+            info = runs.read_run_info(Path(run_dir))
+            record = json.loads((Path(run_dir) / RUN_FILE).read_text())
+            provenance.update(
+                preset=info.preset,
+                steps=int(info.config.get("steps", 0)) or None,
+                config_hash=_hash(info.config),
+            )
+            if record.get("command"):
+                commands.append(str(record["command"]))
+        commands.append(config["command"])
+        rows.append(registry_row(evaluation, config["setting"], provenance))
+    out.mkdir(parents=True, exist_ok=True)
+    write_registry(out, rows)
+    write_jsonl(out / CURVES_JSONL, [])
+    study = {
+        "imported": True,
+        "spec": {"name": name or out.name},
+        "commands": [*dict.fromkeys(commands), f"fusiondrive study import {' '.join(inputs)} --out {out}"],
+    }
+    from fusiondrive.fsio import write_json_atomic
+
+    write_json_atomic(marker, study)
+    return len(rows)
+
+
 # ============================================================================================
 # status
 
@@ -1463,6 +1538,8 @@ def study_status(out: str | Path) -> str:
 # the demo: collect -> train FUSION -> evaluate both settings (+ the IDM expert) -> report
 
 DEMO_ALGORITHM = "fusion"
+# Trained beside FUSION so the demo shows whether it beats the strongest one-step imitator.
+DEMO_BASELINE = "bc-safe"
 DEMO_TRAINING_SEED = 0
 
 
@@ -1475,6 +1552,7 @@ class DemoConfig:
     train_preset: str = "quick"
     train_steps: int | None = None  # None: the preset's
     train_overrides: dict[str, Any] = field(default_factory=dict)
+    baseline_steps: int | None = None  # None: the baseline's quick preset
     # Two episodes per road per setting: every road exercised, small enough for 2 cores.
     episodes_per_road: int = 2
     eval_roads: tuple[str, ...] | None = None  # None: the dataset's roads
@@ -1491,7 +1569,10 @@ class DemoPaths:
 
     @property
     def run(self) -> Path:
-        return self.root / "runs" / f"{DEMO_ALGORITHM}-seed{DEMO_TRAINING_SEED}"
+        return self.run_of(DEMO_ALGORITHM)
+
+    def run_of(self, algorithm: str) -> Path:
+        return self.root / "runs" / f"{algorithm}-seed{DEMO_TRAINING_SEED}"
 
     @property
     def evals(self) -> Path:
@@ -1551,22 +1632,26 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     )
     _done("collect", started, " (already complete)" if result.units_run == 0 else "")
 
-    started = _stage(f"train {DEMO_ALGORITHM} ({config.train_preset} preset) -> {paths.run}")
-    final = paths.run / CHECKPOINT_DIR / FINAL_CHECKPOINT
-    if final.is_file():
-        _done("train", started, " (already trained)")
-    else:
-        resume = (paths.run / CHECKPOINT_DIR / LAST_CHECKPOINT).is_file()
+    for algorithm, steps, overrides in (
+        (DEMO_ALGORITHM, config.train_steps, config.train_overrides),
+        (DEMO_BASELINE, config.baseline_steps, {}),
+    ):
+        run_dir = paths.run_of(algorithm)
+        started = _stage(f"train {algorithm} ({config.train_preset} preset) -> {run_dir}")
+        if (run_dir / CHECKPOINT_DIR / FINAL_CHECKPOINT).is_file():
+            _done("train", started, " (already trained)")
+            continue
+        resume = (run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT).is_file()
         train(
-            DEMO_ALGORITHM,
+            algorithm,
             paths.data,
-            paths.run,
+            run_dir,
             preset=config.train_preset,
-            steps=config.train_steps,
+            steps=steps,
             seed=DEMO_TRAINING_SEED,
             device="cpu",
             resume=resume,
-            overrides=None if resume else dict(config.train_overrides),
+            overrides=None if resume else dict(overrides),
         )
         _done("train", started, " (resumed)" if resume else "")
 
@@ -1574,9 +1659,12 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     roads = config.eval_roads or tuple(dataset.env_config.roads)
     episodes = config.episodes_per_road * len(roads)
     start_seed = EVAL_SEED_START  # above every collected seed; the same for every evaluation
+    baseline = str(paths.run_of(DEMO_BASELINE))
     evaluations = [
         (str(paths.run), "policy-mismatch", paths.evals / "fusion_policy-mismatch.json", True),
         (str(paths.run), "dynamics-mismatch", paths.evals / "fusion_dynamics-mismatch.json", False),
+        (baseline, "policy-mismatch", paths.evals / f"{DEMO_BASELINE}_policy-mismatch.json", False),
+        (baseline, "dynamics-mismatch", paths.evals / f"{DEMO_BASELINE}_dynamics-mismatch.json", False),
         (config.expert, "policy-mismatch", paths.evals / "expert_policy-mismatch.json", False),
         (config.expert, "dynamics-mismatch", paths.evals / "expert_dynamics-mismatch.json", False),
     ]
@@ -1601,8 +1689,35 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     started = _stage(f"report -> {paths.report}")
     index = build_report([str(paths.run), str(paths.evals)], paths.report)
     _done("report", started)
+    print(demo_verdict(paths), flush=True)
     print(f"demo finished in {time.perf_counter() - total:.0f} s; the report is at {index}", flush=True)
     return index
+
+
+def demo_verdict(paths: DemoPaths) -> str:
+    """One line: FUSION's success and cost against Safe-BC's in both settings, and what to do
+    if FUSION trails (the demo's budget is small; the cpu preset is the one of docs/results.md)."""
+    from fusiondrive.eval.evaluate import load_evaluation
+
+    def overall(name: str, setting: str) -> dict[str, Any]:
+        return load_evaluation(paths.evals / f"{name}_{setting}.json")["aggregates"]["overall"]
+
+    parts, trails = [], False
+    for setting in ("policy-mismatch", "dynamics-mismatch"):
+        ours, theirs = overall("fusion", setting), overall(DEMO_BASELINE, setting)
+        ours_success, their_success = ours["success_rate"]["mean"], theirs["success_rate"]["mean"]
+        trails |= ours_success < their_success
+        parts.append(
+            f"{setting} success {ours_success:.2f} (cost {ours['cost']['mean']:.2f}) vs "
+            f"{their_success:.2f} (cost {theirs['cost']['mean']:.2f})"
+        )
+    line = f"FUSION vs {DEMO_BASELINE}: " + "; ".join(parts)
+    if trails:
+        line += (
+            f" -- FUSION trails {DEMO_BASELINE} at the demo's budget and episode count; "
+            "train it with --preset cpu (docs/results.md)"
+        )
+    return line
 
 
 # ============================================================================================
@@ -1648,6 +1763,18 @@ def register(app: Any) -> None:
         if result is not None and result.exit_code:
             raise typer.Exit(result.exit_code)
 
+    @study_app.command("import")
+    def study_import_command(
+        inputs: Annotated[list[str], typer.Argument(help="Evaluation JSON files or directories of them.")],
+        out: Annotated[Path, typer.Option(help="Registry directory to write (new, or a previous import).")],
+        name: Annotated[
+            str | None, typer.Option(help="Name shown in the report (default: --out's name).")
+        ] = None,
+    ) -> None:
+        """A results registry from evaluations run by hand; then `fusiondrive report DIR`."""
+        count = import_evaluations(inputs, out, name)
+        print(f"imported {count} evaluations into {out}; build the tables with `fusiondrive report {out}`")
+
     @study_app.command("status")
     def study_status_command(
         out: Annotated[Path, typer.Argument(help="A study directory.")],
@@ -1660,7 +1787,8 @@ def register(app: Any) -> None:
         out: Annotated[Path, typer.Option(help="Directory for every stage's output.")] = Path("demo"),
         workers: Annotated[int, typer.Option(help="Simulator processes for collection and evaluation.")] = 2,
     ) -> None:
-        """The whole quick pipeline: collect -> train FUSION -> evaluate both settings -> report."""
+        """The whole quick pipeline: collect -> train FUSION and Safe-BC -> evaluate both settings
+        beside the IDM expert -> report."""
         run_demo(out, workers=workers)
 
 
