@@ -37,3 +37,16 @@ def test_imported_evaluations_fill_the_registry_and_the_tables(tmp_path):
     assert (tmp_path / "other" / "keep.txt").read_text() == "mine"
     with pytest.raises(UserError, match="does not exist"):
         import_evaluations([str(tmp_path / "missing.json")], tmp_path / "new")
+
+
+def test_method_from_run_names_rows_after_their_run_directory(tmp_path):
+    from fusiondrive.eval.evaluate import load_evaluation
+
+    path = tmp_path / "evals" / "pm.json"
+    run(tmp_path, out=path)
+    evaluation = load_evaluation(path)
+    evaluation["config"]["run_dir"] = str(tmp_path / "runs" / "B-tokens")  # as a real run records it
+    path.write_text(json.dumps(evaluation))
+    import_evaluations([str(path)], tmp_path / "ladder", method_from_run=True)
+    (row,) = read_jsonl(tmp_path / "ladder" / RESULTS_JSONL)
+    assert row["method"] == "B-tokens" and row["algorithm"] == "fake-algo"

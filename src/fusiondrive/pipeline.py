@@ -1423,12 +1423,16 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
     return len(rows)
 
 
-def import_evaluations(inputs: list[str], out: str | Path, name: str | None = None) -> int:
+def import_evaluations(
+    inputs: list[str], out: str | Path, name: str | None = None, method_from_run: bool = False
+) -> int:
     """A registry from evaluations run by hand (``fusiondrive evaluate``), for ``report DIR``.
 
     ``inputs`` are evaluation JSON files or directories holding them. Each becomes one registry
     row with the evaluation's own provenance (its command, the run's preset, steps and config
     from ``run.json``). ``out`` must be new or a previous import: nothing else is overwritten.
+    With ``method_from_run`` a run's rows are named after its directory instead of its
+    algorithm (variants of one algorithm trained with different ``--set``, e.g. a ladder).
     Returns the number of rows.
     """
     from fusiondrive.algos import runs
@@ -1483,14 +1487,21 @@ def import_evaluations(inputs: list[str], out: str | Path, name: str | None = No
             if record.get("command"):
                 commands.append(str(record["command"]))
         commands.append(config["command"])
-        rows.append(registry_row(evaluation, config["setting"], provenance))
+        row = registry_row(evaluation, config["setting"], provenance)
+        if method_from_run and run_dir:
+            row["algorithm"], row["method"] = row["method"], Path(run_dir).name
+        rows.append(row)
     out.mkdir(parents=True, exist_ok=True)
     write_registry(out, rows)
     write_jsonl(out / CURVES_JSONL, [])
     study = {
         "imported": True,
         "spec": {"name": name or out.name},
-        "commands": [*dict.fromkeys(commands), f"fusiondrive study import {' '.join(inputs)} --out {out}"],
+        "commands": [
+            *dict.fromkeys(commands),
+            f"fusiondrive study import {' '.join(inputs)} --out {out}"
+            + (" --method-from-run" if method_from_run else ""),
+        ],
     }
     from fusiondrive.fsio import write_json_atomic
 
@@ -1770,9 +1781,12 @@ def register(app: Any) -> None:
         name: Annotated[
             str | None, typer.Option(help="Name shown in the report (default: --out's name).")
         ] = None,
+        method_from_run: Annotated[
+            bool, typer.Option(help="Name each run's rows after its directory, not its algorithm.")
+        ] = False,
     ) -> None:
         """A results registry from evaluations run by hand; then `fusiondrive report DIR`."""
-        count = import_evaluations(inputs, out, name)
+        count = import_evaluations(inputs, out, name, method_from_run)
         print(f"imported {count} evaluations into {out}; build the tables with `fusiondrive report {out}`")
 
     @study_app.command("status")
