@@ -5,11 +5,14 @@ budget of 0.1 every constrained method must pick the safe action; plain BC on al
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
 
 from fusiondrive.algos.bc_safe import safe_episodes
+from fusiondrive.algos.registry import get_algorithm
 from tests.algos.helpers_baselines import SAFE_ACTION, batch_for, make_algorithm, one_step_constrained
 
 torch.set_num_threads(1)
@@ -67,3 +70,21 @@ def test_plain_bc_leans_unsafe_and_bc_safe_filter_fixes_it():
     policy.reset(1)
     action = policy.act({m: v[:1] for m, v in data.obs.items()})[0]
     np.testing.assert_allclose(action, SAFE_ACTION, atol=0.15)
+
+
+@pytest.mark.parametrize("name", ["icil", "bnn", "gsa"])
+def test_safe_imitation_methods_learn_the_safe_action_from_their_selection(name):
+    """Each method's own ``select_episodes`` (the trainer's hook) decides what it imitates."""
+    data = one_step_constrained()
+    cls = get_algorithm(name).cls
+    dataset = SimpleNamespace(manifest={"cost_limit": BUDGET}, episode_costs=data.episode_costs)
+    all_episodes = np.arange(len(data.episode_starts))
+    fractions = {}
+    for switch in (True, False):
+        config = make_algorithm(name, data, safe_episodes_only=switch).config
+        episodes = cls.select_episodes(dataset, config, all_episodes)
+        algo = _train(
+            name, data, 300, {"safe_episodes_only": switch}, steps_pool=data.episode_starts[episodes]
+        )
+        fractions[switch] = _safe_fraction(algo, data)
+    assert fractions == {True: 1.0, False: 0.0}

@@ -12,7 +12,18 @@ Per update, on a batch of transitions ``(s, a, r, c, s', d)``:
    ``L_critic = sum_i (Q_r,i - y_r)^2 + sum_j (Q_c,j - y_c)^2``.
 3. Actor (perturbation model ``xi``): ``L_actor = -Q_r,1(s, a~) + lambda Q_c,1(s, a~)`` with
    ``a~ = a_vae + phi tanh(xi(s, a_vae))``.
-4. ``lambda <- PID(mean Q_c(s, a~) - threshold)``, threshold from ``per_step_cost_threshold``.
+4. ``lambda <- PID(mean Q_c,1(s, a*) - threshold)``, where ``a*`` is the best of ``n``
+   perturbed VAE candidates by ``Q_r,1 - lambda Q_c,1``: the cost critic's estimate of the
+   policy that acts, not of one random perturbed VAE sample (logged as ``q_cost_sample``; it
+   was the input before and understates the acting policy's cost while ``lambda`` is small,
+   because the reward-greedy candidate is the fast one). Threshold from
+   ``per_step_cost_threshold``.
+
+Logged for the learning curves: ``lagrangian`` (lambda), ``q_cost`` (the PID's input),
+``q_cost_sample``, ``cost_threshold``. The critics start at 0 and their Polyak targets carry
+value back at a rate ``tau`` per update, so ``q_cost`` approaches the policy's cost from below;
+with ``tau = 0.005`` it was still at ~25% of the data's discounted cost after 3,000 updates and
+lambda had hardly started to rise (docs/baselines.md, "bcq-lag").
 
 Acting (deterministic): decode ``n`` candidates at fixed latents, perturb, pick the best
 ``Q_r,1 - lambda Q_c,1``.
@@ -147,8 +158,8 @@ class BCQLag(Algorithm):
         actor_loss = (-q_r_pi + lam * q_c_pi).mean()
         minimize(self.optimizers["actor"], actor_loss)
 
-        # 4. multiplier from the policy's estimated cost
-        policy_cost = q_c_pi.detach().mean().item()
+        # 4. multiplier from the acting policy's estimated cost
+        policy_cost = self._policy_cost(state, lam)
         self.lagrangian.update(policy_cost)
 
         soft_update(self.actor_target, self.actor, c.tau)
@@ -162,9 +173,22 @@ class BCQLag(Algorithm):
             "actor_loss": actor_loss.item(),
             "q_reward": q_r_pi.mean().item(),
             "q_cost": policy_cost,
+            "q_cost_sample": q_c_pi.detach().mean().item(),
             "cost_threshold": self.threshold,
             "lagrangian": self.lagrangian.value,
         }
+
+    @torch.no_grad()
+    def _policy_cost(self, features: torch.Tensor, lam: float) -> float:
+        """Mean ``Q_c,1(s, a*)``: ``a*`` the best of ``n`` perturbed VAE candidates by
+        ``Q_r,1 - lambda Q_c,1``, as when acting (with fresh latents)."""
+        batch_size, n = features.shape[0], self.config.num_candidates
+        repeated = features.repeat_interleave(n, dim=0)
+        candidates = self.actor(repeated, self.vae.decode(repeated))
+        q_r = self.reward_critic(repeated, candidates)[0].view(batch_size, n)
+        q_c = self.cost_critic(repeated, candidates)[0].view(batch_size, n)
+        best = (q_r - lam * q_c).argmax(1, keepdim=True)
+        return q_c.gather(1, best).mean().item()
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """Deterministic action: the best of the perturbed VAE candidates at fixed latents."""

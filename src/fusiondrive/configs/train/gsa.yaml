@@ -1,6 +1,7 @@
-# GSA presets (docs/baselines.md): gate over linear experts.
+# GSA presets (docs/baselines.md): gate over linear experts. quick: 10k updates, where the
+# validation success was still rising at 3k (0.48) and reached 0.67 (docs/baselines.md, "Budgets").
 quick:
-  steps: 3000
+  steps: 10000
   batch_size: 256
   lr: 1.0e-3
   modalities: [state, lidar]
