@@ -1,6 +1,6 @@
-"""CDT: the Constrained Decision Transformer (Liu et al., 2023).
+"""CDT: the Constrained Decision Transformer (Liu et al., 2023), built to OSRL's recipe.
 
-Per timestep the tokens are ``R_t, C_t, s_t, a_t`` (scaled reward-to-go, cost-to-go, encoded
+Per timestep the tokens are ``R_t, C_t, s_t, a_t`` (scaled reward-to-go, cost token, encoded
 state, action), embedded with a timestep embedding and run through the shared causal
 transformer (``models.transformer``) and state encoder (``models.encoders``). On a batch of
 left-padded windows (padding masked everywhere):
@@ -12,19 +12,27 @@ left-padded windows (padding masked everywhere):
 - Cost prediction (action-token output): ``L_cost = (c_hat_t - c_t * cost_scale)^2``.
 - ``L = L_act - alpha H + w_cost L_cost``.
 
-Return relabelling for infeasible targets: CDT trains on targets beyond the data's
-reward/cost Pareto frontier, paired with the best behaviour that meets the cost target, so an
-unreachable return request makes the policy respect the budget instead of chasing the return.
-Only the batch is at hand here, so the frontier is the batch's: a window whose last step
-``(R, C)`` is not beaten in return by any window with cost-to-go <= C is frontier; with
-probability ``augment_prob`` such a window's return tokens are raised by the same amount to a
-target drawn between its own return and the dataset's best return (``relabel_infeasible``).
-Its cost tokens are left unchanged, so the cost target always stays feasible for the
-behaviour shown.
+The data recipe (OSRL's):
 
-Acting: ``reset`` sets ``R_0`` (default: the best episode return) and ``C_0`` (default: kappa);
-``observe`` subtracts each step's reward and cost; ``act`` reruns the last ``H`` steps and
-takes ``tanh(mean)``.
+- Cost-weighted trajectory sampling (``sample_weights``): an episode's steps are drawn with
+  weight ``max(0, c_max - C_episode)`` (no floor: episodes costing ``c_max`` or more are never
+  drawn as themselves), plus the mass of its relabelled copies (below).
+- Pareto relabelling (``RelabelTable``): per road, the reward/cost frontier of the episode table
+  (``DataSpec.episode_outcomes``) is ``F(c) = max {R_e : C_e <= c}``. Targets ``(C*, R*)`` are
+  drawn with ``C*`` uniform over the road's cost range and ``R* = F(C*) + U(0, 1) *
+  relabel_return_gap * (return range)``, on or above the frontier; each is attached to the
+  nearest (range-normalized) episode of that road with ``C_e <= C*``. A window of an attached
+  episode is relabelled (with the probability its copies' share of that episode's sampling mass
+  gives; about ``augment_prob`` of all windows) by shifting every real return token by
+  ``R* - R_e`` and every cost-to-go by ``C* - C_e`` (both scaled): the window then asks for a
+  target on/above the frontier that its real behaviour (cost ``C_e <= C*``) meets.
+- Cost-token transform (``cost_token``): ``"remaining"`` feeds the scaled cost-to-go;
+  ``"reversed"`` (OSRL) feeds ``(cost_offset - C_t) * cost_scale``, so a tight budget is a large
+  input.
+
+Acting: ``reset`` sets ``C_0`` (default: kappa) and ``R_0`` (default: the frontier's return at
+``C_0`` on the env's road, all roads when unknown); ``observe`` subtracts each step's reward and
+cost; ``act`` reruns the last ``H`` steps and takes ``tanh(mean)``.
 """
 
 from __future__ import annotations
@@ -52,6 +60,10 @@ from fusiondrive.spec import DataSpec
 # atanh is infinite at |a| = 1 and expert data brakes fully; take the likelihood just inside.
 ACTION_LIKELIHOOD_LIMIT = 0.999
 TOKEN_KINDS = ("rtg", "ctg", "state", "action")
+COST_TOKENS = ("remaining", "reversed")
+# The relabel targets are a fixed function of the episode table (sample_weights and the
+# algorithm build the same table independently).
+RELABEL_SEED = 0
 
 
 @dataclass
@@ -73,44 +85,198 @@ class CDTConfig(AlgoConfig):
     target_entropy: float | None = None  # None: -action_dim
     init_temperature: float = 0.1
     temperature_lr: float = 1e-4
-    augment_prob: float = 0.2  # share of frontier windows relabelled with an infeasible return target
+    # Episode sampling weight max(0, c_max - C_episode) (OSRL: 70 for budgets 10-40); None: uniform.
+    c_max: float | None = 10.0
+    augment_prob: float = 0.2  # about this share of windows is Pareto-relabelled (0: off)
+    relabel_targets: int = 256  # targets (C*, R*) drawn over all roads, split by episode count
+    relabel_return_gap: float = 0.1  # R* - F(C*) up to this share of the road's return range
+    cost_token: str = "reversed"  # "remaining": C_t; "reversed": cost_offset - C_t (OSRL: 50 - C)
+    cost_offset: float = 10.0
     weight_decay: float = 1e-4
     warmup_steps: int = 1000
     grad_clip: float = 0.25
-    target_return: float | None = None  # R_0 in reward units; None: the dataset's best episode return
+    target_return: float | None = None  # R_0 in reward units; None: the frontier's return at C_0
     cost_budget: float | None = None  # C_0 in cost units; None: the cost limit kappa
 
     def __post_init__(self) -> None:
-        if self.embed_dim % self.n_heads:
-            raise UserError(
-                f"bad CDTConfig: embed_dim {self.embed_dim} must be divisible by n_heads {self.n_heads}"
-            )
-        if self.lidar_encoder not in LIDAR_ENCODERS:
-            raise UserError(f"bad CDTConfig: lidar_encoder must be one of {LIDAR_ENCODERS}")
-        if not 0.0 <= self.augment_prob <= 1.0:
-            raise UserError(f"bad CDTConfig: augment_prob must be in [0, 1], got {self.augment_prob}")
+        checks = [
+            (self.embed_dim % self.n_heads == 0, f"embed_dim {self.embed_dim} must be divisible by n_heads"),
+            (self.lidar_encoder in LIDAR_ENCODERS, f"lidar_encoder must be one of {LIDAR_ENCODERS}"),
+            (0.0 <= self.augment_prob < 1.0, f"augment_prob must be in [0, 1), got {self.augment_prob}"),
+            (self.cost_token in COST_TOKENS, f"cost_token must be one of {COST_TOKENS}"),
+            (self.c_max is None or self.c_max > 0, f"c_max must be positive or null, got {self.c_max}"),
+            (self.relabel_targets >= 1, "relabel_targets must be >= 1"),
+            (self.relabel_return_gap >= 0, "relabel_return_gap must be >= 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise UserError(f"bad CDTConfig: {message}")
 
 
-def relabel_infeasible(
-    rtg: torch.Tensor, ctg: torch.Tensor, mask: torch.Tensor, max_return: float, prob: float, generator=None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """CDT's relabelling on a batch of windows ``[B, H]`` (scaled units; last position real).
+# -- the episode table's frontier and the relabel targets ---------------------------------------
+def pareto_frontier(costs: np.ndarray, returns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frontier points ``(cost, return)``, cost ascending, return strictly rising: each is
+    an episode that no episode of at most its cost beats in return."""
+    costs, returns = np.asarray(costs, np.float64), np.asarray(returns, np.float64)
+    order = np.lexsort((-returns, costs))
+    best = np.maximum.accumulate(returns[order])
+    keep = np.r_[True, best[1:] > best[:-1]]
+    return costs[order][keep], best[keep]
 
-    Returns ``(new_rtg, relabelled [B] bool)``. A relabelled window is on the batch frontier at
-    its last step and gets all its real return tokens raised by ``delta = U * (max_return -
-    R_last)``; its cost tokens are untouched, so every target pair stays one whose cost the
-    window's own behaviour meets.
+
+def frontier_return(front_costs: np.ndarray, front_returns: np.ndarray, cost: Any) -> np.ndarray:
+    """``F(c) = max {R_e : C_e <= c}`` (-inf below the cheapest episode)."""
+    index = np.searchsorted(front_costs, np.asarray(cost, np.float64), side="right") - 1
+    return np.where(index >= 0, front_returns[np.maximum(index, 0)], -np.inf)
+
+
+def outcome_table(outcomes: dict[str, list[list[float]]]) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Roads (sorted) and the flat ``[N, 2]`` (cost, return) rows with each row's road index;
+    rows are road by road in sorted road order, each road's episodes in dataset order."""
+    roads = sorted(outcomes)
+    rows = [np.asarray(outcomes[r], np.float64).reshape(-1, 2) for r in roads]
+    road_of = np.concatenate([np.full(len(r), i) for i, r in enumerate(rows)]) if rows else np.zeros(0, int)
+    table = np.concatenate(rows) if rows else np.zeros((0, 2))
+    return roads, table, road_of.astype(np.int64)
+
+
+@dataclass
+class RelabelTable:
+    """OSRL's Pareto augmentation, precomputed from the episode table.
+
+    ``rows`` ``[N, 2]`` (cost, return) per episode; ``target_cost/target_return/target_row``
+    ``[M]``: each target and the row of the episode it is attached to; ``targets_per_row`` ``[N]``.
     """
-    r_last, c_last = rtg[:, -1], ctg[:, -1]
-    # j dominates i when it reaches more return within i's cost-to-go.
-    dominated = ((c_last[None, :] <= c_last[:, None]) & (r_last[None, :] > r_last[:, None])).any(1)
-    draw = torch.rand(rtg.shape[0], generator=generator, device=rtg.device)
-    relabelled = ~dominated & (draw < prob) & (r_last < max_return)
-    fraction = torch.rand(rtg.shape[0], generator=generator, device=rtg.device)
-    delta = torch.where(relabelled, fraction * (max_return - r_last), torch.zeros_like(r_last))
-    return rtg + delta[:, None] * mask.float(), relabelled
+
+    roads: list[str]
+    rows: np.ndarray
+    road_of: np.ndarray
+    target_cost: np.ndarray
+    target_return: np.ndarray
+    target_row: np.ndarray
+
+    @property
+    def targets_per_row(self) -> np.ndarray:
+        return np.bincount(self.target_row, minlength=len(self.rows))
+
+    @classmethod
+    def build(
+        cls, outcomes: dict[str, list[list[float]]], num_targets: int, return_gap: float
+    ) -> RelabelTable:
+        roads, rows, road_of = outcome_table(outcomes)
+        rng = np.random.default_rng(RELABEL_SEED)
+        t_cost, t_return, t_row = [], [], []
+        for i in range(len(roads)):
+            members = np.flatnonzero(road_of == i)
+            c, r = rows[members, 0], rows[members, 1]
+            count = max(1, int(math.ceil(num_targets * len(members) / max(1, len(rows)))))
+            front_c, front_r = pareto_frontier(c, r)
+            span_c = max(float(c.max() - c.min()), 1e-6)
+            span_r = max(float(r.max() - r.min()), 1e-6)
+            cost = rng.uniform(c.min(), c.max(), count) if span_c > 1e-6 else np.full(count, c.min())
+            ret = frontier_return(front_c, front_r, cost) + rng.uniform(0.0, 1.0, count) * return_gap * span_r
+            # Nearest episode (range-normalized distance) among those that meet the target cost.
+            dist = ((cost[:, None] - c[None]) / span_c) ** 2 + ((ret[:, None] - r[None]) / span_r) ** 2
+            dist = np.where(c[None] <= cost[:, None], dist, np.inf)
+            t_cost.append(cost)
+            t_return.append(ret)
+            t_row.append(members[dist.argmin(1)])
+
+        def cat(parts: list[np.ndarray], dtype: Any) -> np.ndarray:
+            return np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+
+        return cls(
+            roads, rows, road_of, cat(t_cost, np.float64), cat(t_return, np.float64), cat(t_row, np.int64)
+        )
+
+    def base_weights(self, c_max: float | None) -> np.ndarray:
+        """Per-step sampling weight of each row's own (unrelabelled) windows."""
+        if c_max is None:
+            return np.ones(len(self.rows))
+        return np.maximum(0.0, c_max - self.rows[:, 0])
+
+    def copy_weights(self, c_max: float | None, augment_prob: float) -> np.ndarray:
+        """Per-step sampling weight of each row's relabelled copies: ``targets_per_row * lam``,
+        ``lam`` set so the copies hold ``augment_prob`` of the mass (episodes counted equal)."""
+        base = self.base_weights(c_max)
+        if augment_prob <= 0 or len(self.target_row) == 0 or base.sum() <= 0:
+            return np.zeros(len(self.rows))
+        lam = augment_prob / (1.0 - augment_prob) * base.sum() / len(self.target_row)
+        return self.targets_per_row * lam
+
+    def relabel_probability(self, c_max: float | None, augment_prob: float) -> np.ndarray:
+        """Per row: the chance that one of its drawn windows is a relabelled copy."""
+        base, copies = self.base_weights(c_max), self.copy_weights(c_max, augment_prob)
+        total = base + copies
+        return np.divide(copies, total, out=np.zeros_like(total), where=total > 0)
 
 
+def dataset_outcomes(dataset: Any) -> tuple[dict[str, list[list[float]]], np.ndarray]:
+    """``DataSpec.episode_outcomes`` of an open dataset and each episode's row in
+    ``outcome_table`` order (the same rounding, so both sides build the same table)."""
+    roads = [r.decode() if isinstance(r, bytes) else str(r) for r in dataset.episode_roads]
+    outcomes: dict[str, list[list[float]]] = {}
+    position = np.zeros(len(roads), np.int64)
+    pairs = zip(roads, dataset.episode_costs, dataset.episode_returns, strict=True)
+    for e, (road, cost, ret) in enumerate(pairs):
+        position[e] = len(outcomes.setdefault(road, []))
+        outcomes[road].append([round(float(cost), 4), round(float(ret), 4)])
+    offsets, total = {}, 0
+    for road in sorted(outcomes):
+        offsets[road] = total
+        total += len(outcomes[road])
+    row_of = np.array([offsets[r] for r in roads], np.int64) + position
+    return outcomes, row_of
+
+
+def relabel_windows(
+    rtg: torch.Tensor,
+    ctg: torch.Tensor,
+    mask: torch.Tensor,
+    episode_return: torch.Tensor,
+    episode_cost: torch.Tensor,
+    table: dict[str, torch.Tensor],
+    reward_scale: float,
+    cost_scale: float,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pareto relabelling of windows ``[B, H]`` (scaled tokens) from their episodes' outcomes ``[B]``
+    (raw units). ``table``: tensors ``rows [N, 2]``, ``probability [N]``, ``first [N]``,
+    ``count [N]`` (each row's targets are ``target_cost/target_return[first : first + count]``).
+
+    Returns ``(rtg, ctg, relabelled [B] bool, target [B, 2] raw (cost, return), NaN when kept)``.
+    """
+    rows = table["rows"]
+    # The window's episode = its row (its outcome is in the table; nearest guards the rounding).
+    distance = (episode_cost[:, None] - rows[None, :, 0]).abs()
+    distance = distance + (episode_return[:, None] - rows[None, :, 1]).abs()
+    row = distance.argmin(1)
+    draw = torch.rand(row.shape, generator=generator, device=rtg.device)
+    relabelled = (draw < table["probability"][row]) & (table["count"][row] > 0)
+    pick = torch.rand(row.shape, generator=generator, device=rtg.device)
+    count = table["count"][row]
+    index = table["first"][row] + (pick * count).long().clamp_max(count - 1).clamp_min(0)
+    index = index.clamp(0, max(len(table["target_cost"]) - 1, 0))
+    target_cost = torch.where(relabelled, table["target_cost"][index], episode_cost)
+    target_return = torch.where(relabelled, table["target_return"][index], episode_return)
+    real = mask.to(rtg.dtype)
+    rtg = rtg + ((target_return - episode_return) * reward_scale)[:, None] * real
+    ctg = ctg + ((target_cost - episode_cost) * cost_scale)[:, None] * real
+    nan = torch.full_like(target_cost, float("nan"))
+    target = torch.stack(
+        [torch.where(relabelled, target_cost, nan), torch.where(relabelled, target_return, nan)], 1
+    )
+    return rtg, ctg, relabelled, target
+
+
+def cost_tokens(ctg: torch.Tensor, config: CDTConfig) -> torch.Tensor:
+    """The model's cost input from the scaled cost-to-go (``cost_token``)."""
+    if config.cost_token == "reversed":
+        return config.cost_offset * config.cost_scale - ctg
+    return ctg
+
+
+# -- model --------------------------------------------------------------------------------------
 class CDTModel(nn.Module):
     def __init__(self, config: CDTConfig, spec: DataSpec):
         super().__init__()
@@ -150,25 +316,41 @@ class CDTModel(nn.Module):
         return self.encoder(self.normalizer(flat)).view(size, horizon, -1)
 
     def forward(self, rtg, ctg, latent, actions, timesteps, mask, return_attention=False):
-        """Windows ``[B, H]`` -> (state-token outputs, action-token outputs, attention)."""
+        """Windows ``[B, H]`` -> (state-token outputs, action-token outputs, attention).
+
+        ``ctg`` is the cost token (after ``cost_tokens``). Without attention maps the last layer
+        computes only the state and action rows, the only outputs read."""
         size, horizon = mask.shape
+        kinds = len(TOKEN_KINDS)
         time = self.embed_time(timesteps.long().clamp(0, self.max_timestep))
-        values = {"rtg": rtg.unsqueeze(-1), "ctg": ctg.unsqueeze(-1), "state": latent, "action": actions}
-        tokens = torch.stack([self.embed_ln(self.embed[k](values[k]) + time) for k in TOKEN_KINDS], dim=2)
-        hidden, attention, _ = self.transformer(
-            tokens.reshape(size, horizon * len(TOKEN_KINDS), -1),
-            mask.repeat_interleave(len(TOKEN_KINDS), dim=1),
-            return_attention=return_attention,
-        )
-        hidden = hidden.view(size, horizon, len(TOKEN_KINDS), -1)
-        return hidden[:, :, TOKEN_KINDS.index("state")], hidden[:, :, TOKEN_KINDS.index("action")], attention
+        embeds = [
+            self.embed["rtg"](rtg.unsqueeze(-1)),
+            self.embed["ctg"](ctg.unsqueeze(-1)),
+            self.embed["state"](latent),
+            self.embed["action"](actions),
+        ]
+        # One LayerNorm over every token (the shared embed_ln), the time embedding broadcast.
+        tokens = self.embed_ln(torch.stack(embeds, dim=2) + time.unsqueeze(2))
+        key_mask = mask.unsqueeze(-1).expand(size, horizon, kinds).reshape(size, horizon * kinds)
+        if return_attention:
+            hidden, attention, _ = self.transformer(
+                tokens.reshape(size, horizon * kinds, -1), key_mask, return_attention=True
+            )
+            hidden = hidden.view(size, horizon, kinds, -1)
+            return hidden[:, :, 2], hidden[:, :, 3], attention
+        base = torch.arange(horizon, device=mask.device) * kinds
+        rows = torch.stack([base + 2, base + 3], dim=1).flatten()  # state, action of each step
+        hidden, _, _ = self.transformer(tokens.reshape(size, horizon * kinds, -1), key_mask, last_rows=rows)
+        hidden = hidden.view(size, horizon, 2, -1)
+        return hidden[:, :, 0], hidden[:, :, 1], None
 
 
 @register("cdt")
 class CDT(Algorithm):
     name = "cdt"
     description = (
-        "Constrained Decision Transformer: (R, C, s, a) tokens, entropy-regularized actor, relabelling"
+        "Constrained Decision Transformer (OSRL recipe): cost-weighted sampling, Pareto relabelling, "
+        "entropy-regularized actor"
     )
     config_cls = CDTConfig
     sampler_kind = "sequence"
@@ -184,30 +366,87 @@ class CDT(Algorithm):
         )
         self.optimizer = adamw(self.model.parameters(), config.lr, config.weight_decay)
         self.temperature_optimizer = torch.optim.Adam([self.log_temperature], lr=config.temperature_lr)
-        self.max_return_token = float(spec.max_episode_return) * config.reward_scale
+        self.relabel = RelabelTable.build(
+            spec.episode_outcomes, config.relabel_targets, config.relabel_return_gap
+        )
+        counts = self.relabel.targets_per_row
+        by_row = np.argsort(self.relabel.target_row, kind="stable")
 
-    def _inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        b = {k: v.to(self.device) for k, v in batch.items()}
-        return {
-            "obs": {m: b[f"obs/{m}"] for m in self.config.modalities},
-            "actions": b["actions"].float(),
-            "costs": b["costs"].float(),
-            "rtg": b["rtg"].float(),
-            "ctg": b["ctg"].float(),
-            "timesteps": b["timesteps"],
-            "mask": b["mask"].bool(),
+        def as_tensor(x: Any, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+            return torch.as_tensor(x, dtype=dtype, device=self.device)
+
+        self.relabel_tensors = {
+            "rows": as_tensor(self.relabel.rows),
+            "probability": as_tensor(self.relabel.relabel_probability(config.c_max, config.augment_prob)),
+            # Targets sorted by row: row i's are [first[i], first[i] + count[i]).
+            "first": as_tensor(np.r_[0, np.cumsum(counts)[:-1]] if len(counts) else counts, torch.long),
+            "count": as_tensor(counts, torch.long),
+            "target_cost": as_tensor(self.relabel.target_cost[by_row]),
+            "target_return": as_tensor(self.relabel.target_return[by_row]),
         }
+
+    @classmethod
+    def sample_weights(cls, dataset: Any, config: CDTConfig, episodes: np.ndarray) -> np.ndarray | None:
+        """Per-step weight of each training episode: ``max(0, c_max - C_e)`` plus its relabelled
+        copies' weight (``RelabelTable.copy_weights``)."""
+        outcomes, row_of = dataset_outcomes(dataset)
+        table = RelabelTable.build(outcomes, config.relabel_targets, config.relabel_return_gap)
+        weights = (table.base_weights(config.c_max) + table.copy_weights(config.c_max, config.augment_prob))[
+            row_of[np.asarray(episodes, np.int64)]
+        ]
+        if len(weights) and weights.sum() <= 0:
+            raise UserError(
+                f"cdt: every training episode costs at least c_max={config.c_max}; "
+                "raise it with --set c_max=..."
+            )
+        return weights
+
+    def _inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, Any]:
+        return {
+            "obs": {m: batch[f"obs/{m}"] for m in self.config.modalities},
+            "actions": batch["actions"].float(),
+            "costs": batch["costs"].float(),
+            "rtg": batch["rtg"].float(),
+            "ctg": batch["ctg"].float(),
+            "timesteps": batch["timesteps"],
+            "mask": batch["mask"].bool(),
+        }
+
+    def relabel_batch(
+        self, batch: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(rtg, ctg, relabelled)`` of a batch (scaled, before the cost transform); batches
+        without the episode outcomes (hand-made ones) are kept as they are."""
+        rtg, ctg = batch["rtg"].float(), batch["ctg"].float()
+        keep = torch.zeros(rtg.shape[0], dtype=torch.bool, device=rtg.device)
+        if self.config.augment_prob <= 0 or "episode_return" not in batch or not len(self.relabel.rows):
+            return rtg, ctg, keep
+        c = self.config
+        rtg, ctg, relabelled, _ = relabel_windows(
+            rtg,
+            ctg,
+            batch["mask"].bool(),
+            batch["episode_return"].float(),
+            batch["episode_cost"].float(),
+            self.relabel_tensors,
+            c.reward_scale,
+            c.cost_scale,
+        )
+        return rtg, ctg, relabelled
 
     def losses(self, batch: dict[str, torch.Tensor], augment: bool) -> dict[str, torch.Tensor]:
         c = self.config
+        batch = {k: v.to(self.device) for k, v in batch.items()}
         b = self._inputs(batch)
-        rtg, relabelled = b["rtg"], torch.zeros(b["rtg"].shape[0], dtype=torch.bool, device=self.device)
         if augment:
-            rtg, relabelled = relabel_infeasible(
-                rtg, b["ctg"], b["mask"], self.max_return_token, c.augment_prob
-            )
+            rtg, ctg, relabelled = self.relabel_batch(batch)
+        else:
+            rtg, ctg = b["rtg"], b["ctg"]
+            relabelled = torch.zeros(rtg.shape[0], dtype=torch.bool, device=self.device)
         latent = self.model.encode(b["obs"])
-        state_out, action_out, _ = self.model(rtg, b["ctg"], latent, b["actions"], b["timesteps"], b["mask"])
+        state_out, action_out, _ = self.model(
+            rtg, cost_tokens(ctg, c), latent, b["actions"], b["timesteps"], b["mask"]
+        )
         weights = b["mask"].float()
         count = weights.sum().clamp_min(1.0)
         dist = self.model.policy_head(state_out)
@@ -237,7 +476,8 @@ class CDT(Algorithm):
         grad_norm = clip_and_step(self.optimizer, c.grad_clip)
         temperature_loss = self.log_temperature.exp() * (losses["entropy"].detach() - self.target_entropy)
         minimize(self.temperature_optimizer, temperature_loss)
-        metrics = {f"loss/{k}": float(v.detach()) for k, v in losses.items()}
+        values = torch.stack([v.detach() for v in losses.values()]).tolist()  # one conversion
+        metrics = {f"loss/{k}": v for k, v in zip(losses, values, strict=True)}
         metrics.update(
             {"temperature": math.exp(self.log_temperature.item()), "lr": lr, "grad_norm": grad_norm}
         )
@@ -252,10 +492,16 @@ class CDT(Algorithm):
     def attention_maps(self, batch: dict[str, torch.Tensor]) -> list[np.ndarray]:
         """Per layer ``[B, heads, L, L]`` (rows = query token), ``L = 4 H``."""
         self.model.eval()
-        b = self._inputs(batch)
+        b = self._inputs({k: v.to(self.device) for k, v in batch.items()})
         latent = self.model.encode(b["obs"])
         _, _, attention = self.model(
-            b["rtg"], b["ctg"], latent, b["actions"], b["timesteps"], b["mask"], return_attention=True
+            b["rtg"],
+            cost_tokens(b["ctg"], self.config),
+            latent,
+            b["actions"],
+            b["timesteps"],
+            b["mask"],
+            return_attention=True,
         )
         return [a.cpu().numpy() for a in attention]
 
@@ -278,28 +524,44 @@ class CDT(Algorithm):
         self.temperature_optimizer.load_state_dict(state["temperature_optimizer"])
 
 
+def data_target_return(spec: DataSpec, cost_budget: float, road: str | None) -> float:
+    """R_0 on the data's frontier at the budget: the best return of an episode on ``road`` (all
+    roads if unknown) costing at most ``cost_budget``; if none does, the cheapest episode's."""
+    outcomes = spec.episode_outcomes
+    if not outcomes:
+        return float(spec.max_episode_return)
+    rows = outcomes.get(road) if road is not None else None
+    table = np.asarray(rows if rows else [r for rs in outcomes.values() for r in rs], np.float64)
+    front_c, front_r = pareto_frontier(table[:, 0], table[:, 1])
+    value = float(frontier_return(front_c, front_r, cost_budget))
+    return value if math.isfinite(value) else float(front_r[0])
+
+
 class CDTPolicy(Policy):
     """Keeps the last ``H`` steps of ``(R, C, z, a, t)`` per environment and reruns the window."""
 
     def __init__(self, model: CDTModel, config: CDTConfig, spec: DataSpec, device):
         self.model = model
         self.config = config
+        self.spec = spec
         self.device = torch.device(device)
-        self.default_target_return = (
-            float(config.target_return)
-            if config.target_return is not None
-            else float(spec.max_episode_return)
-        )
         self.default_cost_budget = (
             float(config.cost_budget) if config.cost_budget is not None else spec.cost_limit
         )
         self.reset()
 
     def reset(self, batch_size=1, *, target_return=None, cost_budget=None, envs=None) -> None:
-        r0 = self.default_target_return if target_return is None else float(target_return)
         c0 = self.default_cost_budget if cost_budget is None else float(cost_budget)
+        if target_return is not None:
+            r0 = [float(target_return)] * batch_size
+        elif self.config.target_return is not None:
+            r0 = [float(self.config.target_return)] * batch_size
+        else:
+            roads = [getattr(env, "road", None) for env in envs] if envs is not None else [None] * batch_size
+            r0 = [data_target_return(self.spec, c0, road) for road in roads]
         self.batch_size = batch_size
-        self.rtg = torch.full((batch_size,), r0 * self.config.reward_scale, device=self.device)
+        self.target_returns = r0
+        self.rtg = torch.tensor(r0, dtype=torch.float32, device=self.device) * self.config.reward_scale
         self.ctg = torch.full((batch_size,), c0 * self.config.cost_scale, device=self.device)
         self.t = 0
         self.steps: deque[dict[str, torch.Tensor]] = deque(maxlen=self.config.context_length)
@@ -326,7 +588,7 @@ class CDTPolicy(Policy):
             raise ValueError(f"observations have batch {size} but reset() was called with {self.batch_size}")
         step = {
             "rtg": self.rtg.clone(),
-            "ctg": self.ctg.clone(),
+            "ctg": cost_tokens(self.ctg.clone(), self.config),
             "latent": latent,
             # The current action token is not known yet; causality keeps it out of the state token's view.
             "action": torch.zeros(size, self.model.policy_head.gaussian.dim, device=self.device),

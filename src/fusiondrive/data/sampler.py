@@ -289,6 +289,9 @@ class SequenceSampler(Dataset):
         batch["mask"] = torch.from_numpy(padded(np.ones(real, dtype=bool)))
         batch["dones"] = torch.from_numpy(padded(ds.steps["terminals"][steps]))
         batch["timeouts"] = torch.from_numpy(padded(ds.steps["timeouts"][steps]))
+        # The window's whole episode outcome (raw units): CDT relabels on the episodes' frontier.
+        batch["episode_return"] = torch.tensor(float(ds.episode_returns[episode]), dtype=torch.float32)
+        batch["episode_cost"] = torch.tensor(float(ds.episode_costs[episode]), dtype=torch.float32)
         return batch
 
 
