@@ -16,6 +16,8 @@ from fusiondrive.cli import main
         (["evaluate", "expert:normal", "--setting", "sideways", "--data", "{tmp}"], "unknown setting"),
         (["evaluate", "expert:normal", "--backend", "mpi", "--data", "{tmp}"], "unknown backend"),
         (["evaluate", "expert:normal", "--episodes", "0", "--data", "{tmp}"], "--episodes"),
+        (["evaluate", "expert:normal", "--cost-budget", "0,,1", "--data", "{tmp}"], "--cost-budget"),
+        (["evaluate", "expert:normal", "--target-return", "1,x", "--data", "{tmp}"], "--target-return"),
         (["report", "{missing}", "--out", "{tmp}/report"], "does not exist"),
         (["demo", "--workers", "0", "--out", "{tmp}/demo"], "--workers"),
     ],

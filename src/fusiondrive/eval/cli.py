@@ -69,39 +69,29 @@ def register(app: typer.Typer) -> None:
 
         budgets = parse_values(cost_budget, "--cost-budget")
         returns = parse_values(target_return, "--target-return")
+        common = dict(
+            roads=roads,
+            workers=workers,
+            backend=backend,
+            address=address,
+            data=data,
+            allow_seed_overlap=allow_seed_overlap,
+            density_factor=density_factor,
+        )
         if len(budgets) > 1 or len(returns) > 1:
-            run_sweep(
-                target,
-                setting,
-                episodes,
-                start_seed,
-                budgets,
-                returns,
-                out if out is not None else sweep_dir(target, setting, start_seed, episodes),
-                roads=roads,
-                workers=workers,
-                backend=backend,
-                address=address,
-                data=data,
-                allow_seed_overlap=allow_seed_overlap,
-            )
+            sweep_out = out if out is not None else sweep_dir(target, setting, start_seed, episodes)
+            run_sweep(target, setting, episodes, start_seed, budgets, returns, sweep_out, **common)
             return
         evaluate(
             target,
             setting,
             episodes,
             start_seed,
-            roads=roads,
-            workers=workers,
-            backend=backend,
             target_return=returns[0],
             cost_budget=budgets[0],
             out=out,
-            address=address,
-            data=data,
-            allow_seed_overlap=allow_seed_overlap,
             record_frames=record_frames,
-            density_factor=density_factor,
+            **common,
         )
 
     @app.command("report")
