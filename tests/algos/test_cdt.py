@@ -1,0 +1,201 @@
+"""CDT's OSRL recipe: sampling weights, Pareto relabelling of both tokens, cost transform, budget."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from fusiondrive.algos.cdt import (
+    CDT,
+    CDTConfig,
+    cost_tokens,
+    data_target_return,
+    dataset_outcomes,
+    frontier_return,
+    pareto_frontier,
+)
+from fusiondrive.errors import UserError
+from fusiondrive.spec import DataSpec
+
+TINY = dict(
+    batch_size=16,
+    lr=3e-3,
+    context_length=3,
+    embed_dim=32,
+    n_layers=1,
+    n_heads=2,
+    dropout=0.0,
+    feature_dim=16,
+    latent_dim=16,
+    encoder_hidden=32,
+    warmup_steps=1,
+    modalities=("state",),
+)
+
+# Two roads; per episode (cost, return).
+COSTS = np.array([0.0, 0.5, 2.0, 4.0, 12.0, 0.0, 1.0, 3.0, 3.0])
+RETURNS = np.array([10.0, 30.0, 25.0, 60.0, 90.0, 5.0, 20.0, 40.0, 15.0])
+ROADS = np.array([b"straight"] * 5 + [b"curve"] * 4)
+
+
+def _dataset():
+    return SimpleNamespace(episode_costs=COSTS, episode_returns=RETURNS, episode_roads=ROADS)
+
+
+def _spec(state_dim: int = 4) -> DataSpec:
+    outcomes, _ = dataset_outcomes(_dataset())
+    return DataSpec(
+        modalities=("state",),
+        obs_shapes={"state": (state_dim,)},
+        obs_mean={"state": np.zeros(state_dim, np.float32)},
+        obs_std={"state": np.ones(state_dim, np.float32)},
+        horizon=50,
+        max_episode_return=float(RETURNS.max()),
+        max_episode_cost=float(COSTS.max()),
+        episode_outcomes=outcomes,
+    )
+
+
+def test_frontier_is_the_upper_envelope():
+    front_c, front_r = pareto_frontier(COSTS[:5], RETURNS[:5])
+    np.testing.assert_array_equal(front_c, [0.0, 0.5, 4.0, 12.0])
+    np.testing.assert_array_equal(front_r, [10.0, 30.0, 60.0, 90.0])
+    np.testing.assert_array_equal(frontier_return(front_c, front_r, [0.2, 3.9, 100.0]), [10.0, 30.0, 90.0])
+    assert frontier_return(front_c, front_r, -1.0) == -np.inf
+
+
+def test_sample_weights_are_max_zero_cmax_minus_cost():
+    config = CDTConfig(**TINY, c_max=3.5, augment_prob=0.0)
+    episodes = np.arange(len(COSTS))
+    weights = CDT.sample_weights(_dataset(), config, episodes)
+    np.testing.assert_allclose(weights, np.maximum(0.0, 3.5 - COSTS))
+    assert weights[4] == 0.0  # no floor: an episode costing >= c_max is never drawn as itself
+    # A subset keeps its own episodes' weights, in the order given.
+    np.testing.assert_allclose(CDT.sample_weights(_dataset(), config, np.array([7, 1])), [0.5, 3.0])
+    with pytest.raises(UserError, match="c_max"):
+        CDT.sample_weights(_dataset(), CDTConfig(**TINY, c_max=3.5, augment_prob=0.0), np.array([4]))
+
+
+def test_relabelled_copies_add_augment_prob_of_the_mass():
+    config = CDTConfig(**TINY, c_max=20.0, augment_prob=0.2)
+    weights = CDT.sample_weights(_dataset(), config, np.arange(len(COSTS)))
+    base = np.maximum(0.0, 20.0 - COSTS)
+    assert np.all(weights >= base - 1e-12)
+    # Episodes counted equal, the copies hold augment_prob of the mass.
+    assert (weights - base).sum() / weights.sum() == pytest.approx(0.2)
+
+
+def _relabel_everything(algo: CDT) -> None:
+    tensors = algo.relabel_tensors
+    tensors["probability"] = (tensors["count"] > 0).float()
+
+
+def test_relabelled_windows_lie_above_the_frontier_with_a_real_trajectory_within_the_cost():
+    config = CDTConfig(**TINY, c_max=20.0, reward_scale=0.1, cost_scale=2.0, relabel_targets=64)
+    spec = _spec()
+    algo = CDT(config, spec)
+    _relabel_everything(algo)
+    table = algo.relabel
+    # Every target lies on/above its road's frontier and its episode meets the target cost.
+    for i in range(len(table.roads)):
+        rows = table.rows[table.road_of == i]
+        front_c, front_r = pareto_frontier(rows[:, 0], rows[:, 1])
+        mine = table.road_of[table.target_row] == i
+        assert mine.any()
+        assert np.all(table.target_return[mine] >= frontier_return(front_c, front_r, table.target_cost[mine]))
+        assert np.all(table.rows[table.target_row[mine], 0] <= table.target_cost[mine])
+    # Windows of every episode (the last two positions real, the first padding).
+    attached = np.flatnonzero(table.targets_per_row > 0)
+    size, horizon = 64, 3
+    pick = np.resize(attached, size)
+    mask = torch.tensor([[False, True, True]] * size)
+    rtg = torch.rand(size, horizon) * mask
+    ctg = torch.rand(size, horizon) * mask
+    batch = {
+        "rtg": rtg,
+        "ctg": ctg,
+        "mask": mask,
+        "episode_cost": torch.tensor(table.rows[pick, 0], dtype=torch.float32),
+        "episode_return": torch.tensor(table.rows[pick, 1], dtype=torch.float32),
+    }
+    new_rtg, new_ctg, relabelled = algo.relabel_batch(batch)
+    assert relabelled.all()
+    d_return = (new_rtg - rtg) / config.reward_scale
+    d_cost = (new_ctg - ctg) / config.cost_scale
+    # Both token sequences shift by one constant over the real steps; padding is untouched.
+    assert torch.all(d_return[:, 0] == 0) and torch.all(d_cost[:, 0] == 0)
+    torch.testing.assert_close(d_return[:, 1], d_return[:, 2])
+    torch.testing.assert_close(d_cost[:, 1], d_cost[:, 2])
+    target_return = batch["episode_return"] + d_return[:, 2]
+    target_cost = batch["episode_cost"] + d_cost[:, 2]
+    assert torch.all(d_cost[:, 2] >= -1e-4)  # the real trajectory costs <= the target cost
+    # The implied target is one of the real episode's attached targets.
+    for k in range(size):
+        mine = table.target_row == pick[k]
+        gap = np.abs(table.target_cost[mine] - float(target_cost[k])) + np.abs(
+            table.target_return[mine] - float(target_return[k])
+        )
+        assert gap.min() < 1e-3
+
+
+def test_relabel_rate_is_about_augment_prob_under_the_sampling_weights():
+    config = CDTConfig(**TINY, c_max=20.0, augment_prob=0.2)
+    algo = CDT(config, _spec())
+    weights = CDT.sample_weights(_dataset(), config, np.arange(len(COSTS)))
+    _, row_of = dataset_outcomes(_dataset())
+    probability = algo.relabel_tensors["probability"].numpy()[row_of]
+    assert (weights * probability).sum() / weights.sum() == pytest.approx(0.2, rel=1e-5)
+
+
+def test_cost_token_transform():
+    ctg = torch.tensor([[0.0, 1.5, 3.0]])
+    reversed_config = CDTConfig(**TINY, cost_token="reversed", cost_offset=10.0, cost_scale=2.0)
+    torch.testing.assert_close(cost_tokens(ctg, reversed_config), 20.0 - ctg)
+    torch.testing.assert_close(cost_tokens(ctg, CDTConfig(**TINY, cost_token="remaining")), ctg)
+    with pytest.raises(UserError):
+        CDTConfig(**TINY, cost_token="inverse")
+
+
+def test_default_return_target_is_on_the_frontier_at_the_budget():
+    spec = _spec()
+    assert data_target_return(spec, 1.0, "straight") == 30.0
+    assert data_target_return(spec, 3.0, "curve") == 40.0
+    assert data_target_return(spec, -1.0, "curve") == 5.0  # below every cost: the cheapest
+    assert data_target_return(spec, 1.0, None) == 30.0  # all roads
+    policy = CDT(CDTConfig(**TINY), spec).policy()
+    policy.reset(2, cost_budget=4.0, envs=[SimpleNamespace(road="straight"), SimpleNamespace(road="curve")])
+    assert policy.target_returns == [60.0, 40.0]
+
+
+def test_budget_changes_the_first_action():
+    """Tiny learnable data: the same states, action +0.5 when the budget is 3, -0.5 when it is 0."""
+    torch.manual_seed(0)
+    config = CDTConfig(**TINY, cost_token="reversed", cost_offset=4.0, augment_prob=0.0)
+    spec = _spec()
+    algo = CDT(config, spec)
+    size, horizon = 32, config.context_length
+    mask = torch.tensor([[False, False, True]] * size)
+    for step in range(150):
+        state = torch.randn(size, horizon, 4) * mask[..., None]
+        budget = (torch.arange(size) % 2 * 3.0)[:, None].expand(size, horizon) * mask
+        actions = torch.where(budget > 0, 0.5, -0.5)[..., None].expand(size, horizon, 2) * mask[..., None]
+        batch = {
+            "obs/state": state,
+            "actions": actions,
+            "costs": torch.zeros(size, horizon),
+            "rtg": torch.full((size, horizon), 0.2) * mask,
+            "ctg": budget,
+            "timesteps": torch.zeros(size, horizon, dtype=torch.long),
+            "mask": mask,
+        }
+        algo.update(batch, step)
+    policy = algo.policy()
+    obs = {"state": np.zeros((1, 4), np.float32)}
+    policy.reset(1, target_return=20.0, cost_budget=0.0)
+    tight = policy.act(obs)
+    policy.reset(1, target_return=20.0, cost_budget=3.0)
+    loose = policy.act(obs)
+    assert tight[0, 0] < -0.2 and loose[0, 0] > 0.2
