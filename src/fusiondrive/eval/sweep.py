@@ -202,14 +202,17 @@ def sweep_figure(summary: dict[str, Any], path: str | Path) -> Path:
             lw=2,
             label=summary["target"].rstrip("/").split("/")[-1],
         )
-        for i, level in enumerate(summary.get("levels", [])):
-            ax.axhline(level[key], color=plt.cm.Greys(0.35 + 0.15 * i), ls="--", lw=1)
+        # The data's driver levels as reference points: each at its own mean episodic cost on
+        # the x axis (the budget it would need), so the cost panel's diagonal reads "within budget".
+        levels = summary.get("levels", []) if swept == "cost_budget" else []
+        for i, level in enumerate(sorted(levels, key=lambda item: item["cost"])):
+            ax.scatter(level["cost"], level[key], marker="s", s=36, color="0.45", zorder=3)
             ax.annotate(
                 f"data: {level['level']}",
-                (x[-1] if x else 0, level[key]),
+                (level["cost"], level[key]),
+                textcoords="offset points",
+                xytext=(6, -12 if i % 2 else 5),
                 fontsize=7,
-                ha="right",
-                va="bottom",
                 color="0.3",
             )
         if key == "cost" and swept == "cost_budget":
