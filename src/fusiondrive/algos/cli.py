@@ -16,7 +16,7 @@ def register(app: typer.Typer) -> None:
         name: Annotated[str, typer.Argument(help="Algorithm name (see `fusiondrive algos`).")],
         data: Annotated[Path, typer.Option("--data", help="Dataset directory (from `fusiondrive collect`).")],
         out: Annotated[Path, typer.Option("--out", help="Run directory to create (or continue, --resume).")],
-        preset: Annotated[str, typer.Option(help="quick (CPU minutes) or paper (paper-sized).")] = "quick",
+        preset: Annotated[str, typer.Option(help="quick, paper, or its own (fusion: cpu).")] = "quick",
         steps: Annotated[int | None, typer.Option(help="Gradient updates (default: the preset's).")] = None,  # noqa: UP045 - typer needs Optional
         seed: Annotated[int, typer.Option(help="Seed of weights, batches and dropout.")] = 0,
         device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
