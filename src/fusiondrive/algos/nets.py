@@ -379,6 +379,7 @@ def cost_threshold(spec: DataSpec, gamma: float) -> float:
 # ---------------------------------------------------------------------------------------------
 # Safe-episode selection shared by the safe imitation baselines (bc-safe, icil, bnn, gsa)
 
+
 def safe_episodes(episode_costs: np.ndarray, episodes: np.ndarray, cost_limit: float) -> np.ndarray:
     """The subset of ``episodes`` whose episodic cost is strictly below ``cost_limit``.
 
