@@ -23,7 +23,9 @@ The data recipe (OSRL's):
   relabel_return_gap * (return range)``, on or above the frontier; each is attached to the
   nearest (range-normalized) episode of that road with ``C_e <= C*``. A window of an attached
   episode is relabelled (with the probability its copies' share of that episode's sampling mass
-  gives; about ``augment_prob`` of all windows) by shifting every real return token by
+  gives; copies are ``augment_prob`` of the trajectories, episodes counted equal as in OSRL,
+  so a larger share of windows when the attached frontier episodes are long) by shifting every
+  real return token by
   ``R* - R_e`` and every cost-to-go by ``C* - C_e`` (both scaled): the window then asks for a
   target on/above the frontier that its real behaviour (cost ``C_e <= C*``) meets.
 - Cost-token transform (``cost_token``): ``"remaining"`` feeds the scaled cost-to-go;
@@ -87,7 +89,7 @@ class CDTConfig(AlgoConfig):
     temperature_lr: float = 1e-4
     # Episode sampling weight max(0, c_max - C_episode) (OSRL: 70 for budgets 10-40); None: uniform.
     c_max: float | None = 10.0
-    augment_prob: float = 0.2  # about this share of windows is Pareto-relabelled (0: off)
+    augment_prob: float = 0.2  # relabelled copies' share of trajectories (0: off), as OSRL counts
     relabel_targets: int = 256  # targets (C*, R*) drawn over all roads, split by episode count
     relabel_return_gap: float = 0.1  # R* - F(C*) up to this share of the road's return range
     cost_token: str = "reversed"  # "remaining": C_t; "reversed": cost_offset - C_t (OSRL: 50 - C)
