@@ -39,10 +39,13 @@ TINY = dict(
 COSTS = np.array([0.0, 0.5, 2.0, 4.0, 12.0, 0.0, 1.0, 3.0, 3.0])
 RETURNS = np.array([10.0, 30.0, 25.0, 60.0, 90.0, 5.0, 20.0, 40.0, 15.0])
 ROADS = np.array([b"straight"] * 5 + [b"curve"] * 4)
+LENGTHS = np.array([40, 90, 60, 200, 300, 30, 70, 150, 80])
 
 
-def _dataset():
-    return SimpleNamespace(episode_costs=COSTS, episode_returns=RETURNS, episode_roads=ROADS)
+def _dataset(lengths=LENGTHS):
+    return SimpleNamespace(
+        episode_costs=COSTS, episode_returns=RETURNS, episode_roads=ROADS, episode_lengths=lengths
+    )
 
 
 def _spec(state_dim: int = 4) -> DataSpec:
@@ -81,11 +84,18 @@ def test_sample_weights_are_max_zero_cmax_minus_cost():
 
 def test_relabelled_copies_add_augment_prob_of_the_mass():
     config = CDTConfig(**TINY, c_max=20.0, augment_prob=0.2)
-    weights = CDT.sample_weights(_dataset(), config, np.arange(len(COSTS)))
+    equal = np.full(len(COSTS), 100)
+    weights = CDT.sample_weights(_dataset(equal), config, np.arange(len(COSTS)))
     base = np.maximum(0.0, 20.0 - COSTS)
     assert np.all(weights >= base - 1e-12)
-    # Episodes counted equal, the copies hold augment_prob of the mass.
+    # Equal lengths: the copies hold augment_prob of the mass, no rescaling needed.
     assert (weights - base).sum() / weights.sum() == pytest.approx(0.2)
+    # Unequal lengths: episodes without copies keep the formula; those with copies share one factor.
+    scaled = CDT.sample_weights(_dataset(), config, np.arange(len(COSTS)))
+    attached = ~np.isclose(weights, base)
+    np.testing.assert_allclose(scaled[~attached], base[~attached])
+    ratio = scaled[attached] / weights[attached]
+    np.testing.assert_allclose(ratio, ratio[0])
 
 
 def _relabel_everything(algo: CDT) -> None:
@@ -144,10 +154,13 @@ def test_relabelled_windows_lie_above_the_frontier_with_a_real_trajectory_within
 def test_relabel_rate_is_about_augment_prob_under_the_sampling_weights():
     config = CDTConfig(**TINY, c_max=20.0, augment_prob=0.2)
     algo = CDT(config, _spec())
-    weights = CDT.sample_weights(_dataset(), config, np.arange(len(COSTS)))
-    _, row_of = dataset_outcomes(_dataset())
-    probability = algo.relabel_tensors["probability"].numpy()[row_of]
-    assert (weights * probability).sum() / weights.sum() == pytest.approx(0.2, rel=1e-5)
+    for episodes in (np.arange(len(COSTS)), np.array([0, 1, 3, 4, 6, 7])):
+        weights = CDT.sample_weights(_dataset(), config, episodes)
+        _, row_of = dataset_outcomes(_dataset())
+        probability = algo.relabel_tensors["probability"].numpy()[row_of[episodes]]
+        # Steps are drawn with their episode's weight: the share of relabelled windows.
+        mass = weights * LENGTHS[episodes]
+        assert (mass * probability).sum() / mass.sum() == pytest.approx(0.2, rel=1e-5)
 
 
 def test_cost_token_transform():

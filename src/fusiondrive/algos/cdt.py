@@ -21,13 +21,14 @@ The data recipe (OSRL's):
   (``DataSpec.episode_outcomes``) is ``F(c) = max {R_e : C_e <= c}``. Targets ``(C*, R*)`` are
   drawn with ``C*`` uniform over the road's cost range and ``R* = F(C*) + U(0, 1) *
   relabel_return_gap * (return range)``, on or above the frontier; each is attached to the
-  nearest (range-normalized) episode of that road with ``C_e <= C*``. A window of an attached
-  episode is relabelled (with the probability its copies' share of that episode's sampling mass
-  gives; copies are ``augment_prob`` of the trajectories, episodes counted equal as in OSRL,
-  so a larger share of windows when the attached frontier episodes are long) by shifting every
-  real return token by
-  ``R* - R_e`` and every cost-to-go by ``C* - C_e`` (both scaled): the window then asks for a
-  target on/above the frontier that its real behaviour (cost ``C_e <= C*``) meets.
+  nearest (range-normalized) episode of that road with ``C_e <= C*``. Each target is a copy of
+  its episode sampled with weight ``max(0, c_max - C*)``; the copies hold ``augment_prob`` of
+  the sampling mass (``sample_weights`` rescales the episodes with copies so that this holds
+  per drawn window, given the episode lengths). A drawn window of an attached episode is
+  relabelled with its copies' share of that episode's mass, with one of its targets, by
+  shifting every real return token by ``R* - R_e`` and every cost-to-go by ``C* - C_e`` (both
+  scaled): the window then asks for a target on/above the frontier that its real behaviour
+  (cost ``C_e <= C*``) meets.
 - Cost-token transform (``cost_token``): ``"remaining"`` feeds the scaled cost-to-go;
   ``"reversed"`` (OSRL) feeds ``(cost_offset - C_t) * cost_scale``, so a tight budget is a large
   input.
@@ -197,14 +198,21 @@ class RelabelTable:
             return np.ones(len(self.rows))
         return np.maximum(0.0, c_max - self.rows[:, 0])
 
+    def target_weights(self, c_max: float | None) -> np.ndarray:
+        """Each target's copy weight, ``max(0, c_max - C*)`` (a copy is sampled by its new cost)."""
+        if c_max is None:
+            return np.ones(len(self.target_row))
+        return np.maximum(0.0, c_max - self.target_cost)
+
     def copy_weights(self, c_max: float | None, augment_prob: float) -> np.ndarray:
-        """Per-step sampling weight of each row's relabelled copies: ``targets_per_row * lam``,
-        ``lam`` set so the copies hold ``augment_prob`` of the mass (episodes counted equal)."""
-        base = self.base_weights(c_max)
-        if augment_prob <= 0 or len(self.target_row) == 0 or base.sum() <= 0:
+        """Per-step sampling weight of each row's relabelled copies: ``lam`` times the sum of its
+        targets' weights, ``lam`` set so the copies hold ``augment_prob`` of the mass (episodes
+        counted equal; ``CDT.sample_weights`` corrects for the lengths)."""
+        base, target = self.base_weights(c_max), self.target_weights(c_max)
+        if augment_prob <= 0 or target.sum() <= 0 or base.sum() <= 0:
             return np.zeros(len(self.rows))
-        lam = augment_prob / (1.0 - augment_prob) * base.sum() / len(self.target_row)
-        return self.targets_per_row * lam
+        lam = augment_prob / (1.0 - augment_prob) * base.sum() / target.sum()
+        return np.bincount(self.target_row, weights=target, minlength=len(self.rows)) * lam
 
     def relabel_probability(self, c_max: float | None, augment_prob: float) -> np.ndarray:
         """Per row: the chance that one of its drawn windows is a relabelled copy."""
@@ -371,8 +379,11 @@ class CDT(Algorithm):
         self.relabel = RelabelTable.build(
             spec.episode_outcomes, config.relabel_targets, config.relabel_return_gap
         )
-        counts = self.relabel.targets_per_row
-        by_row = np.argsort(self.relabel.target_row, kind="stable")
+        # Targets a copy could be drawn for (positive copy weight), sorted by row; a relabelled
+        # window takes one of its row's uniformly.
+        usable = np.flatnonzero(self.relabel.target_weights(config.c_max) > 0)
+        by_row = usable[np.argsort(self.relabel.target_row[usable], kind="stable")]
+        counts = np.bincount(self.relabel.target_row[usable], minlength=len(self.relabel.rows))
 
         def as_tensor(x: Any, dtype: torch.dtype = torch.float32) -> torch.Tensor:
             return torch.as_tensor(x, dtype=dtype, device=self.device)
@@ -390,17 +401,29 @@ class CDT(Algorithm):
     @classmethod
     def sample_weights(cls, dataset: Any, config: CDTConfig, episodes: np.ndarray) -> np.ndarray | None:
         """Per-step weight of each training episode: ``max(0, c_max - C_e)`` plus its relabelled
-        copies' weight (``RelabelTable.copy_weights``)."""
+        copies' weight (``RelabelTable.copy_weights``). Episodes with copies are then scaled by
+        one common factor (their per-window relabel probability is unchanged) so the relabelled
+        windows are ``augment_prob`` of all drawn windows given the episode lengths."""
         outcomes, row_of = dataset_outcomes(dataset)
         table = RelabelTable.build(outcomes, config.relabel_targets, config.relabel_return_gap)
-        weights = (table.base_weights(config.c_max) + table.copy_weights(config.c_max, config.augment_prob))[
-            row_of[np.asarray(episodes, np.int64)]
-        ]
+        rows = row_of[np.asarray(episodes, np.int64)]
+        base = table.base_weights(config.c_max)[rows]
+        copies = table.copy_weights(config.c_max, config.augment_prob)[rows]
+        weights = base + copies
         if len(weights) and weights.sum() <= 0:
             raise UserError(
                 f"cdt: every training episode costs at least c_max={config.c_max}; "
                 "raise it with --set c_max=..."
             )
+        lengths = np.asarray(dataset.episode_lengths, np.float64)[np.asarray(episodes, np.int64)]
+        attached = copies > 0
+        relabel_mass = float((copies * lengths)[attached].sum())
+        attached_mass = float((weights * lengths)[attached].sum())
+        other_mass = float((weights * lengths)[~attached].sum())
+        share = config.augment_prob
+        if share > 0 and other_mass > 0 and relabel_mass > share * attached_mass:
+            # s X / (s Y + Z) = share for X relabelled and Y total mass of attached, Z the rest.
+            weights[attached] *= share * other_mass / (relabel_mass - share * attached_mass)
         return weights
 
     def _inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, Any]:
