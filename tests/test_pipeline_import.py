@@ -47,6 +47,10 @@ def test_method_from_run_names_rows_after_their_run_directory(tmp_path):
     evaluation = load_evaluation(path)
     evaluation["config"]["run_dir"] = str(tmp_path / "runs" / "B-tokens")  # as a real run records it
     path.write_text(json.dumps(evaluation))
-    import_evaluations([str(path)], tmp_path / "ladder", method_from_run=True)
-    (row,) = read_jsonl(tmp_path / "ladder" / RESULTS_JSONL)
-    assert row["method"] == "B-tokens" and row["algorithm"] == "fake-algo"
+    seeded = tmp_path / "evals" / "seeded.json"
+    evaluation["config"]["run_dir"] = str(tmp_path / "runs" / "cpu-s3")  # training seed 3: pooled as cpu
+    seeded.write_text(json.dumps(evaluation))
+    import_evaluations([str(path), str(seeded)], tmp_path / "ladder", method_from_run=True)
+    rows = read_jsonl(tmp_path / "ladder" / RESULTS_JSONL)
+    assert sorted(r["method"] for r in rows) == ["B-tokens", "cpu"]
+    assert all(r["algorithm"] == "fake-algo" for r in rows)

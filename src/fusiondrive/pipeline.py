@@ -1432,7 +1432,8 @@ def import_evaluations(
     row with the evaluation's own provenance (its command, the run's preset, steps and config
     from ``run.json``). ``out`` must be new or a previous import: nothing else is overwritten.
     With ``method_from_run`` a run's rows are named after its directory instead of its
-    algorithm (variants of one algorithm trained with different ``--set``, e.g. a ladder).
+    algorithm (variants of one algorithm trained with different ``--set``, e.g. a ladder);
+    runs named ``NAME-s<training seed>`` pool as the seeds of ``NAME``.
     Returns the number of rows.
     """
     from fusiondrive.algos import runs
@@ -1489,7 +1490,11 @@ def import_evaluations(
         commands.append(config["command"])
         row = registry_row(evaluation, config["setting"], provenance)
         if method_from_run and run_dir:
-            row["algorithm"], row["method"] = row["method"], Path(run_dir).name
+            # Runs NAME-s<seed> of one variant pool as its training seeds.
+            label = Path(run_dir).name
+            suffix = f"-s{config.get('training_seed')}"
+            label = label[: -len(suffix)] if label.endswith(suffix) and len(label) > len(suffix) else label
+            row["algorithm"], row["method"] = row["method"], label
         rows.append(row)
     out.mkdir(parents=True, exist_ok=True)
     write_registry(out, rows)
