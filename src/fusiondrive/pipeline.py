@@ -56,12 +56,12 @@ from fusiondrive.spec import (
     FINAL_CHECKPOINT,
     LAST_CHECKPOINT,
     RUN_FILE,
+    VALIDATION_SEED_START,
 )
 
 SPEC_DIR = Path(__file__).resolve().parent / "configs" / "study"
 BUILTIN_SPECS = ("smoke", "quick", "standard", "paper")
 TEST_SEED_START = EVAL_SEED_START  # above every data seed
-VALIDATION_SEED_START = 2_000_000  # checkpoint curves: their own range, never the test seeds
 DEFAULT_EXPERTS = ("expert:cautious", "expert:normal")
 JOBS_DIR = "jobs"
 LOCK_GRACE_S = 15.0  # how long a job lock of a just-killed study may take to be released

@@ -39,3 +39,8 @@ class Policy(abc.ABC):
 
     def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Receive the reward and cost ``[B]`` of the step just taken (default: ignore)."""
+
+    def set_default_cost_budget(self, cost_budget: float) -> None:
+        """The ``C0`` that ``reset`` uses when given none (a budget calibrated on validation
+        seeds). Only budget-conditioned policies take one."""
+        raise TypeError(f"{type(self).__name__} is not conditioned on a cost budget")

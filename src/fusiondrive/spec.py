@@ -28,6 +28,11 @@ COST_LIMIT = 1.0
 
 # Collected scenario seeds are seed * 100_000 + i, all below this; evaluation draws from here up.
 EVAL_SEED_START = 1_000_000
+# Validation scenario seeds (model selection, budget calibration, checkpoint curves) start here:
+# their own range, above the test seeds [EVAL_SEED_START, VALIDATION_SEED_START), never mixed.
+VALIDATION_SEED_START = 2_000_000
+# What `fusiondrive calibrate` writes into a run directory (budgets chosen on validation seeds).
+CALIBRATION_FILE = "calibration.json"
 
 # A run directory (docs/training.md):
 #   RUN/run.json               algo, config, seed, data spec, dataset fingerprint, env_config, seeds

@@ -574,6 +574,9 @@ class FusionPolicy(Policy):
         self.rtg_trace: list[np.ndarray] = []
         self.ctg_trace: list[np.ndarray] = []
 
+    def set_default_cost_budget(self, cost_budget: float) -> None:
+        self.default_cost_budget = float(cost_budget)
+
     def data_target_return(self, cost_budget: float, road: str | None) -> float:
         """R0 from the data: the configured quantile of the returns of episodes on ``road`` (all
         roads if unknown) whose cost is within ``cost_budget``; if none is, the cheapest tenth."""

@@ -24,6 +24,7 @@ from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.errors import UserError
 from fusiondrive.policy import Policy
 from fusiondrive.spec import (
+    CALIBRATION_FILE,
     CHECKPOINT_DIR,
     FINAL_CHECKPOINT,
     LAST_CHECKPOINT,
@@ -223,7 +224,26 @@ def load_policy(
 ) -> tuple[Policy, RunInfo]:
     """``(policy, run info)`` of a trained run; the evaluator calls this in each worker."""
     algo, info = _load(run_dir, device, checkpoint)
-    return algo.policy(), info
+    policy = algo.policy()
+    calibration = read_calibration(run_dir)
+    if calibration is not None:
+        policy.set_default_cost_budget(calibration["cost_budget"])
+    return policy, info
+
+
+def read_calibration(run_dir: str | Path) -> dict[str, Any] | None:
+    """The budget ``fusiondrive calibrate`` chose for this run on validation seeds, if any."""
+    path = Path(run_dir) / CALIBRATION_FILE
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+        float(data["cost_budget"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise UserError(
+            f"{path} is damaged ({err}); re-run `fusiondrive calibrate {run_dir}` or delete it"
+        ) from err
+    return data
 
 
 def _load(run_dir: str | Path, device: str | torch.device, checkpoint: str) -> tuple[Algorithm, RunInfo]:

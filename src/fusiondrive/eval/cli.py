@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from fusiondrive.spec import EVAL_SEED_START
+from fusiondrive.spec import EVAL_SEED_START, VALIDATION_SEED_START
 
 
 def register(app: typer.Typer) -> None:
@@ -93,6 +93,25 @@ def register(app: typer.Typer) -> None:
             record_frames=record_frames,
             **common,
         )
+
+    @app.command("calibrate")
+    def calibrate_command(
+        run: Annotated[str, typer.Argument(help="A training run directory of a budget-conditioned method.")],
+        budgets: Annotated[str, typer.Option(help="Candidate budgets C0, comma-separated.")] = "0,0.5,1",
+        episodes: Annotated[int, typer.Option(help="Validation episodes per candidate.")] = 30,
+        start_seed: Annotated[
+            int, typer.Option(help="First validation seed (>= 2,000,000, never a test seed).")
+        ] = VALIDATION_SEED_START,
+        setting: Annotated[
+            str, typer.Option(help="Setting the candidates are evaluated in.")
+        ] = "policy-mismatch",
+        workers: Annotated[int, typer.Option(help="Simulator processes.")] = 1,
+    ) -> None:
+        """Choose the run's default cost budget C0 on validation seeds (written to RUN/calibration.json)."""
+        from fusiondrive.eval.calibrate import calibrate
+        from fusiondrive.eval.sweep import parse_values
+
+        calibrate(run, parse_values(budgets, "--budgets"), episodes, start_seed, setting, workers=workers)
 
     @app.command("report")
     def report_command(

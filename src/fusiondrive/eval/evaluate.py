@@ -276,6 +276,15 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
+def _calibration(info: TargetInfo) -> dict[str, Any] | None:
+    if info.kind != "run" or info.run_dir is None:
+        return None
+    from fusiondrive.algos.runs import read_calibration
+
+    found = read_calibration(info.run_dir)
+    return None if found is None else {k: found[k] for k in ("cost_budget", "rule", "seeds", "command")}
+
+
 def default_out_path(info: TargetInfo, setting: str, start_seed: int, episodes: int) -> Path:
     name = f"{setting}_seed{start_seed}_n{episodes}.json"
     if info.run_dir is not None:
@@ -504,6 +513,8 @@ def _evaluate(
         "overlapping_seeds": overlap,
         "target_return": target_return,
         "cost_budget": cost_budget,
+        # The run's own default C0 when --cost-budget is not given (fusiondrive calibrate).
+        "calibration": _calibration(info) if cost_budget is None else None,
         "horizon": horizon,
         "env_config": env_config,
         "backend": backend,
