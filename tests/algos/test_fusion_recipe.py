@@ -124,3 +124,12 @@ def test_cosine_decay_runs_from_lr_to_a_tenth_after_warmup():
     assert scheduled_lr(1.0, 60, 10, 110, "cosine") == pytest.approx(0.55)
     assert scheduled_lr(1.0, 110, 10, 110, "cosine") == pytest.approx(0.1)
     assert all(scheduled_lr(1.0, s, 10, 110, "none") == warmup_lr(1.0, s, 10) for s in range(0, 120, 7))
+
+
+def test_a_calibrated_default_budget_is_what_reset_uses_unless_one_is_given():
+    policy = make_algo().policy()
+    policy.set_default_cost_budget(0.25)
+    policy.reset(2)
+    assert policy.ctg[:, 0].tolist() == pytest.approx([0.25 * policy.config.cost_scale] * 2)
+    policy.reset(1, cost_budget=3.0)
+    assert policy.ctg[0, 0].item() == pytest.approx(3.0 * policy.config.cost_scale)
