@@ -29,9 +29,10 @@ The data recipe (OSRL's):
   shifting every real return token by ``R* - R_e`` and every cost-to-go by ``C* - C_e`` (both
   scaled): the window then asks for a target on/above the frontier that its real behaviour
   (cost ``C_e <= C*``) meets.
-- Cost-token transform (``cost_token``): ``"remaining"`` feeds the scaled cost-to-go;
+- Cost-token transform (``cost_token``): ``"remaining"`` (default) feeds the scaled cost-to-go;
   ``"reversed"`` (OSRL) feeds ``(cost_offset - C_t) * cost_scale``, so a tight budget is a large
-  input.
+  input (at kappa = 1 the offset swamps the budget in the embedding's LayerNorm; see
+  docs/baselines.md).
 
 Acting: ``reset`` sets ``C_0`` (default: kappa) and ``R_0`` (default: the frontier's return at
 ``C_0`` on the env's road, all roads when unknown); ``observe`` subtracts each step's reward and
@@ -93,7 +94,7 @@ class CDTConfig(AlgoConfig):
     augment_prob: float = 0.2  # relabelled copies' share of trajectories (0: off), as OSRL counts
     relabel_targets: int = 256  # targets (C*, R*) drawn over all roads, split by episode count
     relabel_return_gap: float = 0.1  # R* - F(C*) up to this share of the road's return range
-    cost_token: str = "reversed"  # "remaining": C_t; "reversed": cost_offset - C_t (OSRL: 50 - C)
+    cost_token: str = "remaining"  # "remaining": C_t; "reversed": cost_offset - C_t (OSRL: 50 - C)
     cost_offset: float = 10.0
     weight_decay: float = 1e-4
     warmup_steps: int = 1000
