@@ -8,9 +8,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from fusiondrive.algos.nets import SafeEpisodeSelection
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
+from fusiondrive.algos.safe_imitation import SafeEpisodeSelection
 from fusiondrive.errors import UserError
 
 SAFE_IMITATION = ("bc-safe", "icil", "bnn", "gsa")

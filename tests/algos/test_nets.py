@@ -1,4 +1,5 @@
-"""Shared baseline networks: budget conversion, PID Lagrangian, VAE, MMD, critics, encoder."""
+"""Shared baseline pieces: budget conversion and PID Lagrangian (algos.safe_q); VAE, MMD, critics,
+encoder (models.nets)."""
 
 from __future__ import annotations
 
@@ -7,16 +8,9 @@ import pytest
 import torch
 
 from fusiondrive.algos.bear_lag import mmd_laplacian
-from fusiondrive.algos.nets import (
-    VAE,
-    GaussianActor,
-    ObsEncoder,
-    PIDLagrangian,
-    QEnsemble,
-    per_step_cost_threshold,
-    soft_update,
-)
+from fusiondrive.algos.safe_q import PIDLagrangian, per_step_cost_threshold
 from fusiondrive.errors import UserError
+from fusiondrive.models.nets import VAE, GaussianActor, ObsEncoder, QEnsemble, soft_update
 from tests.algos.helpers_baselines import imitation_data
 
 torch.set_num_threads(1)

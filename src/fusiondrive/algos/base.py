@@ -2,16 +2,21 @@
 
 One trainer (``trainer.py``) drives any ``Algorithm``: it builds the algorithm's sampler,
 feeds batches to ``update`` and saves ``state_dict``; one evaluator drives its ``policy()``.
+Two helpers for writing one: ``FeedForwardPolicy`` (any ``obs -> action`` function as a
+``Policy``) and ``module_state`` / ``load_module_state`` (named modules and optimizers as a
+checkpoint).
 """
 
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
+from torch import nn
 
 from fusiondrive.policy import Policy
 from fusiondrive.spec import DataSpec
@@ -61,3 +66,39 @@ class Algorithm(abc.ABC):
     @abc.abstractmethod
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Inverse of ``state_dict``."""
+
+
+class FeedForwardPolicy(Policy):
+    """A memoryless policy: ``act`` runs ``act_fn`` (torch obs dict -> ``[B, A]`` actions) without
+    gradients on the given device. The caller puts its modules in eval mode."""
+
+    def __init__(self, act_fn: Callable[[dict[str, torch.Tensor]], torch.Tensor], modalities, device):
+        self.act_fn = act_fn
+        self.modalities = tuple(modalities)
+        self.device = torch.device(device)
+
+    def reset(self, batch_size=1, *, target_return=None, cost_budget=None, envs=None) -> None:
+        """Nothing to reset: the policy has no memory and ignores return/cost targets."""
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        tensors = {m: torch.as_tensor(np.asarray(obs[m]), device=self.device) for m in self.modalities}
+        with torch.no_grad():
+            action = self.act_fn(tensors)
+        return action.clamp(-1.0, 1.0).cpu().numpy().astype(np.float32)
+
+
+def module_state(modules: dict[str, nn.Module], optimizers: dict[str, torch.optim.Optimizer]) -> dict:
+    """Checkpoint helper: every module's and optimizer's state under its name."""
+    return {
+        "modules": {k: m.state_dict() for k, m in modules.items()},
+        "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+    }
+
+
+def load_module_state(
+    state: dict, modules: dict[str, nn.Module], optimizers: dict[str, torch.optim.Optimizer]
+) -> None:
+    for k, m in modules.items():
+        m.load_state_dict(state["modules"][k])
+    for k, o in optimizers.items():
+        o.load_state_dict(state["optimizers"][k])

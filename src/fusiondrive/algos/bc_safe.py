@@ -4,7 +4,7 @@
 kappa. With kappa = 1 a collision or leaving the road costs exactly 1 and ends the episode, so
 "cost <= 1" would keep crashed episodes that had no other cost; "< kappa" is what the paper
 means by "no critical violation occurred". The trainer calls it to restrict the sampler. The
-hook is ``nets.SafeEpisodeSelection``, shared with icil, bnn and gsa; ``safe_episodes_only:
+hook is ``safe_imitation.SafeEpisodeSelection``, shared with icil, bnn and gsa; ``safe_episodes_only:
 false`` turns it off (plain BC on every episode).
 
 Loss: ``L = |pi(s) - a|^2`` (deterministic tanh actor; acting uses ``pi(s)`` itself).
@@ -17,18 +17,10 @@ from typing import Any
 
 import torch
 
-from fusiondrive.algos.base import Algorithm
-from fusiondrive.algos.nets import (
-    DeterministicActor,
-    FeedForwardPolicy,
-    ObsEncoder,
-    SafeEpisodeSelection,
-    SafeImitationConfig,
-    load_module_state,
-    module_state,
-    safe_episodes,
-)
+from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_state, module_state
 from fusiondrive.algos.registry import register
+from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig, safe_episodes
+from fusiondrive.models.nets import DeterministicActor, ObsEncoder
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 from fusiondrive.spec import DataSpec

@@ -33,29 +33,15 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
-from fusiondrive.algos.base import Algorithm
-from fusiondrive.algos.nets import (
-    VAE,
-    FeedForwardPolicy,
-    ObsEncoder,
-    PerturbationActor,
-    PIDLagrangian,
-    QEnsemble,
-    SafeQConfig,
-    cost_threshold,
-    load_module_state,
-    module_state,
-    soft_update,
-    transition_tensors,
-)
 from fusiondrive.algos.registry import register
-from fusiondrive.models.optim import adamw, minimize
-from fusiondrive.policy import Policy
+from fusiondrive.algos.safe_q import SafeQAlgorithm, SafeQConfig
+from fusiondrive.models.nets import VAE, PerturbationActor, soft_update
+from fusiondrive.models.optim import minimize
 from fusiondrive.spec import DataSpec
 
 
@@ -67,7 +53,7 @@ class BCQLagConfig(SafeQConfig):
 
 
 @register("bcq-lag")
-class BCQLag(Algorithm):
+class BCQLag(SafeQAlgorithm):
     name = "bcq-lag"
     description = "BCQ (VAE + perturbation actor + twin critics) with a cost critic and PID Lagrangian"
     config_cls = BCQLagConfig
@@ -76,58 +62,26 @@ class BCQLag(Algorithm):
     def __init__(self, config: BCQLagConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)
         c = config
-        self.threshold = cost_threshold(spec, c.gamma)
-        self.encoder = ObsEncoder(spec, c.modalities, c.bev_features).to(self.device)
-        dim, act = self.encoder.out_dim, spec.action_dim
-        self.vae = VAE(dim, act, c.vae_latent_dim, c.hidden).to(self.device)
-        self.actor = PerturbationActor(dim, act, c.hidden, c.perturbation).to(self.device)
-        self.reward_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
-        self.cost_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
-        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
-        # The encoder (parameter-free unless BEV is used) learns from the critics' TD errors.
-        critic_params = [
-            *self.reward_critic.parameters(),
-            *self.cost_critic.parameters(),
-            *self.encoder.parameters(),
-        ]
-        self.optimizers = {
-            "vae": adamw(self.vae.parameters(), c.vae_lr),
-            "actor": adamw(self.actor.parameters(), c.actor_lr),
-            "critic": adamw(critic_params, c.critic_lr),
-        }
-        self.lagrangian = PIDLagrangian(
-            self.threshold, c.pid_kp, c.pid_ki, c.pid_kd, max_value=c.lagrangian_max
-        )
+        self.lagrangian = self.pid_lagrangian()
         # Fixed latents make acting deterministic while still scoring several VAE modes.
         generator = torch.Generator().manual_seed(0)
         latents = torch.randn(c.num_candidates, c.vae_latent_dim, generator=generator)
         self.act_latents = latents.clamp(-VAE.LATENT_CLIP, VAE.LATENT_CLIP).to(self.device)
 
-    def _modules(self) -> dict[str, torch.nn.Module]:
-        return {
-            "encoder": self.encoder,
-            "vae": self.vae,
-            "actor": self.actor,
-            "reward_critic": self.reward_critic,
-            "cost_critic": self.cost_critic,
-            "actor_target": self.actor_target,
-            "reward_critic_target": self.reward_critic_target,
-            "cost_critic_target": self.cost_critic_target,
-        }
+    def make_actor(self, feature_dim: int, action_dim: int) -> nn.Module:
+        return PerturbationActor(feature_dim, action_dim, self.config.hidden, self.config.perturbation)
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {**super().modules(), "actor_target": self.actor_target}
 
     def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
         c = self.config
-        b = transition_tensors(batch, c.modalities, self.device)
+        b, features, next_features = self.encode(batch)
         lam = self.lagrangian.value
-        features = self.encoder(b["obs"])
-        with torch.no_grad():
-            next_features = self.encoder(b["next_obs"])
 
         # 1. behaviour VAE
-        vae_loss, vae_metrics = self.vae.loss(features.detach(), b["actions"], c.vae_kl_weight)
-        minimize(self.optimizers["vae"], vae_loss)
+        vae_loss, vae_metrics = self.vae_step(features.detach(), b["actions"])
 
         # 2. reward and cost critics
         with torch.no_grad():
@@ -163,8 +117,7 @@ class BCQLag(Algorithm):
         self.lagrangian.update(policy_cost)
 
         soft_update(self.actor_target, self.actor, c.tau)
-        soft_update(self.reward_critic_target, self.reward_critic, c.tau)
-        soft_update(self.cost_critic_target, self.cost_critic, c.tau)
+        self.update_targets()
         return {
             "vae_loss": vae_loss.item(),
             **vae_metrics,
@@ -203,13 +156,3 @@ class BCQLag(Algorithm):
         )
         best = score.view(batch_size, n).argmax(1)
         return candidates.view(batch_size, n, -1)[torch.arange(batch_size, device=best.device), best]
-
-    def policy(self) -> Policy:
-        return FeedForwardPolicy(self.act, self.config.modalities, self.device)
-
-    def state_dict(self) -> dict[str, Any]:
-        return {**module_state(self._modules(), self.optimizers), "lagrangian": self.lagrangian.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        load_module_state(state, self._modules(), self.optimizers)
-        self.lagrangian.load_state_dict(state["lagrangian"])

@@ -19,32 +19,18 @@ Acting (deterministic): ``tanh(mean)``.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
-from fusiondrive.algos.base import Algorithm
-from fusiondrive.algos.nets import (
-    VAE,
-    FeedForwardPolicy,
-    GaussianActor,
-    ObsEncoder,
-    PIDLagrangian,
-    QEnsemble,
-    SafeQConfig,
-    cost_threshold,
-    load_module_state,
-    module_state,
-    soft_update,
-    transition_tensors,
-)
 from fusiondrive.algos.registry import register
-from fusiondrive.models.optim import adamw, minimize
-from fusiondrive.policy import Policy
+from fusiondrive.algos.safe_q import SafeQAlgorithm, SafeQConfig
+from fusiondrive.models.nets import GaussianActor
+from fusiondrive.models.optim import minimize
 from fusiondrive.spec import DataSpec
 
 
@@ -72,7 +58,7 @@ def mmd_laplacian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tenso
 
 
 @register("bear-lag")
-class BEARLag(Algorithm):
+class BEARLag(SafeQAlgorithm):
     name = "bear-lag"
     description = "BEAR (MMD support constraint, tanh-Gaussian actor, dual alpha) + cost critic, PID Lagrange"
     config_cls = BEARLagConfig
@@ -81,53 +67,20 @@ class BEARLag(Algorithm):
     def __init__(self, config: BEARLagConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)
         c = config
-        self.threshold = cost_threshold(spec, c.gamma)
-        self.encoder = ObsEncoder(spec, c.modalities, c.bev_features).to(self.device)
-        dim, act = self.encoder.out_dim, spec.action_dim
-        self.vae = VAE(dim, act, c.vae_latent_dim, c.hidden).to(self.device)
-        self.actor = GaussianActor(dim, act, c.hidden).to(self.device)
-        self.reward_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
-        self.cost_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
-        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
-        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
         self.log_alpha = torch.tensor(float(c.init_log_alpha), device=self.device, requires_grad=True)
-        critic_params = [
-            *self.reward_critic.parameters(),
-            *self.cost_critic.parameters(),
-            *self.encoder.parameters(),
-        ]
-        self.optimizers = {
-            "vae": adamw(self.vae.parameters(), c.vae_lr),
-            "actor": adamw(self.actor.parameters(), c.actor_lr),
-            "critic": adamw(critic_params, c.critic_lr),
-            "alpha": torch.optim.Adam([self.log_alpha], lr=c.alpha_lr),
-        }
-        self.lagrangian = PIDLagrangian(
-            self.threshold, c.pid_kp, c.pid_ki, c.pid_kd, max_value=c.lagrangian_max
-        )
+        self.optimizers["alpha"] = torch.optim.Adam([self.log_alpha], lr=c.alpha_lr)
+        self.lagrangian = self.pid_lagrangian()
 
-    def _modules(self) -> dict[str, torch.nn.Module]:
-        return {
-            "encoder": self.encoder,
-            "vae": self.vae,
-            "actor": self.actor,
-            "reward_critic": self.reward_critic,
-            "cost_critic": self.cost_critic,
-            "reward_critic_target": self.reward_critic_target,
-            "cost_critic_target": self.cost_critic_target,
-        }
+    def make_actor(self, feature_dim: int, action_dim: int) -> nn.Module:
+        return GaussianActor(feature_dim, action_dim, self.config.hidden)
 
     def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
         c = self.config
-        b = transition_tensors(batch, c.modalities, self.device)
+        b, features, next_features = self.encode(batch)
         lam = self.lagrangian.value
-        features = self.encoder(b["obs"])
-        with torch.no_grad():
-            next_features = self.encoder(b["next_obs"])
 
         # 1. behaviour VAE
-        vae_loss, vae_metrics = self.vae.loss(features.detach(), b["actions"], c.vae_kl_weight)
-        minimize(self.optimizers["vae"], vae_loss)
+        vae_loss, vae_metrics = self.vae_step(features.detach(), b["actions"])
 
         # 2. critics
         with torch.no_grad():
@@ -171,8 +124,7 @@ class BEARLag(Algorithm):
         policy_cost = q_c_pi.detach().mean().item()
         self.lagrangian.update(policy_cost)
 
-        soft_update(self.reward_critic_target, self.reward_critic, c.tau)
-        soft_update(self.cost_critic_target, self.cost_critic, c.tau)
+        self.update_targets()
         return {
             "vae_loss": vae_loss.item(),
             **vae_metrics,
@@ -190,17 +142,10 @@ class BEARLag(Algorithm):
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.actor(self.encoder(obs)).mode()
 
-    def policy(self) -> Policy:
-        return FeedForwardPolicy(self.act, self.config.modalities, self.device)
-
     def state_dict(self) -> dict[str, Any]:
-        state = module_state(self._modules(), self.optimizers)
-        state["log_alpha"] = self.log_alpha.detach().clone()
-        state["lagrangian"] = self.lagrangian.state_dict()
-        return state
+        return {**super().state_dict(), "log_alpha": self.log_alpha.detach().clone()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        load_module_state(state, self._modules(), self.optimizers)
-        self.lagrangian.load_state_dict(state["lagrangian"])
+        super().load_state_dict(state)

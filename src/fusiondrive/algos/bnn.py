@@ -19,18 +19,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import Algorithm
-from fusiondrive.algos.nets import (
-    FeedForwardPolicy,
-    GaussianActor,
-    ObsEncoder,
-    SafeEpisodeSelection,
-    SafeImitationConfig,
-    load_module_state,
-    module_state,
-)
+from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_state, module_state
 from fusiondrive.algos.registry import register
+from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig
 from fusiondrive.errors import UserError
+from fusiondrive.models.nets import GaussianActor, ObsEncoder
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 from fusiondrive.spec import DataSpec

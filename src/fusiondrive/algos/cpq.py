@@ -23,30 +23,16 @@ Acting (deterministic): ``tanh(mean)``.
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
-from fusiondrive.algos.base import Algorithm
-from fusiondrive.algos.nets import (
-    VAE,
-    FeedForwardPolicy,
-    GaussianActor,
-    ObsEncoder,
-    QEnsemble,
-    SafeQConfig,
-    cost_threshold,
-    load_module_state,
-    module_state,
-    soft_update,
-    transition_tensors,
-)
 from fusiondrive.algos.registry import register
-from fusiondrive.models.optim import adamw, minimize
-from fusiondrive.policy import Policy
+from fusiondrive.algos.safe_q import SafeQAlgorithm, SafeQConfig
+from fusiondrive.models.nets import GaussianActor
+from fusiondrive.models.optim import minimize
 from fusiondrive.spec import DataSpec
 
 
@@ -59,7 +45,7 @@ class CPQConfig(SafeQConfig):
 
 
 @register("cpq")
-class CPQ(Algorithm):
+class CPQ(SafeQAlgorithm):
     name = "cpq"
     description = (
         "Constraints Penalized Q-learning: VAE OOD detection, cost critic pushed up on OOD, masked backup"
@@ -69,50 +55,18 @@ class CPQ(Algorithm):
 
     def __init__(self, config: CPQConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)
-        c = config
-        self.threshold = cost_threshold(spec, c.gamma)
-        self.ood_cost = c.ood_cost_factor * self.threshold
-        self.encoder = ObsEncoder(spec, c.modalities, c.bev_features).to(self.device)
-        dim, act = self.encoder.out_dim, spec.action_dim
-        self.vae = VAE(dim, act, c.vae_latent_dim, c.hidden).to(self.device)
-        self.actor = GaussianActor(dim, act, c.hidden).to(self.device)
-        self.reward_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
-        self.cost_critic = QEnsemble(dim, act, c.hidden, n=2).to(self.device)
-        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
-        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
-        critic_params = [
-            *self.reward_critic.parameters(),
-            *self.cost_critic.parameters(),
-            *self.encoder.parameters(),
-        ]
-        self.optimizers = {
-            "vae": adamw(self.vae.parameters(), c.vae_lr),
-            "actor": adamw(self.actor.parameters(), c.actor_lr),
-            "critic": adamw(critic_params, c.critic_lr),
-        }
+        self.ood_cost = config.ood_cost_factor * self.threshold
 
-    def _modules(self) -> dict[str, torch.nn.Module]:
-        return {
-            "encoder": self.encoder,
-            "vae": self.vae,
-            "actor": self.actor,
-            "reward_critic": self.reward_critic,
-            "cost_critic": self.cost_critic,
-            "reward_critic_target": self.reward_critic_target,
-            "cost_critic_target": self.cost_critic_target,
-        }
+    def make_actor(self, feature_dim: int, action_dim: int) -> nn.Module:
+        return GaussianActor(feature_dim, action_dim, self.config.hidden)
 
     def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
         c = self.config
-        b = transition_tensors(batch, c.modalities, self.device)
-        features = self.encoder(b["obs"])
-        with torch.no_grad():
-            next_features = self.encoder(b["next_obs"])
+        b, features, next_features = self.encode(batch)
         state = features.detach()
 
         # 1. behaviour VAE and the OOD test
-        vae_loss, vae_metrics = self.vae.loss(state, b["actions"], c.vae_kl_weight)
-        minimize(self.optimizers["vae"], vae_loss)
+        vae_loss, vae_metrics = self.vae_step(state, b["actions"])
         with torch.no_grad():
             policy_actions, _ = self.actor(state).rsample()
             data_kl = self.vae.kl(state, b["actions"]).mean()
@@ -143,8 +97,7 @@ class CPQ(Algorithm):
         actor_loss = (-q_r_pi * safe + (1.0 - safe) * q_c_pi + c.entropy_weight * log_prob).mean()
         minimize(self.optimizers["actor"], actor_loss)
 
-        soft_update(self.reward_critic_target, self.reward_critic, c.tau)
-        soft_update(self.cost_critic_target, self.cost_critic, c.tau)
+        self.update_targets()
         return {
             "vae_loss": vae_loss.item(),
             **vae_metrics,
@@ -162,12 +115,3 @@ class CPQ(Algorithm):
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.actor(self.encoder(obs)).mode()
-
-    def policy(self) -> Policy:
-        return FeedForwardPolicy(self.act, self.config.modalities, self.device)
-
-    def state_dict(self) -> dict[str, Any]:
-        return module_state(self._modules(), self.optimizers)
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        load_module_state(state, self._modules(), self.optimizers)

@@ -19,18 +19,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import Algorithm
-from fusiondrive.algos.nets import (
-    FeedForwardPolicy,
-    ObsEncoder,
-    SafeEpisodeSelection,
-    SafeImitationConfig,
-    load_module_state,
-    module_state,
-)
+from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_state, module_state
 from fusiondrive.algos.registry import register
+from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig
 from fusiondrive.models.distributions import TanhGaussian, clamp_log_std
 from fusiondrive.models.mlp import mlp
+from fusiondrive.models.nets import ObsEncoder
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 from fusiondrive.spec import DataSpec

@@ -29,7 +29,7 @@ below and the energy term cannot outweigh imitation.
 
 ``L = L_bc + w_recon L_recon + w_dyn L_dyn + w_mi L_mi + w_energy L_energy``.
 Acting (deterministic): ``pi(tanh(f_c(x)))``. Trains on the safe episodes (cost < kappa)
-unless ``safe_episodes_only: false`` (``nets.SafeEpisodeSelection``, shared with bc-safe).
+unless ``safe_episodes_only: false`` (``safe_imitation.SafeEpisodeSelection``, shared with bc-safe).
 """
 
 from __future__ import annotations
@@ -40,20 +40,13 @@ from typing import Any
 import torch
 from torch.func import functional_call
 
-from fusiondrive.algos.base import Algorithm
-from fusiondrive.algos.nets import (
-    DeterministicActor,
-    FeedForwardPolicy,
-    ObsEncoder,
-    SafeEpisodeSelection,
-    SafeImitationConfig,
-    load_module_state,
-    module_state,
-    transition_tensors,
-)
+from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_state, module_state
 from fusiondrive.algos.registry import register
+from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig
+from fusiondrive.data.batch import transition_tensors
 from fusiondrive.models.distributions import clamp_log_std, gaussian_log_prob
 from fusiondrive.models.mlp import mlp
+from fusiondrive.models.nets import DeterministicActor, ObsEncoder
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
 from fusiondrive.spec import DataSpec
