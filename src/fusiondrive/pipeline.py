@@ -390,9 +390,7 @@ def _resolve_budgets(
         digest = hashlib.sha256(
             json.dumps({"method": method, "config": config}, sort_keys=True, default=str).encode()
         ).hexdigest()[:16]
-        budgets[method] = MethodBudget(
-            int(config["steps"]), overrides, config, digest, entry.cls.sampler_kind
-        )
+        budgets[method] = MethodBudget(int(config["steps"]), overrides, config, digest, entry.sampler_kind)
     return budgets
 
 
@@ -1423,6 +1421,36 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
     return len(rows)
 
 
+def _run_commands(run_dir: Path, info: Any, record: dict[str, Any]) -> list[str]:
+    """The collection and training commands behind a run, rebuilt from what it recorded: the
+    dataset manifest's ``created_by`` and ``fusiondrive train`` with every config value that
+    differs from the preset as ``--set``."""
+    from fusiondrive.algos.presets import build_config, config_to_dict
+    from fusiondrive.algos.registry import get_algorithm
+
+    commands = []
+    manifest = Path(info.dataset_path) / "manifest.json"
+    if manifest.is_file():
+        created_by = json.loads(manifest.read_text()).get("created_by")
+        if created_by:
+            commands.append(str(created_by))
+    preset_config = config_to_dict(build_config(get_algorithm(info.algo), info.preset))
+    sets = [
+        f"--set {key}={json.dumps(value) if not isinstance(value, str) else value}"
+        for key, value in info.config.items()
+        if key != "steps" and preset_config.get(key) != value
+    ]
+    steps = int(info.config.get("steps", 0))
+    parts = [
+        f"fusiondrive train {info.algo} --data {info.dataset_path} --out {run_dir} --preset {info.preset}",
+        f"--seed {info.seed} --threads 1",
+        *([f"--steps {steps}"] if steps != preset_config.get("steps") else []),
+        *sets,
+    ]
+    commands.append(" ".join(parts))
+    return commands
+
+
 def import_evaluations(
     inputs: list[str], out: str | Path, name: str | None = None, method_from_run: bool = False
 ) -> int:
@@ -1485,8 +1513,9 @@ def import_evaluations(
                 steps=int(info.config.get("steps", 0)) or None,
                 config_hash=_hash(info.config),
             )
-            if record.get("command"):
-                commands.append(str(record["command"]))
+            commands.extend(_run_commands(Path(run_dir), info, record))
+        if config.get("calibration"):
+            commands.append(str(config["calibration"]["command"]))
         commands.append(config["command"])
         row = registry_row(evaluation, config["setting"], provenance)
         if method_from_run and run_dir:
