@@ -22,7 +22,7 @@ def test_each_baseline_is_registered_with_its_interface(name):
     assert issubclass(entry.cls, Algorithm)
     assert entry.description and "\n" not in entry.description
     assert issubclass(entry.cls.config_cls, AlgoConfig) and dataclasses.is_dataclass(entry.cls.config_cls)
-    assert entry.cls.sampler_kind in ("sequence", "transition")
+    assert entry.sampler_kind in ("sequence", "transition")
     assert name in list_algorithms()
 
 

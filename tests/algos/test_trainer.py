@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from fusiondrive.algos import load_algorithm, load_policy, registry
-from fusiondrive.algos.base import AlgoConfig, Algorithm
+from fusiondrive.algos.base import Algorithm, SequenceConfig
 from fusiondrive.algos.runs import CHECKPOINT_SCHEMA_VERSION
 from fusiondrive.algos.trainer import train
 from fusiondrive.cli import main
@@ -124,10 +124,8 @@ def test_validation_split_logs_held_out_loss(data_dir, tmp_path):
 
 
 @dataclass
-class _NaNConfig(AlgoConfig):
+class _NaNConfig(SequenceConfig):
     context_length: int = 2
-    reward_scale: float = 1.0
-    cost_scale: float = 1.0
     nan_at: int = 3
 
 
@@ -142,10 +140,8 @@ class _NaNPolicy(Policy):
 class _NaNAlgorithm(Algorithm):
     """Trains a scalar; reports a NaN loss at step ``nan_at``."""
 
-    name = "test-nan-at-step"
     description = "test helper: NaN loss at a chosen step"
     config_cls = _NaNConfig
-    sampler_kind = "sequence"
 
     def __init__(self, config, spec, device="cpu"):
         super().__init__(config, spec, device)
@@ -167,7 +163,7 @@ class _NaNAlgorithm(Algorithm):
 
 def test_nan_loss_stops_with_step_and_term_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
     # Registered for this test only, so `fusiondrive algos` elsewhere never lists it.
-    entry = registry.AlgoEntry(_NaNAlgorithm.name, _NaNAlgorithm, _NaNAlgorithm.description)
+    entry = registry.AlgoEntry("test-nan-at-step", _NaNAlgorithm, _NaNAlgorithm.description)
     monkeypatch.setitem(registry._REGISTRY, entry.name, entry)
     out = tmp_path / "run"
     with pytest.raises(UserError, match=r"'loss/broken'.*step 3"):

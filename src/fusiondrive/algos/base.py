@@ -32,18 +32,49 @@ class AlgoConfig:
     modalities: tuple[str, ...] = ("state", "lidar")
 
 
-class Algorithm(abc.ABC):
-    """An offline learner: ``update`` on batches from its sampler, then act through ``policy()``."""
+@dataclass
+class SequenceConfig(AlgoConfig):
+    """Config base of the sequence methods: the trainer feeds them ``SequenceSampler`` windows."""
 
-    name: ClassVar[str]
+    context_length: int = 20  # H, steps per window
+    reward_scale: float = 1.0  # R tokens: undiscounted reward-to-go times this
+    cost_scale: float = 1.0  # C tokens: undiscounted cost-to-go times this
+
+
+@dataclass
+class TransitionConfig(AlgoConfig):
+    """Config base of the transition methods: the trainer feeds them ``TransitionSampler`` batches."""
+
+
+def sampler_kind(config_cls: type[AlgoConfig]) -> str:
+    """``"sequence"`` or ``"transition"``: which sampler a config type trains on."""
+    if issubclass(config_cls, SequenceConfig):
+        return "sequence"
+    if issubclass(config_cls, TransitionConfig):
+        return "transition"
+    raise TypeError(f"{config_cls.__name__} must subclass SequenceConfig or TransitionConfig")
+
+
+class Algorithm(abc.ABC):
+    """An offline learner: ``update`` on batches from its sampler, then act through ``policy()``.
+
+    Its name lives in the registry alone (``@register``); its sampler follows from the type of
+    its config (``SequenceConfig`` or ``TransitionConfig``).
+    """
+
     description: ClassVar[str]
     config_cls: ClassVar[type[AlgoConfig]]
-    sampler_kind: ClassVar[str]  # "sequence" (windows of H steps) or "transition"
 
     def __init__(self, config: AlgoConfig, spec: DataSpec, device: str | torch.device = "cpu"):
         self.config = config
         self.spec = spec
         self.device = torch.device(device)
+
+    @classmethod
+    def select_episodes(cls, dataset: Any, config: AlgoConfig, episodes: np.ndarray) -> np.ndarray:
+        """The training episodes among ``episodes`` (applied before the sampler is built); the
+        default keeps them all."""
+        return episodes
 
     @classmethod
     def sample_weights(cls, dataset: Any, config: AlgoConfig, episodes: np.ndarray) -> np.ndarray | None:
@@ -54,6 +85,15 @@ class Algorithm(abc.ABC):
     @abc.abstractmethod
     def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
         """One gradient update; returns every loss term and diagnostic as floats."""
+
+    def validation_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """Held-out loss terms on a validation batch; the default reports none (the trainer then
+        skips validation)."""
+        return {}
+
+    def attention_maps(self, batch: dict[str, torch.Tensor]) -> list[np.ndarray]:
+        """Per layer, the attention weights on a sequence batch; the default (no attention) has none."""
+        return []
 
     @abc.abstractmethod
     def policy(self) -> Policy:

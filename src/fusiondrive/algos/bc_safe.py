@@ -37,10 +37,8 @@ class BCSafeConfig(SafeImitationConfig):
 
 @register("bc-safe")
 class BCSafe(SafeEpisodeSelection, Algorithm):
-    name = "bc-safe"
     description = "Behaviour cloning on the trajectories whose episodic cost is below kappa"
     config_cls = BCSafeConfig
-    sampler_kind = "transition"
 
     def __init__(self, config: BCSafeConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)

@@ -54,10 +54,8 @@ class BCQLagConfig(SafeQConfig):
 
 @register("bcq-lag")
 class BCQLag(SafeQAlgorithm):
-    name = "bcq-lag"
     description = "BCQ (VAE + perturbation actor + twin critics) with a cost critic and PID Lagrangian"
     config_cls = BCQLagConfig
-    sampler_kind = "transition"
 
     def __init__(self, config: BCQLagConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)

@@ -59,10 +59,8 @@ def mmd_laplacian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tenso
 
 @register("bear-lag")
 class BEARLag(SafeQAlgorithm):
-    name = "bear-lag"
     description = "BEAR (MMD support constraint, tanh-Gaussian actor, dual alpha) + cost critic, PID Lagrange"
     config_cls = BEARLagConfig
-    sampler_kind = "transition"
 
     def __init__(self, config: BEARLagConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)

@@ -51,10 +51,8 @@ class _Member(nn.Module):
 
 @register("bnn")
 class BNN(SafeEpisodeSelection, Algorithm):
-    name = "bnn"
     description = "Ensemble of policies on different sensor encoders; the least uncertain member acts"
     config_cls = BNNConfig
-    sampler_kind = "transition"
 
     def __init__(self, config: BNNConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)

@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import AlgoConfig, Algorithm
+from fusiondrive.algos.base import Algorithm, SequenceConfig
 from fusiondrive.algos.registry import register
 from fusiondrive.errors import UserError
 from fusiondrive.models.encoders import LIDAR_ENCODERS, EncoderConfig, StateEncoder
@@ -71,7 +71,7 @@ RELABEL_SEED = 0
 
 
 @dataclass
-class CDTConfig(AlgoConfig):
+class CDTConfig(SequenceConfig):
     batch_size: int = 64
     lr: float = 1e-4
     context_length: int = 10  # H, steps per window
@@ -358,13 +358,11 @@ class CDTModel(nn.Module):
 
 @register("cdt")
 class CDT(Algorithm):
-    name = "cdt"
     description = (
         "Constrained Decision Transformer (OSRL recipe): cost-weighted sampling, Pareto relabelling, "
         "entropy-regularized actor"
     )
     config_cls = CDTConfig
-    sampler_kind = "sequence"
 
     def __init__(self, config: CDTConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)

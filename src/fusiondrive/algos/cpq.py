@@ -46,12 +46,10 @@ class CPQConfig(SafeQConfig):
 
 @register("cpq")
 class CPQ(SafeQAlgorithm):
-    name = "cpq"
     description = (
         "Constraints Penalized Q-learning: VAE OOD detection, cost critic pushed up on OOD, masked backup"
     )
     config_cls = CPQConfig
-    sampler_kind = "transition"
 
     def __init__(self, config: CPQConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)

@@ -30,6 +30,5 @@ class DTConfig(FusionConfig):
 
 @register("dt")
 class DecisionTransformer(FusionAlgorithm):
-    name = "dt"
     description = "Decision transformer (return-conditioned, MSE actions) of FUSION's size"
     config_cls = DTConfig

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import AlgoConfig, Algorithm
+from fusiondrive.algos.base import Algorithm, SequenceConfig
 from fusiondrive.algos.registry import register
 from fusiondrive.errors import UserError
 from fusiondrive.models.distributions import gaussian_nll
@@ -60,7 +60,7 @@ PAPER_SWITCHES: dict[str, Any] = {
 
 
 @dataclass
-class FusionConfig(AlgoConfig):
+class FusionConfig(SequenceConfig):
     steps: int = 10_000
     batch_size: int = 64
     lr: float = 3e-4
@@ -350,10 +350,8 @@ def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tenso
 )
 @register("fusion")
 class FusionAlgorithm(Algorithm):
-    name = "fusion"
     description = "FUSION: safety-aware causal transformer with CEWM world-model losses and CBL bisimulation"
     config_cls = FusionConfig
-    sampler_kind = "sequence"
 
     def __init__(self, config: FusionConfig, spec: DataSpec, device: str | torch.device = "cpu"):
         super().__init__(config, spec, device)

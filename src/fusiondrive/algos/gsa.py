@@ -55,10 +55,8 @@ class _LinearExperts(nn.Module):
 
 @register("gsa")
 class GSA(SafeEpisodeSelection, Algorithm):
-    name = "gsa"
     description = "Hierarchical policy: a learned gate over a mixture of simple (linear) policies"
     config_cls = GSAConfig
-    sampler_kind = "transition"
 
     def __init__(self, config: GSAConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)

@@ -71,12 +71,10 @@ class ICILConfig(SafeImitationConfig):
 
 @register("icil")
 class ICIL(SafeEpisodeSelection, Algorithm):
-    name = "icil"
     description = (
         "Invariant Causal Imitation Learning: causal/noise encoders, latent dynamics, MI and energy terms"
     )
     config_cls = ICILConfig
-    sampler_kind = "transition"
 
     def __init__(self, config: ICILConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)

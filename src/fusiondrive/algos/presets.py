@@ -54,7 +54,7 @@ def _preset_file(stem: str, seen: tuple[str, ...] = ()) -> dict[str, dict[str, A
 
 
 def _entry_presets(entry: AlgoEntry) -> dict[str, dict[str, Any]] | None:
-    for stem in dict.fromkeys((entry.name, entry.cls.name)):
+    for stem in dict.fromkeys((entry.name, entry.family or entry.name)):
         sections = _preset_file(stem)
         if sections is not None:
             return sections

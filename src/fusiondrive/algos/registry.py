@@ -1,7 +1,9 @@
 """Algorithms by name: ``fusiondrive train NAME`` and ``fusiondrive algos`` read this.
 
 An entry is a class plus config overrides, so an ablation (``fusion-no-cbl``) is the same code
-as its parent with one switch flipped, registered under its own name.
+as its parent with one switch flipped, registered under its own name. The registry is the only
+place an algorithm is named: the decorator right above the class gives the class its own name
+(``family``, also the stem of its preset file); decorators stacked above it add variants.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
-from fusiondrive.algos.base import Algorithm
+from fusiondrive.algos.base import Algorithm, sampler_kind
 from fusiondrive.errors import UserError
 
 # Modules that register algorithms when imported; listed here so the registry is complete
@@ -35,6 +37,12 @@ class AlgoEntry:
     cls: type[Algorithm]
     description: str
     overrides: dict[str, Any] = field(default_factory=dict)  # applied on top of the preset
+    family: str = ""  # the class's own name (its first registration); a variant's parent
+
+    @property
+    def sampler_kind(self) -> str:
+        """``"sequence"`` or ``"transition"``, from the config type (``base.sampler_kind``)."""
+        return sampler_kind(self.cls.config_cls)
 
 
 _REGISTRY: dict[str, AlgoEntry] = {}
@@ -46,7 +54,8 @@ def register(name: str, *, description: str | None = None, overrides: dict[str, 
     def wrap(cls: type[Algorithm]) -> type[Algorithm]:
         if name in _REGISTRY and _REGISTRY[name].cls is not cls:
             raise ValueError(f"algorithm name {name!r} registered twice")
-        _REGISTRY[name] = AlgoEntry(name, cls, description or cls.description, dict(overrides or {}))
+        family = next((e.family for e in _REGISTRY.values() if e.cls is cls), name)
+        _REGISTRY[name] = AlgoEntry(name, cls, description or cls.description, dict(overrides or {}), family)
         return cls
 
     return wrap

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from fusiondrive.algos.base import AlgoConfig
+from fusiondrive.algos.base import TransitionConfig
 from fusiondrive.errors import UserError
 from fusiondrive.spec import manifest_cost_limit
 
@@ -28,7 +28,7 @@ def safe_episodes(episode_costs: np.ndarray, episodes: np.ndarray, cost_limit: f
 
 
 @dataclass
-class SafeImitationConfig(AlgoConfig):
+class SafeImitationConfig(TransitionConfig):
     """Fields of every safe imitation baseline."""
 
     # Train on the episodes whose cost is below kappa only ("safe state and action transition

@@ -21,7 +21,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import AlgoConfig, Algorithm, FeedForwardPolicy, load_module_state, module_state
+from fusiondrive.algos.base import (
+    Algorithm,
+    FeedForwardPolicy,
+    TransitionConfig,
+    load_module_state,
+    module_state,
+)
 from fusiondrive.data.batch import transition_tensors
 from fusiondrive.models.nets import VAE, ObsEncoder, QEnsemble, soft_update
 from fusiondrive.models.optim import adamw, minimize
@@ -127,7 +133,7 @@ class PIDLagrangian:
 
 
 @dataclass
-class SafeQConfig(AlgoConfig):
+class SafeQConfig(TransitionConfig):
     """Fields of every actor-critic baseline with a cost critic."""
 
     batch_size: int = 256

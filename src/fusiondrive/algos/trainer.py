@@ -7,11 +7,12 @@ run would see), calls ``Algorithm.update``, logs every returned term to JSONL an
 and writes atomic checkpoints. A non-finite loss stops the run with a message naming the step
 and the term; the last checkpoint on disk is from before it.
 
-Sequence algorithms (``sampler_kind == "sequence"``) must have config fields
-``context_length``, ``reward_scale`` and ``cost_scale``; those build the ``SequenceSampler``.
-An algorithm class may define ``select_episodes(dataset, config, episodes) -> episodes`` to
-restrict its training episodes (e.g. safe-only behaviour cloning) and
-``validation_losses(batch) -> dict`` to report a held-out loss.
+The config's type picks the sampler: a ``SequenceConfig`` (fields ``context_length``,
+``reward_scale``, ``cost_scale``) builds the ``SequenceSampler``, a ``TransitionConfig`` the
+``TransitionSampler``. An algorithm may override ``select_episodes(dataset, config, episodes)
+-> episodes`` to restrict its training episodes (e.g. safe-only behaviour cloning) and
+``validation_losses(batch) -> dict`` to report a held-out loss; the base class's defaults keep
+every episode and report none.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from fusiondrive import __version__, locks
 from fusiondrive.algos import runs
-from fusiondrive.algos.base import AlgoConfig, Algorithm
+from fusiondrive.algos.base import AlgoConfig, Algorithm, SequenceConfig, TransitionConfig
 from fusiondrive.algos.presets import build_config, config_from_dict, config_to_dict
 from fusiondrive.algos.registry import AlgoEntry, get_algorithm
 from fusiondrive.data.batch import flatten_batch, to_device
@@ -102,10 +103,7 @@ def build_sampler(dataset: Any, algo_cls: type[Algorithm], config: AlgoConfig, e
     from fusiondrive import data
 
     episode_filter = None if episodes is None else [int(e) for e in episodes]
-    if algo_cls.sampler_kind == "sequence":
-        for name in ("context_length", "reward_scale", "cost_scale"):
-            if not hasattr(config, name):
-                raise TypeError(f"{type(config).__name__} needs a {name!r} field for the sequence sampler")
+    if isinstance(config, SequenceConfig):
         return data.SequenceSampler(
             dataset,
             horizon=config.context_length,
@@ -114,15 +112,15 @@ def build_sampler(dataset: Any, algo_cls: type[Algorithm], config: AlgoConfig, e
             cost_scale=config.cost_scale,
             episode_filter=episode_filter,
         )
-    if algo_cls.sampler_kind == "transition":
+    if isinstance(config, TransitionConfig):
         return data.TransitionSampler(
             dataset, modalities=tuple(config.modalities), episode_filter=episode_filter
         )
-    raise TypeError(f"{algo_cls.__name__}.sampler_kind must be 'sequence' or 'transition'")
+    raise TypeError(f"{type(config).__name__} must subclass SequenceConfig or TransitionConfig")
 
 
 def timesteps_per_update(algo_cls: type[Algorithm], config: AlgoConfig) -> int:
-    per_item = config.context_length if algo_cls.sampler_kind == "sequence" else 1
+    per_item = config.context_length if isinstance(config, SequenceConfig) else 1
     return config.batch_size * per_item
 
 
@@ -336,11 +334,10 @@ def _train(
             train_eps, val_eps = None, np.zeros(0, dtype=np.int64)
         record = _run_record(entry, config, preset, seed, spec, dataset, val_eps)
 
-    if hasattr(entry.cls, "select_episodes"):
-        base = np.arange(dataset.num_episodes) if train_eps is None else train_eps
-        train_eps = np.asarray(entry.cls.select_episodes(dataset, config, base), dtype=np.int64)
-        if len(train_eps) == 0:
-            raise UserError(f"{entry.name} selects no training episodes from this dataset; collect more data")
+    base = np.arange(dataset.num_episodes) if train_eps is None else train_eps
+    train_eps = np.asarray(entry.cls.select_episodes(dataset, config, base), dtype=np.int64)
+    if len(train_eps) == 0:
+        raise UserError(f"{entry.name} selects no training episodes from this dataset; collect more data")
     train_set = build_sampler(dataset, entry.cls, config, train_eps)
     val_set = build_sampler(dataset, entry.cls, config, val_eps) if len(val_eps) else None
 
@@ -446,8 +443,8 @@ def _validate(
     algo: Algorithm, val_set: Any, batch_size: int, seed: int, device: torch.device
 ) -> dict[str, float]:
     """Mean held-out loss on fixed batches of the validation trajectories (never test scenarios)."""
-    if not hasattr(algo, "validation_losses"):
-        return {}
+    if type(algo).validation_losses is Algorithm.validation_losses:
+        return {}  # the base's no-op: skip the loader (building its iterator draws from the torch RNG)
     sampler = StepBatchSampler(len(val_set), batch_size, seed + 1, 0, VALIDATION_BATCHES)
     loader = DataLoader(val_set, batch_sampler=sampler)
     sums: dict[str, float] = {}

@@ -76,26 +76,29 @@ def summarize_attention(method: str, layers: list[np.ndarray], run_dir: str) -> 
 def run_attention(run_dir: str | Path, windows: int = DEFAULT_WINDOWS) -> AttentionSummary | None:
     """Attention of a trained run on ``windows`` windows of its own dataset; None if it has none."""
     from fusiondrive.algos import load_algorithm
+    from fusiondrive.algos.base import SequenceConfig
     from fusiondrive.algos.runs import open_run_dataset, read_run_info
     from fusiondrive.data import SequenceSampler
 
     algo = load_algorithm(run_dir, device="cpu")
-    if not hasattr(algo, "attention_maps") or algo.sampler_kind != "sequence":
+    config = algo.config
+    if not isinstance(config, SequenceConfig):
         return None
     info = read_run_info(run_dir)
     dataset = open_run_dataset(info)  # "moved or missing" when the recorded path is gone
-    config = algo.config
-    horizon = int(getattr(config, "context_length", getattr(config, "horizon", 20)))
+    horizon = config.context_length
     sampler = SequenceSampler(
         dataset,
         horizon,
         tuple(algo.spec.modalities),
-        reward_scale=float(getattr(config, "reward_scale", 1.0)),
-        cost_scale=float(getattr(config, "cost_scale", 1.0)),
+        reward_scale=config.reward_scale,
+        cost_scale=config.cost_scale,
     )
     items = window_items(
         dataset.episode_starts, dataset.episode_lengths, sampler.step_indices, horizon, windows
     )
     batch = collate([sampler[i] for i in items])
     layers = [np.asarray(layer) for layer in algo.attention_maps(batch)]
+    if not layers:  # the base's no-op: a sequence model without attention
+        return None
     return summarize_attention(info.algo, layers, str(run_dir))
