@@ -274,9 +274,7 @@ def test_first_action_comes_from_the_true_initial_context_and_later_ones_match_t
     padded = make_batch(algo.spec, size=2, horizon=horizon, pad=(horizon - 1, horizon - 1))
     for key, value in first.items():
         padded[key][:, -1:] = value
-    torch.testing.assert_close(
-        model.policy(model(padded), padded).mode()[:, -1], expected, atol=1e-5, rtol=0
-    )
+    torch.testing.assert_close(model.policy(model(padded), padded).mode()[:, -1], expected, atol=1e-5, rtol=0)
     # t = 6 >= H: the action equals the training forward of the last H steps.
     window = _window_batch(policy, obs_list, actions, 7 - horizon, 7)
     expected_last = model.policy(model(window), window).mode()[:, -1]
