@@ -19,21 +19,10 @@ from fusiondrive.algos.cdt import (
 )
 from fusiondrive.errors import UserError
 from fusiondrive.spec import DataSpec
+from tests.algos.helpers_baselines import TINY_CONFIGS
 
-TINY = dict(
-    batch_size=16,
-    lr=3e-3,
-    context_length=3,
-    embed_dim=32,
-    n_layers=1,
-    n_heads=2,
-    dropout=0.0,
-    feature_dim=16,
-    latent_dim=16,
-    encoder_hidden=32,
-    warmup_steps=1,
-    modalities=("state",),
-)
+# The baselines' tiny CDT, with a shorter context, a faster lr and state only.
+TINY = {**TINY_CONFIGS["cdt"], "lr": 3e-3, "context_length": 3, "modalities": ("state",)}
 
 # Two roads; per episode (cost, return).
 COSTS = np.array([0.0, 0.5, 2.0, 4.0, 12.0, 0.0, 1.0, 3.0, 3.0])
