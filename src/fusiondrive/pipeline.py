@@ -1594,7 +1594,8 @@ class DemoConfig:
 
     collect_preset: str = "quick"
     collect_episodes: int | None = None  # None: the preset's
-    train_preset: str = "quick"
+    train_preset: str = "quick"  # FUSION's preset
+    baseline_preset: str = "quick"  # Safe-BC's preset
     train_steps: int | None = None  # None: the preset's
     train_overrides: dict[str, Any] = field(default_factory=dict)
     baseline_steps: int | None = None  # None: the baseline's quick preset
@@ -1677,12 +1678,12 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     )
     _done("collect", started, " (already complete)" if result.units_run == 0 else "")
 
-    for algorithm, steps, overrides in (
-        (DEMO_ALGORITHM, config.train_steps, config.train_overrides),
-        (DEMO_BASELINE, config.baseline_steps, {}),
+    for algorithm, preset, steps, overrides in (
+        (DEMO_ALGORITHM, config.train_preset, config.train_steps, config.train_overrides),
+        (DEMO_BASELINE, config.baseline_preset, config.baseline_steps, {}),
     ):
         run_dir = paths.run_of(algorithm)
-        started = _stage(f"train {algorithm} ({config.train_preset} preset) -> {run_dir}")
+        started = _stage(f"train {algorithm} ({preset} preset) -> {run_dir}")
         if (run_dir / CHECKPOINT_DIR / FINAL_CHECKPOINT).is_file():
             _done("train", started, " (already trained)")
             continue
@@ -1691,7 +1692,7 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
             algorithm,
             paths.data,
             run_dir,
-            preset=config.train_preset,
+            preset=preset,
             steps=steps,
             seed=DEMO_TRAINING_SEED,
             device="cpu",
