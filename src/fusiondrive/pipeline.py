@@ -1760,8 +1760,8 @@ def demo_verdict(paths: DemoPaths) -> str:
     line = f"FUSION vs {DEMO_BASELINE}: " + "; ".join(parts)
     if trails:
         line += (
-            f" -- FUSION trails {DEMO_BASELINE} at the demo's budget and episode count; "
-            "train it with --preset cpu (docs/results.md)"
+            f" -- FUSION trails {DEMO_BASELINE} on the demo's 180 episodes; it leads only with "
+            "720 (collect --episodes 720, train --preset cpu: docs/results.md, docs/fusion.md)"
         )
     return line
 
