@@ -125,3 +125,15 @@ def test_unpicklable_handles_are_not_pickled(synthetic_dir: Path) -> None:
     assert not clone._handles
     np.testing.assert_array_equal(clone.read_observations("bev", start, start + 1), before)
     assert os.path.samefile(clone.path, dataset.path)
+
+
+def test_episode_fields_alone_match_the_loaded_episode_table(synthetic_dir):
+    from fusiondrive.data.sampler import OfflineDataset
+    from fusiondrive.data.storage import read_episode_fields
+
+    table = read_episode_fields(synthetic_dir, ("levels", "returns", "costs"))
+    dataset = OfflineDataset(synthetic_dir)
+    assert len(table["returns"]) == dataset.num_episodes
+    np.testing.assert_array_equal(table["returns"], dataset.episode_returns)
+    np.testing.assert_array_equal(table["costs"], dataset.episode_costs)
+    np.testing.assert_array_equal(table["levels"], dataset.episode_levels)

@@ -155,6 +155,19 @@ def newer_schema_error(where: Path, version: int) -> UserError:
     )
 
 
+def read_episode_fields(directory: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Only the named per-episode fields (``episodes/<field>``) of a dataset, concatenated over
+    its shards in manifest order: the episode table without loading any step data."""
+    directory = Path(directory)
+    parts: dict[str, list[np.ndarray]] = {f: [] for f in fields}
+    for entry in read_manifest(directory)["shards"]:
+        path = directory / entry["file"]
+        with open_shard(path) as h5:
+            for name in fields:
+                parts[name].append(read_field(h5, path, f"{schema.EPISODES_GROUP}/{name}"))
+    return {name: np.concatenate(chunks) for name, chunks in parts.items()}
+
+
 def read_manifest(directory: Path) -> dict[str, Any]:
     """Load and check ``manifest.json``: exists, parses, right format, not a newer schema."""
     directory = Path(directory)

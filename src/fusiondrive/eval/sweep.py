@@ -79,10 +79,11 @@ def _level_references(dataset_dir: str | None) -> list[dict[str, Any]]:
     """Mean episodic reward and cost of each driver level in the training data."""
     if not dataset_dir or not Path(dataset_dir).is_dir():
         return []
-    from fusiondrive.data.sampler import OfflineDataset
+    from fusiondrive.data.storage import read_episode_fields
 
-    ds = OfflineDataset(dataset_dir)
-    levels = np.array([v.decode() if isinstance(v, bytes) else str(v) for v in ds.episode_levels])
+    # The episode table alone: the step data (lidar of every step) is not needed for a legend.
+    table = read_episode_fields(Path(dataset_dir), ("levels", "returns", "costs"))
+    levels = np.array([v.decode() if isinstance(v, bytes) else str(v) for v in table["levels"]])
     rows = []
     for level in dict.fromkeys(levels.tolist()):
         chosen = levels == level
@@ -90,8 +91,8 @@ def _level_references(dataset_dir: str | None) -> list[dict[str, Any]]:
             {
                 "level": level,
                 "episodes": int(chosen.sum()),
-                "reward": float(ds.episode_returns[chosen].mean()),
-                "cost": float(ds.episode_costs[chosen].mean()),
+                "reward": float(table["returns"][chosen].mean()),
+                "cost": float(table["costs"][chosen].mean()),
             }
         )
     return rows
