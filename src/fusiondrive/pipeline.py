@@ -1354,6 +1354,31 @@ def _run_job_with(
     return run_job({**worker, **worker_extra}, task)
 
 
+# The provenance columns of every registry row, in their column order (registry.registry_row
+# adds them after the evaluation's own columns); a study job or an import fills what it knows.
+PROVENANCE_KEYS = (
+    "git_commit",
+    "job",
+    "eval_file",
+    "recorded_at",
+    "weights_fingerprint",
+    "config_hash",
+    "preset",
+    "steps",
+    "overrides",
+    "train_job",
+    "train_wall_s",
+    "data_variant",
+)
+
+
+def _provenance(**known: Any) -> dict[str, Any]:
+    unknown = set(known) - set(PROVENANCE_KEYS)
+    if unknown:
+        raise ValueError(f"not provenance columns: {sorted(unknown)}")
+    return {key: known.get(key) for key in PROVENANCE_KEYS}
+
+
 def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -> int:
     from fusiondrive.eval.evaluate import load_evaluation
     from fusiondrive.eval.registry import registry_row
@@ -1385,12 +1410,12 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
                 }
             )
             continue
-        provenance: dict[str, Any] = {
-            "git_commit": status.state["output"].get("git_commit", commit),  # when it was evaluated
-            "job": job.id,
-            "eval_file": status.state["output"]["eval_file"],
-            "recorded_at": status.state.get("finished"),
-        }
+        provenance = _provenance(
+            git_commit=status.state["output"].get("git_commit", commit),  # when it was evaluated
+            job=job.id,
+            eval_file=status.state["output"]["eval_file"],
+            recorded_at=status.state.get("finished"),
+        )
         if dep_job.kind == "train":
             provenance.update(
                 weights_fingerprint=dep.state["output"]["checkpoint_fingerprint"],
@@ -1403,16 +1428,7 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
                 data_variant=dep_job.params["variant"],
             )
         else:
-            provenance.update(
-                weights_fingerprint=None,
-                config_hash=None,
-                preset=None,
-                steps=None,
-                overrides=None,
-                train_job=None,
-                train_wall_s=None,
-                data_variant=dep_job.id.split(".", 1)[1],
-            )
+            provenance["data_variant"] = dep_job.id.split(".", 1)[1]
         rows.append(registry_row(evaluation, job.params["setting"], provenance))
     write_registry(out, rows)
     write_jsonl(
@@ -1490,20 +1506,11 @@ def import_evaluations(
     for path in files:
         evaluation = load_evaluation(path)
         config = evaluation["config"]
-        provenance: dict[str, Any] = {
-            "git_commit": commit,
-            "job": None,
-            "eval_file": str(path.resolve()),
-            "recorded_at": None,
-            "weights_fingerprint": config.get("checkpoint_fingerprint"),
-            "config_hash": None,
-            "preset": None,
-            "steps": None,
-            "overrides": None,
-            "train_job": None,
-            "train_wall_s": None,
-            "data_variant": None,
-        }
+        provenance = _provenance(
+            git_commit=commit,
+            eval_file=str(path.resolve()),
+            weights_fingerprint=config.get("checkpoint_fingerprint"),
+        )
         run_dir = config.get("run_dir")
         if run_dir and (Path(run_dir) / RUN_FILE).is_file():
             info = runs.read_run_info(Path(run_dir))
