@@ -44,9 +44,11 @@ def test_calibration_sweeps_validation_seeds_and_records_its_choice(tmp_path):
     saved = json.loads((run_dir / CALIBRATION_FILE).read_text())
     assert saved == json.loads(json.dumps(result))
     assert saved["seeds"] == [VALIDATION_SEED_START, VALIDATION_SEED_START + 5]
-    costs = {c["cost_budget"]: c["cost"] for c in saved["candidates"]}
-    within = [b for b, c in costs.items() if c <= 1.0]
-    assert saved["cost_budget"] in within or not within
+    assert [c["cost_budget"] for c in saved["candidates"]] == [0.0, 2.0, 5.0]
+    # The fake policy speeds with its budget, so the candidates differ and the rule decides.
+    costs = [c["cost"] for c in saved["candidates"]]
+    assert costs == sorted(costs) and costs[0] < costs[-1]
+    assert saved["cost_budget"] == choose_budget(saved["candidates"], 1.0)["cost_budget"] == 0.0
     assert len(list((run_dir / "calibration").glob("C*.json"))) == 3
 
 
