@@ -67,12 +67,14 @@ JOBS_DIR = "jobs"
 LOCK_GRACE_S = 15.0  # how long a job lock of a just-killed study may take to be released
 STAGES = ("collect", "train", "evaluate")
 # Time estimate (--dry-run) on one core of the 2-core reference machine; rough by design.
-EST_COLLECT_STEPS_PER_S = {"bev": 20.0, "no_bev": 45.0}
+# Measured there: collecting 720 state+lidar episodes ran 325 steps/s on 2 workers; 60-episode
+# evaluations ran 110-260 env steps/s per job, and an episode lasted 150-230 of 1,000 steps.
+EST_COLLECT_STEPS_PER_S = {"bev": 60.0, "no_bev": 160.0}
 EST_TRAIN_UPDATES_PER_S = {("transition", "quick"): 35.0, ("sequence", "quick"): 12.0}
 EST_PAPER_SLOWDOWN = 4.0  # paper presets: bigger nets and batches
-EST_EVAL_STEPS_PER_S = 40.0
+EST_EVAL_STEPS_PER_S = 150.0
 EST_JOB_STARTUP_S = 8.0
-EST_EPISODE_FRACTION = 0.6  # an episode lasts about this fraction of the horizon
+EST_EPISODE_FRACTION = 0.2  # an episode lasts about this fraction of the horizon
 
 
 # ============================================================================================
@@ -102,6 +104,7 @@ class StudySpec:
     episodes: int
     start_seed: int
     curve_methods: tuple[str, ...]
+    curve_seeds: tuple[int, ...]  # the training seeds whose checkpoints are evaluated
     curve_checkpoints: int
     curve_episodes: int
     curve_start_seed: int
@@ -261,7 +264,7 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
     start_seed = _count(source, "evaluate.start_seed", evaluate.get("start_seed", TEST_SEED_START), 0)
     # ---- checkpoint curves on validation seeds
     curves = _mapping(
-        source, "curves", data.get("curves"), {"methods", "checkpoints", "episodes", "start_seed"}
+        source, "curves", data.get("curves"), {"methods", "seeds", "checkpoints", "episodes", "start_seed"}
     )
     checkpoints = _count(source, "curves.checkpoints", curves.get("checkpoints", 0), 0)
     curve_methods = curves.get("methods", "all")
@@ -271,6 +274,10 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
             raise _fail(
                 source, f"curves.methods names {method!r}, which is not a learned method of this study"
             )
+    curve_seeds = curves.get("seeds", "all")
+    curve_seeds = list(seeds) if curve_seeds == "all" else curve_seeds
+    if not isinstance(curve_seeds, list) or not curve_seeds or any(s not in seeds for s in curve_seeds):
+        raise _fail(source, f"curves.seeds must be 'all' or a non-empty list of the training seeds {seeds}")
     if checkpoints == 0:
         curve_methods = []
     curve_episodes = _count(source, "curves.episodes", curves.get("episodes", 6))
@@ -320,6 +327,7 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
         episodes=episodes,
         start_seed=start_seed,
         curve_methods=tuple(curve_methods),
+        curve_seeds=tuple(int(s) for s in curve_seeds),
         curve_checkpoints=checkpoints,
         curve_episodes=curve_episodes,
         curve_start_seed=curve_start,
@@ -494,7 +502,7 @@ def make_plan(spec: StudySpec, out: Path) -> list[Job]:
         budget = spec.budgets[method]
         name = f"{method}-seed{seed}" + ("" if variant == "main" else f"-{variant}")
         points = [budget.steps]
-        if variant == "main" and method in spec.curve_methods:
+        if variant == "main" and method in spec.curve_methods and seed in spec.curve_seeds:
             n = spec.curve_checkpoints
             points = sorted({max(1, round(budget.steps * i / n)) for i in range(1, n + 1)})
         rate = EST_TRAIN_UPDATES_PER_S[(budget.sampler_kind, "quick")]
@@ -529,7 +537,7 @@ def make_plan(spec: StudySpec, out: Path) -> list[Job]:
                     "main": any(
                         s in spec.settings for s in ("policy-mismatch", "dynamics-mismatch", "stress")
                     )
-                    or method in spec.curve_methods,
+                    or (method in spec.curve_methods and seed in spec.curve_seeds),
                     "road-shift": True,
                     "style-shift": True,
                 }[variant]
@@ -607,7 +615,7 @@ def make_plan(spec: StudySpec, out: Path) -> list[Job]:
         EST_JOB_STARTUP_S + spec.curve_episodes * horizon * EST_EPISODE_FRACTION / EST_EVAL_STEPS_PER_S
     )
     for method in spec.curve_methods:
-        for seed in spec.seeds:
+        for seed in spec.curve_seeds:
             train = trains[(method, seed, "main")]
             for step in train.params["checkpoints"]:
                 view = out / "curves" / f"{method}-seed{seed}" / f"step{step}"
@@ -1170,7 +1178,8 @@ def print_plan(spec: StudySpec, jobs: list[Job], out: Path, workers: int) -> Non
         + (
             f"; validation seeds {spec.curve_start_seed}.."
             f"{spec.curve_start_seed + spec.curve_episodes - 1} at "
-            f"{spec.curve_checkpoints} checkpoints of {', '.join(spec.curve_methods)}"
+            f"{spec.curve_checkpoints} checkpoints (training seeds {list(spec.curve_seeds)}) of "
+            f"{', '.join(spec.curve_methods)}"
             if spec.curve_methods
             else ""
         )

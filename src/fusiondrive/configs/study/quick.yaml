@@ -13,7 +13,7 @@ evaluate:
   settings: [policy-mismatch, dynamics-mismatch]
   episodes: 60
   start_seed: 1000000
-# Online success on validation seeds at 3 checkpoints of every learned method, seed by seed:
+# Online success on validation seeds at 3 checkpoints of every learned method (training seed 0):
 # shows whether a budget stops a method while it is still improving.
-curves: {methods: all, checkpoints: 3, episodes: 12, start_seed: 2000000}
+curves: {methods: all, seeds: [0], checkpoints: 3, episodes: 12, start_seed: 2000000}
 workers: 2
