@@ -63,6 +63,31 @@ def spec_with(**changes):
         ),
         ({"train__methods": {"bc-safe": {"overrides": {"no_such_field": 1}}}}, "training config of bc-safe"),
         ({"bogus": 1}, "unknown key(s) ['bogus']"),
+        (
+            {"calibrate": {"methods": ["bc-safe"]}},
+            "calibrate.methods names 'bc-safe', which is not a budget-conditioned learned method",
+        ),
+        (
+            {"methods": ["dt"], "calibrate": {"methods": ["dt"]}},
+            "names 'dt', which is not a budget-conditioned",  # a plain DT has no cost token
+        ),
+        (
+            {"methods": ["fusion"], "calibrate": {"methods": ["fusion"], "start_seed": TEST_SEED_START}},
+            "calibrate.start_seed 1000000 is below the validation range",
+        ),
+        (
+            {"methods": ["fusion"], "calibrate": {"methods": ["fusion"], "budgets": [1]}},
+            "calibrate.budgets must list at least two budgets >= 0",
+        ),
+        (
+            {
+                "methods": ["fusion"],
+                "evaluate__start_seed": VALIDATION_SEED_START,
+                "calibrate": {"methods": ["fusion"], "start_seed": VALIDATION_SEED_START + 1},
+            },
+            "calibration seeds 2000001..2000020 overlap the test seeds 2000000..2000001",
+        ),
+        ({"train__methods": {"bc-safe": {"preset": "cpu"}}}, "unknown train.methods.bc-safe.preset 'cpu'"),
     ],
 )
 def test_bad_specs_are_refused_in_one_line_before_any_job(tmp_path, capsys, changes, message):
@@ -130,6 +155,37 @@ def test_plan_ids_dependencies_and_shift_settings(tmp_path):
     assert jobs["evaluate.expert-normal.style-shift"].deps == ("collect.style-shift",)
     assert jobs["train.bc-safe-seed0"].params["checkpoints"] == [2, 4]
     assert jobs["curve.bc-safe-seed0.step2"].params["start_seed"] == VALIDATION_SEED_START
+
+
+def test_calibrated_methods_are_evaluated_after_their_calibration_job(tmp_path):
+    spec = parse_spec(
+        spec_with(
+            methods=["fusion", "cdt", "dt", "bc-safe", "expert:normal"],
+            calibrate={"methods": "all", "budgets": [0, 1], "episodes": 4},
+        )
+    )
+    assert spec.calibrate_methods == ("fusion", "cdt")  # "all": the budget-conditioned ones
+    jobs = {j.id: j for j in make_plan(spec, tmp_path)}
+    calibration = jobs["calibrate.fusion-seed1"]
+    assert calibration.deps == ("train.fusion-seed1",)
+    assert calibration.params["run_dir"] == jobs["train.fusion-seed1"].params["run_dir"]
+    assert calibration.params["start_seed"] >= VALIDATION_SEED_START
+    assert (calibration.params["budgets"], calibration.params["episodes"]) == ([0.0, 1.0], 4)
+    assert jobs["evaluate.fusion-seed1.policy-mismatch"].deps == ("calibrate.fusion-seed1",)
+    assert jobs["evaluate.cdt-seed0.policy-mismatch"].deps == ("calibrate.cdt-seed0",)
+    assert jobs["evaluate.dt-seed0.policy-mismatch"].deps == ("train.dt-seed0",)
+    assert jobs["evaluate.bc-safe-seed0.policy-mismatch"].deps == ("train.bc-safe-seed0",)
+    assert not any(j.startswith("calibrate.dt") or j.startswith("calibrate.bc-safe") for j in jobs)
+
+
+def test_a_method_may_train_at_its_own_preset(tmp_path):
+    spec = parse_spec(
+        spec_with(methods=["fusion", "bc-safe"], train={"methods": {"fusion": {"preset": "cpu"}}})
+    )
+    assert spec.budgets["fusion"].preset == "cpu" and spec.budgets["bc-safe"].preset == "quick"
+    assert spec.budgets["fusion"].config["lr_decay"] == "cosine"  # the cpu preset's own value
+    plan = {j.id: j for j in make_plan(spec, tmp_path)}
+    assert plan["train.fusion-seed0"].params["preset"] == "cpu"
 
 
 def test_a_changed_budget_changes_only_that_methods_config_hash():

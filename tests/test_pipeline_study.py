@@ -126,6 +126,35 @@ def test_a_changed_config_reruns_only_the_jobs_that_depend_on_it(tmp_path, datas
     assert comparable([rows_after["bc-safe"]]) == comparable([rows_before["bc-safe"]])
 
 
+def test_a_calibrated_method_is_evaluated_at_the_budget_its_validation_seeds_chose(tmp_path, dataset):
+    from fusiondrive.eval.calibrate import RULE
+
+    out = tmp_path / "study"
+    tiny = {"batch_size": 8, "embed_dim": 16, "feature_dim": 16, "latent_dim": 16, "n_layers": 1}
+    spec = write_spec(
+        tmp_path / "spec.yaml",
+        dataset,
+        methods=["fusion", "bc-safe"],
+        train={"preset": "quick", "steps": 4, "overrides": tiny},
+        curves={"checkpoints": 0},
+        calibrate={"methods": ["fusion"], "budgets": [0, 2], "episodes": 1, "start_seed": 2_100_000},
+    )
+    assert run_study(spec, out, workers=1).exit_code == 0
+    calibration = json.loads((out / "runs" / "fusion-seed0" / "calibration.json").read_text())
+    assert calibration["rule"] == RULE and calibration["seeds"] == [2_100_000, 2_100_000]
+    assert calibration["cost_budget"] in (0.0, 2.0)
+    rows = {r["method"]: r for r in read_jsonl(out / RESULTS_JSONL)}
+    assert rows["fusion"]["calibrated_cost_budget"] == calibration["cost_budget"]
+    assert rows["fusion"]["train_job"] == "train.fusion-seed0"  # provenance follows to the weights
+    assert rows["bc-safe"]["calibrated_cost_budget"] is None
+    evaluation = json.loads(Path(rows["fusion"]["eval_file"]).read_text())
+    assert evaluation["config"]["calibration"]["cost_budget"] == calibration["cost_budget"]
+    # Finished: a rerun redoes nothing, calibration included.
+    before = states(out)
+    assert run_study(spec, out, workers=1).exit_code == 0
+    assert states(out) == before
+
+
 def test_a_failing_job_does_not_stop_the_others(tmp_path, dataset):
     out = tmp_path / "study"
     (out / "runs").mkdir(parents=True)

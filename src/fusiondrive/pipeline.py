@@ -51,6 +51,8 @@ from fusiondrive.eval.registry import (
     write_registry,
 )
 from fusiondrive.spec import (
+    CALIBRATION_DIR,
+    CALIBRATION_FILE,
     CHECKPOINT_DIR,
     EVAL_SEED_START,
     FINAL_CHECKPOINT,
@@ -65,7 +67,7 @@ TEST_SEED_START = EVAL_SEED_START  # above every data seed
 DEFAULT_EXPERTS = ("expert:cautious", "expert:normal")
 JOBS_DIR = "jobs"
 LOCK_GRACE_S = 15.0  # how long a job lock of a just-killed study may take to be released
-STAGES = ("collect", "train", "evaluate")
+STAGES = ("collect", "train", "calibrate", "evaluate")
 # Time estimate (--dry-run) on one core of the 2-core reference machine; rough by design.
 # Measured there: collecting 720 state+lidar episodes ran 325 steps/s on 2 workers; 60-episode
 # evaluations ran 110-260 env steps/s per job, and an episode lasted 150-230 of 1,000 steps.
@@ -83,11 +85,13 @@ EST_EPISODE_FRACTION = 0.2  # an episode lasts about this fraction of the horizo
 
 @dataclass(frozen=True)
 class MethodBudget:
+    preset: str  # the study's train.preset unless train.methods.<method>.preset names another
     steps: int  # resolved: preset's unless the spec sets it
     overrides: dict[str, Any]
     config: dict[str, Any]  # the full resolved training config
     config_hash: str
     sampler_kind: str
+    budget_conditioned: bool  # its policy takes a cost budget C0 (calibration can choose it)
 
 
 @dataclass(frozen=True)
@@ -108,6 +112,10 @@ class StudySpec:
     curve_checkpoints: int
     curve_episodes: int
     curve_start_seed: int
+    calibrate_methods: tuple[str, ...]  # runs whose default C0 is chosen on validation seeds
+    calibrate_budgets: tuple[float, ...]
+    calibrate_episodes: int
+    calibrate_start_seed: int
     train_roads: tuple[str, ...]
     drop_level: str
     stress_density_factor: float
@@ -133,6 +141,7 @@ _TOP_KEYS = {
     "train",
     "evaluate",
     "curves",
+    "calibrate",
     "shift",
     "workers",
 }
@@ -282,6 +291,49 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
         curve_methods = []
     curve_episodes = _count(source, "curves.episodes", curves.get("episodes", 6))
     curve_start = _count(source, "curves.start_seed", curves.get("start_seed", VALIDATION_SEED_START), 0)
+    # ---- calibration of C0 on validation seeds (fusiondrive calibrate), before evaluation
+    calibrate = _mapping(
+        source, "calibrate", data.get("calibrate"), {"methods", "budgets", "episodes", "start_seed"}
+    )
+    conditioned = [m for m in learned if budgets[m].budget_conditioned]
+    calibrate_methods = calibrate.get("methods", [])
+    calibrate_methods = conditioned if calibrate_methods == "all" else list(calibrate_methods or [])
+    for method in calibrate_methods:
+        if method not in conditioned:
+            raise _fail(
+                source,
+                f"calibrate.methods names {method!r}, which is not a budget-conditioned learned method of "
+                f"this study ({', '.join(conditioned) or 'none'})",
+            )
+    calibrate_budgets = calibrate.get("budgets", [0, 0.5, 1])
+    if (
+        not isinstance(calibrate_budgets, list)
+        or len(calibrate_budgets) < 2
+        or any(
+            isinstance(b, bool) or not isinstance(b, (int, float)) or not math.isfinite(b) or b < 0
+            for b in calibrate_budgets
+        )
+    ):
+        raise _fail(
+            source, f"calibrate.budgets must list at least two budgets >= 0, got {calibrate_budgets!r}"
+        )
+    calibrate_episodes = _count(source, "calibrate.episodes", calibrate.get("episodes", 20))
+    calibrate_start = _count(
+        source, "calibrate.start_seed", calibrate.get("start_seed", VALIDATION_SEED_START), 0
+    )
+    if calibrate_methods and calibrate_start < VALIDATION_SEED_START:
+        raise _fail(
+            source,
+            f"calibrate.start_seed {calibrate_start} is below the validation range "
+            f"(>= {VALIDATION_SEED_START}); no test scenario may choose C0",
+        )
+    calibration_end = calibrate_start + calibrate_episodes
+    if calibrate_methods and calibrate_start < start_seed + episodes and start_seed < calibration_end:
+        raise _fail(
+            source,
+            f"calibration seeds {calibrate_start}..{calibration_end - 1} overlap the test seeds "
+            f"{start_seed}..{start_seed + episodes - 1}; move evaluate.start_seed or calibrate.start_seed",
+        )
     # ---- shifts
     shift = _mapping(
         source, "shift", data.get("shift"), {"train_roads", "drop_level", "stress_density_factor", "episodes"}
@@ -331,6 +383,10 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
         curve_checkpoints=checkpoints,
         curve_episodes=curve_episodes,
         curve_start_seed=curve_start,
+        calibrate_methods=tuple(calibrate_methods),
+        calibrate_budgets=tuple(float(b) for b in calibrate_budgets),
+        calibrate_episodes=calibrate_episodes,
+        calibrate_start_seed=calibrate_start,
         train_roads=train_roads,
         drop_level=drop_level,
         stress_density_factor=float(factor),
@@ -365,7 +421,7 @@ def _check_seed_ranges(source: str, start: int, episodes: int, vstart: int, vepi
 def _resolve_budgets(
     source: str, learned: list[str], preset: str, train: dict[str, Any], algorithms: dict[str, Any]
 ) -> dict[str, MethodBudget]:
-    from fusiondrive.algos.presets import PRESETS, build_config, config_to_dict
+    from fusiondrive.algos.presets import PRESETS, build_config, config_to_dict, preset_names
 
     if preset not in PRESETS:
         raise _fail(source, f"unknown train.preset {preset!r}; choose {', '.join(PRESETS)}")
@@ -375,14 +431,23 @@ def _resolve_budgets(
     global_overrides = train.get("overrides") or {}
     per_method = train.get("methods") or {}
     if not isinstance(per_method, dict):
-        raise _fail(source, "train.methods must map method names to {steps, overrides}")
+        raise _fail(source, "train.methods must map method names to {preset, steps, overrides}")
     for method in per_method:
         if method not in algorithms:
             raise _fail(source, f"train.methods names unknown method {method!r}")
     budgets = {}
     for method in learned:
         entry = algorithms[method]
-        own = _mapping(source, f"train.methods.{method}", per_method.get(method), {"steps", "overrides"})
+        own = _mapping(
+            source, f"train.methods.{method}", per_method.get(method), {"preset", "steps", "overrides"}
+        )
+        method_preset = own.get("preset", preset)
+        if method_preset not in preset_names(entry):
+            raise _fail(
+                source,
+                f"unknown train.methods.{method}.preset {method_preset!r}; choose "
+                f"{', '.join(preset_names(entry))}",
+            )
         steps = own.get("steps", global_steps)
         if steps is not None:
             _count(source, f"train steps of {method}", steps)
@@ -390,7 +455,8 @@ def _resolve_budgets(
         overrides = {k: v for k, v in global_overrides.items() if k in fields}
         overrides.update(own.get("overrides") or {})
         try:
-            config = config_to_dict(build_config(entry, preset, overrides, steps))
+            built = build_config(entry, method_preset, overrides, steps)
+            config = config_to_dict(built)
         except UserError as err:
             raise _fail(source, f"training config of {method}: {err}") from err
         except (TypeError, ValueError) as err:
@@ -398,7 +464,15 @@ def _resolve_budgets(
         digest = hashlib.sha256(
             json.dumps({"method": method, "config": config}, sort_keys=True, default=str).encode()
         ).hexdigest()[:16]
-        budgets[method] = MethodBudget(int(config["steps"]), overrides, config, digest, entry.sampler_kind)
+        budgets[method] = MethodBudget(
+            method_preset,
+            int(config["steps"]),
+            overrides,
+            config,
+            digest,
+            entry.sampler_kind,
+            entry.cls.budget_conditioned(built),
+        )
     return budgets
 
 
@@ -506,7 +580,7 @@ def make_plan(spec: StudySpec, out: Path) -> list[Job]:
             n = spec.curve_checkpoints
             points = sorted({max(1, round(budget.steps * i / n)) for i in range(1, n + 1)})
         rate = EST_TRAIN_UPDATES_PER_S[(budget.sampler_kind, "quick")]
-        if spec.train_preset != "quick":
+        if budget.preset == "paper":
             rate /= EST_PAPER_SLOWDOWN
         return Job(
             f"train.{name}",
@@ -519,7 +593,7 @@ def make_plan(spec: StudySpec, out: Path) -> list[Job]:
                 "variant": variant,
                 "run_dir": str(out / "runs" / name),
                 "data_dir": dataset_jobs[variant].params["path"],
-                "preset": spec.train_preset,
+                "preset": budget.preset,
                 "overrides": budget.overrides,
                 "steps": budget.steps,
                 "checkpoints": points,
@@ -569,15 +643,47 @@ def make_plan(spec: StudySpec, out: Path) -> list[Job]:
     def variant_of(setting: str) -> str:
         return setting if setting in ("road-shift", "style-shift") else "main"
 
+    # What each evaluation loads: the trained run, or for a calibrated method the same run after
+    # its calibration job has written RUN/calibration.json (its default C0).
+    evaluated: dict[tuple[str, int, str], Job] = dict(trains)
+    calibrate_estimate = (
+        EST_JOB_STARTUP_S
+        + len(spec.calibrate_budgets)
+        * spec.calibrate_episodes
+        * horizon
+        * EST_EPISODE_FRACTION
+        / EST_EVAL_STEPS_PER_S
+    )
+    for (method, seed, variant), train in trains.items():
+        if method not in spec.calibrate_methods:
+            continue
+        suffix = "" if variant == "main" else f"-{variant}"
+        evaluated[(method, seed, variant)] = job = Job(
+            f"calibrate.{method}-seed{seed}{suffix}",
+            "calibrate",
+            "calibrate",
+            (train.id,),
+            {
+                "method": method,
+                "run_dir": train.params["run_dir"],
+                "budgets": list(spec.calibrate_budgets),
+                "episodes": spec.calibrate_episodes,
+                "start_seed": spec.calibrate_start_seed,
+                "setting": "policy-mismatch",
+            },
+            calibrate_estimate,
+        )
+        jobs.append(job)
+
     for setting in spec.settings:
         for method in spec.methods:
             for seed in spec.seeds:
-                train = trains[(method, seed, variant_of(setting))]
+                source_job = evaluated[(method, seed, variant_of(setting))]
                 params = {
                     **evaluation(setting),
                     "method": method,
                     "training_seed": seed,
-                    "target": train.params["run_dir"],
+                    "target": source_job.params["run_dir"],
                     "data": None,
                     "out": str(out / "evals" / f"{method}-seed{seed}" / f"{setting}.json"),
                 }
@@ -586,7 +692,7 @@ def make_plan(spec: StudySpec, out: Path) -> list[Job]:
                         f"evaluate.{method}-seed{seed}.{setting}",
                         "evaluate",
                         "evaluate",
-                        (train.id,),
+                        (source_job.id,),
                         params,
                         eval_estimate,
                     )
@@ -701,10 +807,19 @@ def job_inputs(job: Job, dep_states: dict[str, dict[str, Any]]) -> dict[str, Any
             "dataset_fingerprint": dep["dataset_fingerprint"],
             "code": code,
         }
+    if job.kind == "calibrate":
+        keys = ("budgets", "episodes", "start_seed", "setting")
+        return {
+            "kind": "calibrate",
+            "checkpoint": dep["checkpoint_fingerprint"],
+            **{k: p[k] for k in keys},
+            "code": code,
+        }
     if job.kind == "evaluate":
         target = dep.get("checkpoint_fingerprint") or dep.get("dataset_fingerprint")
         keys = ("setting", "evaluate_setting", "density_factor", "roads", "episodes", "start_seed", "method")
-        return {"kind": "evaluate", "target": target, **{k: p[k] for k in keys}, "code": code}
+        calibrated = {"cost_budget": dep["cost_budget"]} if "cost_budget" in dep else {}
+        return {"kind": "evaluate", "target": target, **{k: p[k] for k in keys}, **calibrated, "code": code}
     if job.kind == "curve":
         fingerprint = dep["snapshots"][str(p["step"])]
         return {
@@ -723,6 +838,8 @@ def _output_exists(job: Job, state: dict[str, Any]) -> bool:
         return (Path(job.params["path"]) / "manifest.json").is_file()
     if job.kind == "train":
         return (Path(job.params["run_dir"]) / CHECKPOINT_DIR / FINAL_CHECKPOINT).is_file()
+    if job.kind == "calibrate":
+        return (Path(job.params["run_dir"]) / CALIBRATION_FILE).is_file()
     return Path(output.get("eval_file", job.params["out"])).is_file()
 
 
@@ -886,7 +1003,7 @@ def run_job(worker: dict[str, Any], task: dict[str, Any]) -> dict[str, Any]:
         try:
             output = _RUNNERS[job.kind](job, worker, resume=same_inputs)
         except Exception as err:  # a failed job is recorded and the study goes on
-            if job.kind in ("evaluate", "curve"):
+            if job.kind in ("calibrate", "evaluate", "curve"):
                 with contextlib.suppress(Exception):
                     _drop_cached_env()  # it may be in a bad state after a failure
             state.update(
@@ -1043,6 +1160,34 @@ def _run_evaluate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, A
     return {"eval_file": p["out"], "git_commit": _git_commit()}
 
 
+def _run_calibrate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+    from fusiondrive.eval.calibrate import calibrate
+
+    p = job.params
+    run = Path(p["run_dir"])
+    if not resume:  # new weights or new candidates: this job's earlier sweep points do not apply
+        shutil.rmtree(run / CALIBRATION_DIR, ignore_errors=True)
+        (run / CALIBRATION_FILE).unlink(missing_ok=True)
+    chosen = calibrate(
+        run,
+        p["budgets"],
+        p["episodes"],
+        p["start_seed"],
+        p["setting"],
+        workers=1,
+        verbose=False,
+        in_process=True,
+        env_factory=_cached_env,
+    )
+    return {
+        "run_dir": str(run),
+        "checkpoint_fingerprint": weights_fingerprint(run / CHECKPOINT_DIR / FINAL_CHECKPOINT),
+        "cost_budget": chosen["cost_budget"],
+        "calibration_file": str(run / CALIBRATION_FILE),
+        "git_commit": _git_commit(),
+    }
+
+
 def _run_curve(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
     from fusiondrive.eval.evaluate import evaluate
 
@@ -1076,6 +1221,7 @@ _RUNNERS = {
     "collect": _run_collect,
     "dataset": _run_dataset,
     "train": _run_train,
+    "calibrate": _run_calibrate,
     "evaluate": _run_evaluate,
     "curve": _run_curve,
 }
@@ -1402,6 +1548,9 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
         evaluation = load_evaluation(status.state["output"]["eval_file"])
         dep = statuses[job.deps[0]]
         dep_job = by_id[job.deps[0]]
+        if dep_job.kind == "calibrate":  # provenance of the weights: the run's training job
+            dep = statuses[dep_job.deps[0]]
+            dep_job = by_id[dep_job.deps[0]]
         if job.kind == "curve":
             overall = evaluation["aggregates"]["overall"]
             seeds = evaluation["config"]["seeds"]

@@ -44,3 +44,13 @@ class Policy(abc.ABC):
         """The ``C0`` that ``reset`` uses when given none (a budget calibrated on validation
         seeds). Only budget-conditioned policies take one."""
         raise TypeError(f"{type(self).__name__} is not conditioned on a cost budget")
+
+
+class BudgetConditionedPolicy(Policy):
+    """A policy conditioned on a cost budget ``C0``: ``reset(cost_budget=None)`` uses
+    ``default_cost_budget``, which a calibration may replace."""
+
+    default_cost_budget: float
+
+    def set_default_cost_budget(self, cost_budget: float) -> None:
+        self.default_cost_budget = float(cost_budget)

@@ -33,6 +33,7 @@ EVAL_SEED_START = 1_000_000
 VALIDATION_SEED_START = 2_000_000
 # What `fusiondrive calibrate` writes into a run directory (budgets chosen on validation seeds).
 CALIBRATION_FILE = "calibration.json"
+CALIBRATION_DIR = "calibration"  # its sweep: one evaluation per candidate budget
 
 # A run directory (docs/training.md):
 #   RUN/run.json               algo, config, seed, data spec, dataset fingerprint, env_config, seeds

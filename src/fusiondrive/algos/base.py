@@ -77,6 +77,12 @@ class Algorithm(abc.ABC):
         return episodes
 
     @classmethod
+    def budget_conditioned(cls, config: AlgoConfig) -> bool:
+        """Whether the policy takes a cost budget C0 (``fusiondrive calibrate`` can choose its
+        default on validation seeds); the default: it does not."""
+        return False
+
+    @classmethod
     def sample_weights(cls, dataset: Any, config: AlgoConfig, episodes: np.ndarray) -> np.ndarray | None:
         """Relative sampling weight of each training episode (``episodes``), or None for uniform
         draws over every step of them; the trainer gives each step its episode's weight."""

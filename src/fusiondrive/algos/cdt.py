@@ -58,7 +58,7 @@ from fusiondrive.models.heads import PolicyHead
 from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.models.optim import adamw, clip_and_step, minimize, set_lr, warmup_lr
 from fusiondrive.models.transformer import CausalTransformer
-from fusiondrive.policy import Policy
+from fusiondrive.policy import BudgetConditionedPolicy
 from fusiondrive.spec import DataSpec
 
 # atanh is infinite at |a| = 1 and expert data brakes fully; take the likelihood just inside.
@@ -398,6 +398,10 @@ class CDT(Algorithm):
         }
 
     @classmethod
+    def budget_conditioned(cls, config: CDTConfig) -> bool:
+        return True
+
+    @classmethod
     def sample_weights(cls, dataset: Any, config: CDTConfig, episodes: np.ndarray) -> np.ndarray | None:
         """Per-step weight of each training episode: ``max(0, c_max - C_e)`` plus its relabelled
         copies' weight (``RelabelTable.copy_weights``). Episodes with copies are then scaled by
@@ -561,7 +565,7 @@ def data_target_return(spec: DataSpec, cost_budget: float, road: str | None) -> 
     return value if math.isfinite(value) else float(front_r[0])
 
 
-class CDTPolicy(Policy):
+class CDTPolicy(BudgetConditionedPolicy):
     """Keeps the last ``H`` steps of ``(R, C, z, a, t)`` per environment and reruns the window."""
 
     def __init__(self, model: CDTModel, config: CDTConfig, spec: DataSpec, device):

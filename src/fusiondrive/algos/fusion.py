@@ -35,7 +35,7 @@ from fusiondrive.models.heads import GaussianHead, PolicyHead, bisimulation_dist
 from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.models.optim import adamw, clip_and_step, scheduled_lr, set_lr
 from fusiondrive.models.transformer import CausalTransformer, KVCache
-from fusiondrive.policy import Policy
+from fusiondrive.policy import BudgetConditionedPolicy
 from fusiondrive.spec import IMAGE_MODALITIES, DataSpec
 
 # The tanh-Gaussian density explodes at |a| = 1 (atanh -> inf); expert data hits the limits often
@@ -361,6 +361,10 @@ class FusionAlgorithm(Algorithm):
         self.opt_phi = adamw(self.model.encoder_parameters(), self.encoder_lr, config.weight_decay)
 
     @classmethod
+    def budget_conditioned(cls, config: FusionConfig) -> bool:
+        return config.use_cost_token
+
+    @classmethod
     def sample_weights(cls, dataset: Any, config: FusionConfig, episodes: np.ndarray) -> np.ndarray | None:
         if config.episode_weighting == "uniform":
             return None
@@ -512,7 +516,7 @@ class FusionAlgorithm(Algorithm):
         self.opt_phi.load_state_dict(state["opt_phi"])
 
 
-class FusionPolicy(Policy):
+class FusionPolicy(BudgetConditionedPolicy):
     """Algorithm 2's online inference, batched over ``B`` environments that start together.
 
     The context holds the last ``H - 1`` complete steps as already-embedded tokens (each frame is
@@ -571,9 +575,6 @@ class FusionPolicy(Policy):
         # What the tokens of each step were (for tests and debugging): lists of [B] arrays.
         self.rtg_trace: list[np.ndarray] = []
         self.ctg_trace: list[np.ndarray] = []
-
-    def set_default_cost_budget(self, cost_budget: float) -> None:
-        self.default_cost_budget = float(cost_budget)
 
     def data_target_return(self, cost_budget: float, road: str | None) -> float:
         """R0 from the data: the configured quantile of the returns of episodes on ``road`` (all

@@ -21,7 +21,7 @@ from typing import Any
 from fusiondrive.errors import UserError
 from fusiondrive.eval.sweep import run_sweep
 from fusiondrive.fsio import write_json_atomic
-from fusiondrive.spec import CALIBRATION_FILE, COST_LIMIT, VALIDATION_SEED_START
+from fusiondrive.spec import CALIBRATION_DIR, CALIBRATION_FILE, COST_LIMIT, VALIDATION_SEED_START
 
 RULE = (
     "highest validation success among budgets whose validation mean cost <= kappa "
@@ -64,7 +64,7 @@ def calibrate(
         start_seed,
         budgets,
         [None],
-        run_dir / "calibration",
+        run_dir / CALIBRATION_DIR,
         **evaluate_kwargs,
     )
     chosen = choose_budget(summary["rows"], cost_limit)

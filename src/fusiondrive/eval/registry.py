@@ -77,7 +77,9 @@ def registry_row(evaluation: dict[str, Any], setting: str, provenance: dict[str,
         "checkpoint_fingerprint": config.get("checkpoint_fingerprint"),
         "dataset_fingerprint": config.get("dataset_fingerprint"),
         "target_return": config.get("target_return"),
-        "cost_budget": config.get("cost_budget"),
+        "cost_budget": config.get("cost_budget"),  # an explicit --cost-budget
+        # the default C0 a calibration chose on validation seeds (used when none is explicit)
+        "calibrated_cost_budget": (config.get("calibration") or {}).get("cost_budget"),
         "horizon": config["horizon"],
         "package_version": config.get("package_version"),
         **provenance,

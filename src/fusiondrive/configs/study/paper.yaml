@@ -14,6 +14,7 @@ evaluate:
   episodes: 120
   start_seed: 1000000
 curves: {methods: all, checkpoints: 5, episodes: 30, start_seed: 2000000}
+calibrate: {methods: all, budgets: [0, 0.5, 1], episodes: 60, start_seed: 2100000}
 shift:
   train_roads: [straight, curve, ramp, intersection]
   drop_level: cautious

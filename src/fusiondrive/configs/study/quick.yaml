@@ -16,4 +16,8 @@ evaluate:
 # Online success on validation seeds at 3 checkpoints of every learned method (training seed 0):
 # shows whether a budget stops a method while it is still improving.
 curves: {methods: all, seeds: [0], checkpoints: 3, episodes: 12, start_seed: 2000000}
+# Every budget-conditioned method (FUSION, its ablations with a cost token, CDT) gets its default
+# C0 chosen on validation seeds of its own range (fusiondrive calibrate's rule) before the test
+# evaluation; the registry records the chosen C0 (calibrated_cost_budget).
+calibrate: {methods: all, budgets: [0, 0.5, 1], episodes: 20, start_seed: 2100000}
 workers: 2

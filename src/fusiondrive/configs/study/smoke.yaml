@@ -16,4 +16,5 @@ evaluate:
   episodes: 2
   start_seed: 1000000
 curves: {methods: [fusion], checkpoints: 2, episodes: 2, start_seed: 2000000}
+calibrate: {methods: [fusion], budgets: [0, 1], episodes: 1, start_seed: 2100000}
 workers: 2

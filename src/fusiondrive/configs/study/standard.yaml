@@ -18,7 +18,7 @@ train:
     icil: {steps: 12000}
     cdt: {steps: 8000}
     dt: {steps: 8000}
-    fusion: {steps: 8000}
+    fusion: {preset: cpu, steps: 8000}  # FUSION's CPU recipe (cosine decay), 2x its updates
     fusion-short: {steps: 8000}
     fusion-no-cewm: {steps: 8000}
     fusion-no-cbl: {steps: 8000}
@@ -27,4 +27,5 @@ evaluate:
   episodes: 60
   start_seed: 1000000
 curves: {methods: all, checkpoints: 4, episodes: 12, start_seed: 2000000}
+calibrate: {methods: all, budgets: [0, 0.5, 1], episodes: 30, start_seed: 2100000}
 workers: 2
