@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 
 from fusiondrive.models.distributions import TanhGaussian
@@ -123,3 +124,35 @@ def test_mean_only_paths_match_the_full_heads():
     torch.testing.assert_close(head.mean(x), head(x)[0])
     policy = PolicyHead(8, 2)
     torch.testing.assert_close(policy.mode(x), policy(x).mode())
+
+
+def test_saturated_data_actions_drag_a_pre_tanh_fit_but_not_an_action_space_fit():
+    """Why bnn and gsa fit their Gaussians on the action itself: in one ambiguous state the data
+    throttle is 0.1 on 90% of the steps and exactly 1 (the clip) on 10%. The likelihood fit on
+    the action recovers their mean (0.19); the pre-tanh fit puts the clipped steps at atanh(1 -
+    1e-6) = 7.3 and its mode drives at two thirds throttle."""
+    from fusiondrive.models.distributions import action_distribution
+
+    actions = torch.tensor([[0.1]] * 90 + [[1.0]] * 10)
+    modes = {}
+    for likelihood in ("action", "pre-tanh"):
+        raw_mean = torch.zeros(1, requires_grad=True)
+        raw_log_std = torch.zeros(1, requires_grad=True)
+        optimizer = torch.optim.Adam([raw_mean, raw_log_std], lr=0.05)
+        for _ in range(1500):
+            dist = action_distribution(likelihood, raw_mean.expand(100, 1), raw_log_std.expand(100, 1))
+            loss = -dist.log_prob(actions).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        modes[likelihood] = float(action_distribution(likelihood, raw_mean, raw_log_std).mode())
+    assert abs(modes["action"] - 0.19) < 0.02, modes
+    assert modes["pre-tanh"] > 0.6, modes
+
+
+def test_an_unknown_action_likelihood_is_a_one_line_error():
+    from fusiondrive.errors import UserError
+    from fusiondrive.models.distributions import check_action_likelihood
+
+    with pytest.raises(UserError, match="action_likelihood must be one of action, pre-tanh"):
+        check_action_likelihood("laplace")

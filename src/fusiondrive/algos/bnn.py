@@ -9,6 +9,10 @@ are trained independently by maximum likelihood:
 Acting: every member proposes its mode; per state, the member with the lowest predicted
 uncertainty (sum of pre-tanh log-std, i.e. the Gaussian's entropy up to a constant) acts. A
 sensor whose view is ambiguous for the situation predicts a wide distribution and is outvoted.
+
+Each member's Gaussian is over the action itself by default (``action_likelihood: action``,
+``models.distributions``): fitted in pre-tanh space (``pre-tanh``), the saturated throttle steps
+of the data pull every member's mean towards full throttle and the ensemble speeds.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_sta
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig
 from fusiondrive.errors import UserError
+from fusiondrive.models.distributions import check_action_likelihood
 from fusiondrive.models.nets import GaussianActor, ObsEncoder
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
@@ -36,14 +41,17 @@ class BNNConfig(SafeImitationConfig):
     bev_features: int = 128
     # One member per entry: "+"-joined modalities it sees; each must be in ``modalities``.
     members: tuple[str, ...] = ("state", "lidar", "state+lidar")
+    action_likelihood: str = "action"  # or "pre-tanh" (distributions.ACTION_LIKELIHOODS)
 
 
 class _Member(nn.Module):
-    def __init__(self, spec: DataSpec, modalities: tuple[str, ...], hidden, bev_features: int):
+    def __init__(
+        self, spec: DataSpec, modalities: tuple[str, ...], hidden, bev_features: int, likelihood: str
+    ):
         super().__init__()
         self.modalities = modalities
         self.encoder = ObsEncoder(spec, modalities, bev_features)
-        self.actor = GaussianActor(self.encoder.out_dim, spec.action_dim, hidden)
+        self.actor = GaussianActor(self.encoder.out_dim, spec.action_dim, hidden, likelihood)
 
     def forward(self, obs: dict[str, torch.Tensor]):
         return self.actor(self.encoder({m: obs[m] for m in self.modalities}))
@@ -63,8 +71,10 @@ class BNN(SafeEpisodeSelection, Algorithm):
                     f"bnn member {'+'.join(modalities)!r} uses modalities outside {list(config.modalities)}; "
                     "list members as '+'-joined subsets of the config's modalities"
                 )
+        check_action_likelihood(config.action_likelihood)
         self.members = nn.ModuleList(
-            _Member(spec, modalities, config.hidden, config.bev_features) for modalities in member_modalities
+            _Member(spec, modalities, config.hidden, config.bev_features, config.action_likelihood)
+            for modalities in member_modalities
         ).to(self.device)
         self.optimizer = adamw(self.members.parameters(), config.lr)
 

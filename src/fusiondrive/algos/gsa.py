@@ -6,8 +6,11 @@ Gaussian). Trained by the mixture likelihood plus a load-balancing term:
 
     L = -log sum_k g_k(s) pi_k(a | s)  +  w_bal KL(mean_batch g || uniform)
 
-(tanh-corrected log-probabilities; the balance term stops the gate from collapsing onto one
-expert early). Acting (deterministic): the mode of the expert the gate ranks highest.
+(the balance term stops the gate from collapsing onto one expert early). Acting
+(deterministic): the mode of the expert the gate ranks highest. Each expert's Gaussian is over
+the action itself by default (``action_likelihood: action``, ``models.distributions``); fitted
+in pre-tanh space (``pre-tanh``, tanh-corrected), the saturated throttle steps of the data get
+an expert of their own that the gate picks too often, and the policy speeds.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from torch import nn
 from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_state, module_state
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig
-from fusiondrive.models.distributions import TanhGaussian, clamp_log_std
+from fusiondrive.models.distributions import action_distribution, check_action_likelihood, clamp_log_std
 from fusiondrive.models.mlp import mlp
 from fusiondrive.models.nets import ObsEncoder
 from fusiondrive.models.optim import adamw, minimize
@@ -37,20 +40,22 @@ class GSAConfig(SafeImitationConfig):
     bev_features: int = 128
     num_experts: int = 8
     balance_weight: float = 0.1
+    action_likelihood: str = "action"  # or "pre-tanh" (distributions.ACTION_LIKELIHOODS)
 
 
 class _LinearExperts(nn.Module):
-    """``K`` linear Gaussian policies evaluated at once: ``[B, F] -> TanhGaussian over [B, K, A]``."""
+    """``K`` linear Gaussian policies evaluated at once: ``[B, F] ->`` a distribution over ``[B, K, A]``."""
 
-    def __init__(self, feature_dim: int, action_dim: int, num_experts: int):
+    def __init__(self, feature_dim: int, action_dim: int, num_experts: int, likelihood: str):
         super().__init__()
+        self.likelihood = likelihood
         self.weight = nn.Parameter(torch.randn(num_experts, feature_dim, action_dim) / math.sqrt(feature_dim))
         self.bias = nn.Parameter(torch.zeros(num_experts, action_dim))
         self.log_std = nn.Parameter(torch.zeros(num_experts, action_dim))
 
-    def forward(self, features: torch.Tensor) -> TanhGaussian:
+    def forward(self, features: torch.Tensor):
         mean = torch.einsum("bf,kfa->bka", features, self.weight) + self.bias
-        return TanhGaussian(mean, clamp_log_std(self.log_std).expand_as(mean))
+        return action_distribution(self.likelihood, mean, clamp_log_std(self.log_std).expand_as(mean))
 
 
 @register("gsa")
@@ -63,7 +68,10 @@ class GSA(SafeEpisodeSelection, Algorithm):
         self.encoder = ObsEncoder(spec, config.modalities, config.bev_features).to(self.device)
         dim = self.encoder.out_dim
         self.gate = mlp(dim, config.hidden, config.num_experts).to(self.device)
-        self.experts = _LinearExperts(dim, spec.action_dim, config.num_experts).to(self.device)
+        check_action_likelihood(config.action_likelihood)
+        self.experts = _LinearExperts(dim, spec.action_dim, config.num_experts, config.action_likelihood).to(
+            self.device
+        )
         params = [*self.encoder.parameters(), *self.gate.parameters(), *self.experts.parameters()]
         self.optimizer = adamw(params, config.lr)
 

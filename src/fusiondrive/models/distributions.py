@@ -3,6 +3,13 @@
 Actions live in [-1, 1]; policies are tanh-squashed diagonal Gaussians. Their log-probability
 needs the change-of-variables term ``-sum log(1 - tanh(u)^2)``, which public implementations
 often drop or compute unstably; it is written once here.
+
+Fitting a tanh-squashed Gaussian to *data* actions by maximum likelihood measures the error in
+pre-tanh space, where an action on the clip (the IDM drivers' throttle is exactly 1 on 8% of the
+safe steps of a quick dataset) sits at atanh(1 - 1e-6) = 7.3 while a typical throttle sits near
+0.1: a few saturated steps drag the mean far up, and the mode speeds. ``BoundedGaussian``
+measures the error on the action itself (its mean is squashed into [-1, 1]); its mode is the
+conditional mean that MSE behaviour cloning learns. ``ACTION_LIKELIHOODS`` names the two.
 """
 
 from __future__ import annotations
@@ -12,11 +19,17 @@ import math
 import torch
 import torch.nn.functional as F
 
+from fusiondrive.errors import UserError
+
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
 _LOG_2PI = math.log(2.0 * math.pi)
 # atanh is infinite at +-1; data actions are clipped to [-1, 1], so pull them just inside.
 _ATANH_EPS = 1e-6
+
+
+# "action": BoundedGaussian (the error on the action); "pre-tanh": TanhGaussian (on atanh(a)).
+ACTION_LIKELIHOODS = ("action", "pre-tanh")
 
 
 def clamp_log_std(log_std: torch.Tensor) -> torch.Tensor:
@@ -74,3 +87,36 @@ class TanhGaussian:
     def mode(self) -> torch.Tensor:
         """Deterministic action used at evaluation: ``tanh(mean)``."""
         return torch.tanh(self.mean)
+
+
+class BoundedGaussian:
+    """A diagonal Gaussian over the action itself: ``a ~ N(mean, exp(log_std)^2)`` with
+    ``mean`` in [-1, 1]; acting takes the mean. For imitation by likelihood (see the module
+    docstring), not for sampling policies whose actions must stay inside [-1, 1]."""
+
+    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor):
+        self.mean = mean
+        self.log_std = log_std
+
+    def log_prob(self, action: torch.Tensor) -> torch.Tensor:
+        return gaussian_log_prob(self.mean, self.log_std, action)
+
+    def mode(self) -> torch.Tensor:
+        return self.mean
+
+
+def check_action_likelihood(likelihood: str) -> None:
+    """A config's ``action_likelihood`` names one of ``ACTION_LIKELIHOODS`` (one-line UserError)."""
+    if likelihood not in ACTION_LIKELIHOODS:
+        raise UserError(
+            f"action_likelihood must be one of {', '.join(ACTION_LIKELIHOODS)}, got {likelihood!r}"
+        )
+
+
+def action_distribution(likelihood: str, raw_mean: torch.Tensor, log_std: torch.Tensor):
+    """The distribution an imitation head's raw outputs define under ``likelihood``."""
+    if likelihood == "action":
+        return BoundedGaussian(torch.tanh(raw_mean), log_std)
+    if likelihood == "pre-tanh":
+        return TanhGaussian(raw_mean, log_std)
+    raise ValueError(f"action_likelihood must be one of {', '.join(ACTION_LIKELIHOODS)}, got {likelihood!r}")

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from fusiondrive.errors import UserError
-from fusiondrive.models.distributions import TanhGaussian, clamp_log_std
+from fusiondrive.models.distributions import BoundedGaussian, TanhGaussian, action_distribution, clamp_log_std
 from fusiondrive.models.encoders import BevEncoder, EncoderConfig
 from fusiondrive.models.mlp import mlp
 from fusiondrive.models.normalize import ObsNormalizer
@@ -162,15 +162,20 @@ class VAE(nn.Module):
 
 
 class GaussianActor(nn.Module):
-    """State features -> tanh-squashed diagonal Gaussian over actions."""
+    """State features -> diagonal Gaussian over actions: tanh-squashed (``"pre-tanh"``, the
+    sampling actors of the actor-critics) or over the action itself (``"action"``, for imitation
+    by likelihood; ``distributions.ACTION_LIKELIHOODS``)."""
 
-    def __init__(self, feature_dim: int, action_dim: int, hidden: Sequence[int]):
+    def __init__(
+        self, feature_dim: int, action_dim: int, hidden: Sequence[int], likelihood: str = "pre-tanh"
+    ):
         super().__init__()
+        self.likelihood = likelihood
         self.net = mlp(feature_dim, hidden, 2 * action_dim)
 
-    def forward(self, features: torch.Tensor) -> TanhGaussian:
+    def forward(self, features: torch.Tensor) -> TanhGaussian | BoundedGaussian:
         mean, log_std = self.net(features).chunk(2, -1)
-        return TanhGaussian(mean, clamp_log_std(log_std))
+        return action_distribution(self.likelihood, mean, clamp_log_std(log_std))
 
 
 class DeterministicActor(nn.Module):
