@@ -265,6 +265,52 @@ def learning_curves(
     return save_figure(fig, path_stem)
 
 
+# What a constrained method logs (algos/safe_q.py): the critic's estimate of the policy's cost,
+# the per-step threshold kappa becomes, and the multiplier (absent for CPQ, whose penalty is the
+# OOD/unsafe weighting instead of a lambda).
+CONSTRAINT_KEYS = ("q_cost", "cost_threshold", "lagrangian")
+
+
+def constraint_curves(runs: Sequence[dict[str, Any]], path_stem: Path) -> list[Path] | None:
+    """One panel per constrained method: its cost critic's estimate of the policy's cost
+    (``q_cost``, one line per training seed) against the threshold (dashed), and the Lagrange
+    multiplier on a second axis where the method has one. ``runs`` as for ``learning_curves``;
+    runs that log no ``cost_threshold`` are left out."""
+    by_method: dict[str, list[dict[str, Any]]] = {}
+    for run in runs:
+        if any("cost_threshold" in row for row in run["rows"]):
+            by_method.setdefault(run["method"], []).append(run)
+    if not by_method:
+        return None
+    fig, axes = plt.subplots(1, len(by_method), figsize=(4.8 * len(by_method), 3.6), squeeze=False)
+    for ax, (method, method_runs) in zip(axes[0], sorted(by_method.items()), strict=True):
+        style = method_style(method)
+        lam_ax = None
+        for index, run in enumerate(method_runs):
+            seed_line = ("-", ":", "-.", "--")[index % 4]  # the seeds of one method share its colour
+            rows = [r for r in run["rows"] if "step" in r and "q_cost" in r]
+            if not rows:
+                continue
+            steps = [r["step"] for r in rows]
+            q_cost = [r["q_cost"] for r in rows]
+            ax.plot(steps, q_cost, color=style["color"], linestyle=seed_line, label=f"Q_c seed {run['seed']}")
+            ax.plot(steps, [r["cost_threshold"] for r in rows], color="black", linestyle="--", linewidth=1)
+            if any("lagrangian" in r for r in rows):
+                lam_ax = lam_ax or ax.twinx()
+                lam = [r.get("lagrangian", np.nan) for r in rows]
+                lam_ax.plot(steps, lam, color="tab:red", linestyle=seed_line, alpha=0.6, linewidth=1)
+        if lam_ax is not None:
+            lam_ax.set_ylabel("lambda (red)", color="tab:red")
+        ax.set_title(f"{display_name(method)}: Q_c vs threshold (dashed)", fontsize=10)
+        ax.set_xlabel("gradient step")
+        ax.set_ylabel("Q_c(s, pi(s))")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("Constraints of the safe-Q baselines over training")
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    return save_figure(fig, path_stem)
+
+
 def bev_to_rgb(bev: np.ndarray) -> np.ndarray:
     """``[H, W, 5]`` uint8 BEV -> ``[H, W, 3]`` uint8: each channel painted in its colour on dark ground."""
     weights = bev.astype(np.float32) / 255.0
