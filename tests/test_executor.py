@@ -113,6 +113,7 @@ def local_ray():
     pythonpath = os.pathsep.join(p for p in [repo_root, os.environ.get("PYTHONPATH", "")] if p)
     ray.init(
         num_cpus=2,
+        num_gpus=1,  # a declared resource (no device needed): tests GPU requests are scheduled
         include_dashboard=False,
         log_to_driver=False,
         runtime_env={"env_vars": {"PYTHONPATH": pythonpath}},
@@ -135,3 +136,27 @@ def test_ray_retries_dead_actor(local_ray, tmp_path: Path) -> None:
     run = run_tasks(init_offset, crash_once_task, tasks, ExecutorConfig(backend="ray", workers=2))
     assert dict(run) == {0: 0, 1: 10, 2: 20}
     assert sorted(record.task_index for record in run.retries) == [0, 2]
+
+
+def gpu_ids_task(state, task):
+    import ray
+
+    return list(ray.get_gpu_ids())
+
+
+@pytest.mark.ray
+def test_ray_actors_get_the_gpus_they_ask_for(local_ray) -> None:
+    from fusiondrive.executor import ray_cluster_gpus
+
+    assert ray_cluster_gpus(None) == 1.0
+    with_gpu = dict(
+        run_tasks(init_offset, gpu_ids_task, [0], ExecutorConfig(backend="ray", gpus_per_worker=1))
+    )
+    assert len(with_gpu[0]) == 1  # the actor holds the cluster's one GPU
+    without = dict(run_tasks(init_offset, gpu_ids_task, [0], ExecutorConfig(backend="ray")))
+    assert without[0] == []
+
+
+def test_gpus_per_worker_needs_the_ray_backend() -> None:
+    with pytest.raises(UserError, match="scheduled by the Ray backend only"):
+        ExecutorConfig(gpus_per_worker=1).validate()

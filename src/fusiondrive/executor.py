@@ -49,6 +49,7 @@ class ExecutorConfig:
     address: str | None = None  # Ray cluster address; None starts/joins a local Ray
     max_retries: int = 2  # a task whose worker died is re-run (same inputs) this often
     cpus_per_worker: float = 1.0  # Ray resource request per actor (one simulator per CPU)
+    gpus_per_worker: float = 0.0  # Ray GPU request per actor (training jobs on a GPU cluster)
 
     def validate(self) -> None:
         if self.backend not in BACKENDS:
@@ -57,6 +58,10 @@ class ExecutorConfig:
             raise UserError(f"workers must be a positive integer, got {self.workers!r}")
         if self.max_retries < 0:
             raise UserError(f"max_retries must be >= 0, got {self.max_retries!r}")
+        if self.gpus_per_worker < 0:
+            raise UserError(f"gpus per worker must be >= 0, got {self.gpus_per_worker!r}")
+        if self.gpus_per_worker > 0 and self.backend != "ray":
+            raise UserError("GPUs per worker are scheduled by the Ray backend only; add --backend ray")
         if self.address is not None and self.backend != "ray":
             raise UserError("an address is only used by the Ray backend; add --backend ray or drop --address")
         if self.backend == "ray":
@@ -318,6 +323,18 @@ def _import_ray() -> Any:
     return ray
 
 
+def ray_cluster_gpus(address: str | None) -> float:
+    """The GPUs the Ray cluster at ``address`` (None: a local one) offers; connects if needed
+    (the connection stays for the tasks that follow)."""
+    ray = _import_ray()
+    if not ray.is_initialized():
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        except ConnectionError as err:
+            raise UserError(f"cannot reach the Ray cluster at {address!r}: {err}") from err
+    return float(ray.cluster_resources().get("GPU", 0.0))
+
+
 def _run_ray(
     ray: Any,
     init_fn: Callable,
@@ -336,7 +353,7 @@ def _run_ray(
             raise UserError(f"cannot reach the Ray cluster at {config.address!r}: {err}") from err
         started_here = True
 
-    @ray.remote(num_cpus=config.cpus_per_worker, max_restarts=0)
+    @ray.remote(num_cpus=config.cpus_per_worker, num_gpus=config.gpus_per_worker, max_restarts=0)
     class _Actor:
         def __init__(self, init_fn_: Callable, task_fn_: Callable):
             self.state = init_fn_()

@@ -1353,8 +1353,12 @@ def run_study(
     device: str = "cpu",
     dry_run: bool = False,
     report: bool = True,
+    train_gpus: float | None = None,
 ) -> StudyResult | None:
-    """Run (or finish) a study; returns None for ``dry_run``. Bad specs fail before any job runs."""
+    """Run (or finish) a study; returns None for ``dry_run``. Bad specs fail before any job runs.
+
+    ``train_gpus``: the GPUs each training job asks Ray for (it then trains on ``cuda``); None
+    asks for one when the Ray cluster has any GPU, and for none on the local backend."""
     from fusiondrive.executor import ExecutorConfig
 
     spec = load_spec(spec_arg)
@@ -1364,7 +1368,11 @@ def run_study(
         raise UserError(f"--workers must be a positive integer, got {workers!r}")
     if threads < 1:
         raise UserError(f"--threads must be >= 1, got {threads}")
-    ExecutorConfig(backend=backend, workers=workers, address=address).validate()
+    if train_gpus is not None and (not math.isfinite(train_gpus) or train_gpus < 0):
+        raise UserError(f"--train-gpus must be a number >= 0, got {train_gpus!r}")
+    ExecutorConfig(
+        backend=backend, workers=workers, address=address, gpus_per_worker=train_gpus or 0.0
+    ).validate()
     jobs = make_plan(spec, out)
     if dry_run:
         print_plan(spec, jobs, out, workers)
@@ -1388,9 +1396,17 @@ def run_study(
 
         atomic_write_bytes(out / STUDY_FILE, (json.dumps(study, indent=1, default=str) + "\n").encode())
         print(f"study {spec.name}: {len(jobs)} jobs -> {out}", flush=True)
+        if train_gpus is None:
+            from fusiondrive.executor import ray_cluster_gpus
+
+            train_gpus = 1.0 if backend == "ray" and ray_cluster_gpus(address) > 0 else 0.0
+        if train_gpus > 0:
+            print(f"training jobs ask Ray for {train_gpus:g} GPU each and train on cuda", flush=True)
         worker = {"threads": threads, "device": device}
         for stage in STAGES:
-            _run_stage(stage, jobs, out, workers, backend, address, worker)
+            gpus = train_gpus if stage == "train" else 0.0
+            stage_worker = {**worker, "device": "cuda"} if gpus > 0 else worker
+            _run_stage(stage, jobs, out, workers, backend, address, stage_worker, gpus)
         statuses = job_statuses(out, jobs)
         rows = _write_results(out, jobs, statuses)
         failed = [i for i, s in statuses.items() if s.status == "failed"]
@@ -1422,7 +1438,14 @@ def _read_study(out: Path) -> dict[str, Any] | None:
 
 
 def _run_stage(
-    stage: str, jobs: list[Job], out: Path, workers: int, backend: str, address: str | None, worker: dict
+    stage: str,
+    jobs: list[Job],
+    out: Path,
+    workers: int,
+    backend: str,
+    address: str | None,
+    worker: dict,
+    gpus_per_job: float = 0.0,
 ) -> None:
     from fusiondrive.executor import ExecutorConfig, WorkerCrashError, run_tasks
 
@@ -1468,7 +1491,11 @@ def _run_stage(
     done = 0
     while tasks:
         config = ExecutorConfig(
-            backend=backend, workers=min(workers, len(tasks)), address=address, max_retries=1
+            backend=backend,
+            workers=min(workers, len(tasks)),
+            address=address,
+            max_retries=1,
+            gpus_per_worker=gpus_per_job,
         )
         finished: set[int] = set()
         try:
@@ -1959,6 +1986,12 @@ def register(app: Any) -> None:
         dry_run: Annotated[
             bool, typer.Option(help="Print the plan and a time estimate; run nothing.")
         ] = False,
+        train_gpus: Annotated[
+            float | None,
+            typer.Option(
+                help="GPUs per training job on Ray (it trains on cuda); default: 1 if the cluster has a GPU."
+            ),
+        ] = None,
     ) -> None:
         """Run (or resume) a study: collect -> train every (method, seed) -> evaluate -> report."""
         result = run_study(
@@ -1970,6 +2003,7 @@ def register(app: Any) -> None:
             threads=threads,
             device=device,
             dry_run=dry_run,
+            train_gpus=train_gpus,
         )
         if result is not None and result.exit_code:
             raise typer.Exit(result.exit_code)
