@@ -1,0 +1,86 @@
+"""Every registered method, trained briefly on real IDM driving, keeps a real straight road.
+
+A failure like the one ICIL had at the quick scale (its policy steered off every road within
+8-28 steps while its training loss looked fine) is invisible to a unit test on synthetic
+tensors; this one trains each method from the registry for a few hundred updates on a handful of
+cautious/normal IDM episodes on the straight road (state + lidar, horizon 150) and drives its
+policy there in MetaDrive on two held-out scenario seeds. Leaving the road, in either episode,
+fails the method by name.
+
+CPQ is the one method that leaves it (after 56 and 67 steps here): its actor has no imitation
+term and learns only from critics that treat every out-of-distribution action as unsafe; the
+paper reports CPQ at 0 success in both settings too, and the quick study's CPQ leaves the road
+in most episodes (docs/baselines.md). It is marked as an expected failure, strictly: if CPQ ever
+keeps the road, the mark must go.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from fusiondrive.algos.registry import list_algorithms
+
+pytestmark = pytest.mark.metadrive
+
+HORIZON = 150
+STEPS = 400
+# Small networks: the point is whether the update rule learns to keep a lane, not its capacity.
+TINY = {
+    "batch_size": 64,
+    "embed_dim": 32,
+    "feature_dim": 32,
+    "latent_dim": 16,
+    "encoder_hidden": 64,
+    "n_layers": 1,
+    "hidden": (64, 64),
+}
+
+
+@pytest.fixture(scope="module")
+def straight_road_data(tmp_path_factory):
+    from fusiondrive.data.collect import build_spec, collect
+    from fusiondrive.executor import ExecutorConfig
+
+    spec = build_spec("smoke", episodes=6, roads=["straight"], levels=["cautious", "normal"], bev=False)
+    spec = dataclasses.replace(spec, env_config={**spec.env_config, "horizon": HORIZON})
+    out = tmp_path_factory.mktemp("drive") / "data"
+    collect(spec, out, executor=ExecutorConfig(workers=1), progress=False)
+    return out
+
+
+EXPECTED_TO_LEAVE = {
+    "cpq": "CPQ's critic-only actor drifts off the road (the paper's CPQ also has 0 success)",
+}
+
+
+@pytest.mark.parametrize(
+    "method",
+    [
+        pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=EXPECTED_TO_LEAVE[m]))
+        if m in EXPECTED_TO_LEAVE
+        else m
+        for m in list_algorithms()
+    ],
+)
+def test_a_briefly_trained_policy_keeps_a_straight_road(method, straight_road_data, tmp_path):
+    from fusiondrive.algos.presets import build_config
+    from fusiondrive.algos.registry import get_algorithm
+    from fusiondrive.algos.trainer import train
+    from fusiondrive.eval.evaluate import evaluate
+
+    entry = get_algorithm(method)
+    fields = {f.name for f in dataclasses.fields(entry.cls.config_cls)}
+    overrides = {k: v for k, v in TINY.items() if k in fields}
+    build_config(entry, "quick", overrides, STEPS)  # the overrides fit this method's config
+    run = train(method, straight_road_data, tmp_path / "run", preset="quick", steps=STEPS, seed=0,
+                overrides=overrides, progress=False, threads=1)  # fmt: skip
+    result = evaluate(
+        str(run), "policy-mismatch", 2, 1_000_000, roads=["straight"], workers=1, out=tmp_path / "eval.json",
+        verbose=False, in_process=True,
+    )  # fmt: skip
+    episodes = result["episodes"]
+    assert len(episodes) == 2
+    left_road = [(e["seed"], e["length"]) for e in episodes if e["out_of_road"]]
+    assert not left_road, f"{method} left the straight road (seed, step): {left_road}"
