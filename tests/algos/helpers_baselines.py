@@ -1,18 +1,31 @@
-"""Tiny synthetic data in the samplers' batch format, shared by the baseline tests (no tests here).
+"""Tiny synthetic data served through the real samplers, shared by the algorithm tests (no tests here).
 
-``ToyData`` holds episodes as flat arrays and serves batches with exactly the keys of
-``TransitionSampler`` and ``SequenceSampler`` (docs/architecture.md), so every algorithm can be
-driven through ``update(batch, step)`` without HDF5 or the simulator.
+``ToyData`` defines a small problem as flat arrays (episodes back to back); the first batch it
+serves writes it once as a real on-disk dataset (HDF5 shards + manifest, ``data.storage``), and
+every batch comes from ``TransitionSampler`` / ``SequenceSampler`` on it, collated into the typed
+``TransitionBatch`` / ``SequenceBatch`` the trainer feeds (docs/architecture.md). So the tests
+drive every algorithm through ``update(batch, step)`` with exactly the trainer's batches, without
+the simulator and without a second implementation of padding, next observations or returns-to-go.
+
+The contract tests cover every registered algorithm: ``ALGORITHMS`` is the registry's list, and
+each family has a tiny config here (``tiny_config``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
-import torch
 
+from fusiondrive.algos.registry import get_algorithm, list_algorithms
+from fusiondrive.data.batch import SequenceBatch, TransitionBatch
+from fusiondrive.data.schema import SHARD_PATTERN
+from fusiondrive.data.storage import EpisodeRecord, write_manifest, write_shard
 from fusiondrive.spec import DataSpec
+from tests.algos.helpers_fusion import TINY as TINY_TRANSFORMER
 
 STATE_DIM = 6
 LIDAR_DIM = 8
@@ -32,6 +45,8 @@ class ToyData:
     episode_starts: np.ndarray
     episode_lengths: np.ndarray
     horizon: int
+    # The on-disk copy and its samplers, made on first use.
+    _store: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def modalities(self) -> tuple[str, ...]:
@@ -61,64 +76,105 @@ class ToyData:
             cost_limit=cost_limit,
         )
 
-    def _episode_of(self, index: np.ndarray) -> np.ndarray:
-        return np.searchsorted(self.episode_starts, index, side="right") - 1
+    # -- the real dataset and samplers ---------------------------------------------------------
+    def dataset(self):
+        """The problem as an ``OfflineDataset`` (written to a temporary directory once)."""
+        if "dataset" not in self._store:
+            from fusiondrive.data import OfflineDataset
 
-    def _next_obs(self, index: np.ndarray, m: str) -> np.ndarray:
-        episode = self._episode_of(index)
-        last = index == self.episode_starts[episode] + self.episode_lengths[episode] - 1
-        following = self.obs[m][np.minimum(index + 1, self.num_steps - 1)]
-        return np.where(last.reshape(-1, *[1] * (following.ndim - 1)), self.final[m][episode], following)
+            self._store["tmp"] = tempfile.TemporaryDirectory(prefix="toydata-")
+            self._store["dataset"] = OfflineDataset(self.write(Path(self._store["tmp"].name) / "data"))
+        return self._store["dataset"]
+
+    def write(self, directory: Path) -> Path:
+        """Write the episodes as a dataset directory (one shard) and return it."""
+        records = []
+        for e, (start, length) in enumerate(zip(self.episode_starts, self.episode_lengths, strict=True)):
+            rows = slice(int(start), int(start + length))
+            terminals = self.terminals[rows].astype(bool)
+            zeros = np.zeros(int(length), np.float32)
+            steps = {
+                "actions": self.actions[rows],
+                "rewards": self.rewards[rows],
+                "costs": self.costs[rows],
+                "cost_collision": zeros,
+                "cost_out_of_road": zeros,
+                "cost_overspeed": zeros,
+                "terminals": terminals,
+                "timeouts": np.r_[np.zeros(int(length) - 1, bool), not terminals[-1]],
+                "speed_kph": zeros,
+            }
+            info = {
+                "index": e,
+                "seeds": e,
+                "driver_seeds": e,
+                "roads": "straight",
+                "levels": "normal",
+                "target_speed_kph": 30.0,
+                "acc_factor": 1.0,
+                "deacc_factor": -5.0,
+                "distance_wanted": 10.0,
+                "time_wanted": 1.5,
+                "lane_change": False,
+                "action_noise": 0.0,
+                "success": not terminals[-1],
+                "arrival": not terminals[-1],
+                "collision": bool(terminals[-1]),
+                "out_of_road": False,
+                "overspeed_steps": 0,
+                "route_completion": 1.0,
+            }
+            observations = {m: v[rows] for m, v in self.obs.items()}
+            finals = {m: v[e] for m, v in self.final.items()}
+            records.append(EpisodeRecord(observations, finals, steps, info))
+        directory.mkdir(parents=True, exist_ok=True)
+        write_shard(directory / SHARD_PATTERN.format(0), records, {"unit": 0})
+        write_manifest(
+            directory,
+            dataset_id="toy",
+            env_config={
+                "roads": ["straight"],
+                "traffic_density": 0.1,
+                "traffic_style": "normal",
+                "horizon": int(self.horizon),
+                "modalities": list(self.modalities),
+            },
+            collection={"preset": "test", "seed": 0, "episodes": len(records)},
+            created_by="tests/algos/helpers_baselines.py",
+        )
+        return directory
+
+    def _sampler(self, kind: str, *args: Any):
+        key = (kind, *args)
+        if key not in self._store:
+            from fusiondrive.data import SequenceSampler, TransitionSampler
+
+            dataset = self.dataset()
+            if kind == "transition":
+                self._store[key] = TransitionSampler(dataset)
+            else:
+                horizon, reward_scale, cost_scale = args
+                self._store[key] = SequenceSampler(dataset, horizon, None, reward_scale, cost_scale)
+            # Every episode in order: item i is (the window ending at) global step i.
+            assert np.array_equal(self._store[key].step_indices, np.arange(self.num_steps))
+        return self._store[key]
 
     def transition_batch(
         self, batch_size: int, rng: np.random.Generator, steps: np.ndarray | None = None
-    ) -> dict[str, torch.Tensor]:
-        """TransitionSampler keys; ``steps`` restricts sampling (e.g. to filtered episodes)."""
+    ) -> TransitionBatch:
+        """A ``TransitionSampler`` batch at random steps; ``steps`` restricts the draw (e.g. to
+        filtered episodes)."""
         pool = np.arange(self.num_steps) if steps is None else steps
-        index = rng.choice(pool, size=batch_size)
-        batch = {f"obs/{m}": torch.as_tensor(v[index]) for m, v in self.obs.items()}
-        batch.update({f"next_obs/{m}": torch.as_tensor(self._next_obs(index, m)) for m in self.obs})
-        batch["actions"] = torch.as_tensor(self.actions[index])
-        batch["rewards"] = torch.as_tensor(self.rewards[index])
-        batch["costs"] = torch.as_tensor(self.costs[index])
-        batch["dones"] = torch.as_tensor(self.terminals[index].astype(np.float32))
-        batch["timeouts"] = torch.zeros(batch_size)
-        return batch
+        sampler = self._sampler("transition")
+        return sampler.batch_type.collate([sampler[int(i)] for i in rng.choice(pool, size=batch_size)])
 
     def sequence_batch(
         self, batch_size: int, horizon: int, rng: np.random.Generator, reward_scale=1.0, cost_scale=1.0
-    ) -> dict[str, torch.Tensor]:
-        """SequenceSampler keys: windows of ``horizon`` steps ending at a random step, left-padded."""
+    ) -> SequenceBatch:
+        """A ``SequenceSampler`` batch: windows of ``horizon`` steps ending at random steps."""
+        sampler = self._sampler("sequence", int(horizon), float(reward_scale), float(cost_scale))
         ends = rng.integers(0, self.num_steps, size=batch_size)
-        items: dict[str, list] = {}
-        for end in ends:
-            episode = self._episode_of(np.array([end]))[0]
-            start, length = self.episode_starts[episode], self.episode_lengths[episode]
-            first = max(start, end - horizon + 1)
-            index = np.arange(first, end + 1)
-            pad = horizon - len(index)
-            suffix_r = np.cumsum(self.rewards[start : start + length][::-1])[::-1]
-            suffix_c = np.cumsum(self.costs[start : start + length][::-1])[::-1]
-            local = index - start
-            fields = {
-                **{f"obs/{m}": v[index] for m, v in self.obs.items()},
-                **{f"next_obs/{m}": self._next_obs(index, m) for m in self.obs},
-                "actions": self.actions[index],
-                "rewards": self.rewards[index],
-                "costs": self.costs[index],
-                "rtg": suffix_r[local] * reward_scale,
-                "ctg": suffix_c[local] * cost_scale,
-                "next_rtg": np.append(suffix_r, 0.0)[local + 1] * reward_scale,
-                "next_ctg": np.append(suffix_c, 0.0)[local + 1] * cost_scale,
-                "timesteps": local.astype(np.int64),
-                "mask": np.ones(len(index), dtype=bool),
-                "dones": self.terminals[index].astype(np.float32),
-                "timeouts": np.zeros(len(index), dtype=np.float32),
-            }
-            for key, value in fields.items():
-                padded = np.concatenate([np.zeros((pad, *value.shape[1:]), dtype=value.dtype), value])
-                items.setdefault(key, []).append(padded)
-        return {k: torch.as_tensor(np.stack(v)) for k, v in items.items()}
+        return sampler.batch_type.collate([sampler[int(i)] for i in ends])
 
 
 def _observations(rng: np.random.Generator, steps: int, modalities) -> dict[str, np.ndarray]:
@@ -209,11 +265,14 @@ def one_step_constrained(
     )
 
 
-BASELINES = ("bc-safe", "bcq-lag", "bear-lag", "cpq", "icil", "bnn", "gsa", "cdt")
-SEQUENCE_BASELINES = ("cdt",)
+# Every registered algorithm (variants included), so a new one is covered without editing a list.
+ALGORITHMS = tuple(list_algorithms())
 
-# Small networks so every test trains in about a second on a shared CPU.
+# Small networks so every test trains in about a second on a shared CPU; one per family (an
+# entry's class's own name), shared by its registered variants with their switch on top.
 TINY_CONFIGS: dict[str, dict] = {
+    "fusion": dict(TINY_TRANSFORMER, batch_size=16, lr=1e-3, context_length=4, warmup_steps=1),
+    "dt": dict(TINY_TRANSFORMER, batch_size=16, lr=1e-3, context_length=4, warmup_steps=1),
     "bc-safe": dict(hidden=(32, 32), batch_size=64, lr=1e-3, bev_features=16),
     "bcq-lag": dict(hidden=(32, 32), batch_size=64, bev_features=16, num_candidates=4),
     "bear-lag": dict(
@@ -238,9 +297,11 @@ TINY_CONFIGS: dict[str, dict] = {
     ),
 }
 
-# The supervised term of each method that must fall on learnable data (TD losses of critics
+# The supervised term of each family that must fall on learnable data (TD losses of critics
 # also fall here from their random start, so they are checked too).
 FALLING_LOSSES: dict[str, tuple[str, ...]] = {
+    "fusion": ("loss/act",),
+    "dt": ("loss/act",),
     "bc-safe": ("bc_loss",),
     "bcq-lag": ("vae_loss", "reward_critic_loss"),
     "bear-lag": ("vae_loss", "reward_critic_loss"),
@@ -252,17 +313,26 @@ FALLING_LOSSES: dict[str, tuple[str, ...]] = {
 }
 
 
-def make_algorithm(name: str, data: ToyData, cost_limit: float = 1.0, **overrides):
-    from fusiondrive.algos.registry import get_algorithm
+def family(name: str) -> str:
+    return get_algorithm(name).family
 
+
+def tiny_config(name: str) -> dict[str, Any]:
+    """The family's tiny config with the entry's own switch on top (as presets are layered)."""
     entry = get_algorithm(name)
-    values = {**TINY_CONFIGS[name], "modalities": data.modalities, **overrides}
+    return {**TINY_CONFIGS[entry.family], **entry.overrides}
+
+
+def make_algorithm(name: str, data: ToyData, cost_limit: float = 1.0, **overrides):
+    entry = get_algorithm(name)
+    values = {**tiny_config(name), "modalities": data.modalities, **overrides}
     return entry.cls(entry.cls.config_cls(**values), data.spec(cost_limit))
 
 
 def batch_for(name: str, algo, data: ToyData, rng: np.random.Generator, size: int | None = None):
+    """A batch of the algorithm's sampler type, as the trainer would draw it."""
     size = size or algo.config.batch_size
-    if name in SEQUENCE_BASELINES:
+    if get_algorithm(name).sampler_kind == "sequence":
         c = algo.config
         return data.sequence_batch(size, c.context_length, rng, c.reward_scale, c.cost_scale)
     return data.transition_batch(size, rng)

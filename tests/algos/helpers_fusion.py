@@ -1,19 +1,27 @@
-"""Tiny data for the FUSION/DT/trainer tests: a hand-made batch and a learnable dataset on disk.
+"""Tiny data for the FUSION/DT/trainer tests: real sampler batches and a learnable dataset on disk.
 
-Imported by the other test_fusion*/test_trainer*/test_dt* files (pytest puts this directory on
-sys.path); the one test here checks the learnable dataset really is what the others assume.
+Imported by the test_fusion*/test_trainer*/test_dt*/test_cdt files and the baseline helpers
+(test_fusion_learning checks the learnable dataset really is what the others assume).
 """
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.data.schema import SHARD_PATTERN
 from fusiondrive.data.storage import write_manifest, write_shard
-from fusiondrive.data.synthetic import SYNTHETIC_STATE_DIM, SyntheticSpec, synthetic_episode
+from fusiondrive.data.synthetic import (
+    SYNTHETIC_STATE_DIM,
+    SyntheticSpec,
+    synthetic_episode,
+    write_synthetic_dataset,
+)
 from fusiondrive.spec import DataSpec
 
 torch.set_num_threads(1)  # the CI box is shared; OpenMP threads thrash under contention
@@ -74,28 +82,67 @@ def tiny_spec(modalities: tuple[str, ...] = ("state", "lidar"), horizon: int = 5
     )
 
 
+# Datasets behind make_batch, one per modality set, written once per test session.
+_BATCH_DATA: dict[tuple[str, ...], Any] = {}
+BATCH_EPISODE_LENGTHS = (12, 24)  # every window of H <= 12 steps exists with any left padding
+
+
+def _batch_dataset(modalities: tuple[str, ...]):
+    if modalities not in _BATCH_DATA:
+        from fusiondrive.data import OfflineDataset
+
+        tmp = tempfile.TemporaryDirectory(prefix="fusion-batches-")
+        low, high = BATCH_EPISODE_LENGTHS
+        spec = SyntheticSpec(episodes=6, min_length=low, max_length=high, modalities=modalities, seed=11)
+        write_synthetic_dataset(Path(tmp.name) / "data", spec)
+        _BATCH_DATA[modalities] = (tmp, OfflineDataset(Path(tmp.name) / "data"))
+    return _BATCH_DATA[modalities][1]
+
+
 def make_batch(
-    spec: DataSpec, size: int = 3, horizon: int = 4, pad: tuple[int, ...] = (), seed: int = 0
-) -> dict[str, torch.Tensor]:
-    """A sequence batch like ``SequenceSampler``'s, item ``i`` left-padded by ``pad[i]`` steps."""
-    gen = torch.Generator().manual_seed(seed)
-    batch: dict[str, torch.Tensor] = {}
-    for m in spec.modalities:
-        shape = (size, horizon, *spec.obs_shapes[m])
-        if m == "bev":
-            batch[f"obs/{m}"] = torch.randint(0, 256, shape, generator=gen, dtype=torch.uint8)
-            batch[f"next_obs/{m}"] = torch.randint(0, 256, shape, generator=gen, dtype=torch.uint8)
-        else:
-            batch[f"obs/{m}"] = torch.rand(shape, generator=gen)
-            batch[f"next_obs/{m}"] = torch.rand(shape, generator=gen)
-    batch["actions"] = torch.rand(size, horizon, 2, generator=gen) * 1.6 - 0.8
-    for key in ("rewards", "costs", "rtg", "ctg", "next_rtg", "next_ctg"):
-        batch[key] = torch.rand(size, horizon, generator=gen)
-    batch["timesteps"] = torch.arange(horizon).repeat(size, 1)
-    mask = torch.ones(size, horizon, dtype=torch.bool)
+    spec: DataSpec,
+    size: int = 3,
+    horizon: int = 4,
+    pad: tuple[int, ...] = (),
+    seed: int = 0,
+    reward_scale: float = 1.0,
+    cost_scale: float = 1.0,
+) -> SequenceBatch:
+    """``size`` windows of the real ``SequenceSampler`` on a synthetic dataset of ``spec``'s
+    modalities (and shapes: 19-dim state, 240 beams, 84x84x5 BEV), item ``i`` left-padded by
+    ``pad[i]`` steps (the window ending at step ``horizon - 1 - pad[i]`` of an episode; items past
+    ``pad`` have a full context and end at a random later step). Random episodes, by ``seed``."""
+    from fusiondrive.data import SequenceSampler
+
+    if horizon > BATCH_EPISODE_LENGTHS[0]:
+        raise ValueError(f"make_batch serves windows of at most {BATCH_EPISODE_LENGTHS[0]} steps")
+    dataset = _batch_dataset(tuple(spec.modalities))
+    sampler = SequenceSampler(dataset, horizon, tuple(spec.modalities), reward_scale, cost_scale)
+    rng = np.random.default_rng(seed)
+    items = []
+    for i in range(size):
+        episode = int(rng.integers(dataset.num_episodes))
+        length = int(dataset.episode_lengths[episode])
+        p = pad[i] if i < len(pad) else 0
+        end = horizon - 1 - p if p > 0 else int(rng.integers(horizon - 1, length))
+        items.append(int(dataset.episode_starts[episode]) + end)  # every episode: item = step index
+    batch = sampler.batch_type.collate([sampler[i] for i in items])
+    expected = torch.ones(size, horizon, dtype=torch.bool)
     for i, p in enumerate(pad):
-        mask[i, :p] = False
-    batch["mask"] = mask
-    batch["dones"] = torch.zeros(size, horizon, dtype=torch.bool)
-    batch["timeouts"] = torch.zeros(size, horizon, dtype=torch.bool)
+        expected[i, :p] = False
+    assert torch.equal(batch.mask, expected)
     return batch
+
+
+def window_batch(mask: torch.Tensor, obs: dict[str, torch.Tensor], **fields: torch.Tensor) -> SequenceBatch:
+    """A hand-made ``SequenceBatch`` of windows ``[B, H]`` (a policy's own trace, a made-up
+    problem): the given fields, zeros for the rest (``next_obs``: zeros shaped like ``obs``)."""
+    size, horizon = mask.shape
+    zeros = torch.zeros(size, horizon)
+    defaults: dict[str, Any] = {
+        "next_obs": {m: torch.zeros_like(v) for m, v in obs.items()},
+        "actions": torch.zeros(size, horizon, 2),
+        **{k: zeros for k in ("rewards", "costs", "rtg", "ctg", "next_rtg", "next_ctg", "dones", "timeouts")},
+        "timesteps": torch.arange(horizon).repeat(size, 1),
+    }
+    return SequenceBatch(mask=mask, obs=obs, **{**defaults, **fields})

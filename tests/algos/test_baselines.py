@@ -1,5 +1,6 @@
-"""Every baseline: trains on tiny synthetic batches with falling losses, acts deterministically
-through the Policy interface, and round-trips its full state (models and optimizers)."""
+"""Every registered algorithm (the registry's list, variants included): trains on tiny batches of
+the real samplers with falling losses, acts deterministically through the Policy interface, and
+round-trips its full state (models and optimizers)."""
 
 from __future__ import annotations
 
@@ -9,11 +10,14 @@ import numpy as np
 import pytest
 import torch
 
+from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.policy import Policy
 from tests.algos.helpers_baselines import (
-    BASELINES,
+    ALGORITHMS,
     FALLING_LOSSES,
+    TINY_CONFIGS,
     batch_for,
+    family,
     imitation_data,
     make_algorithm,
 )
@@ -25,23 +29,29 @@ def _obs(data, rows):
     return {m: v[rows] for m, v in data.obs.items()}
 
 
-@pytest.mark.parametrize("name", BASELINES)
+def test_every_registered_family_has_a_tiny_config_and_falling_losses():
+    families = {family(name) for name in ALGORITHMS}
+    assert families <= TINY_CONFIGS.keys(), "add a tiny config to tests/algos/helpers_baselines.py"
+    assert families <= FALLING_LOSSES.keys(), "add the losses that must fall to helpers_baselines.py"
+
+
+@pytest.mark.parametrize("name", ALGORITHMS)
 def test_trains_and_losses_fall(name):
     torch.manual_seed(0)
     data = imitation_data(seed=0)
     algo = make_algorithm(name, data)
     rng = np.random.default_rng(0)
-    steps = 60 if name == "cdt" else 120
+    steps = 60 if get_algorithm(name).sampler_kind == "sequence" else 120
     history = [algo.update(batch_for(name, algo, data, rng), step) for step in range(steps)]
     assert all(np.isfinite(v) for row in history for v in row.values())
     window = steps // 6
-    for key in FALLING_LOSSES[name]:
+    for key in FALLING_LOSSES[family(name)]:
         first = np.mean([row[key] for row in history[:window]])
         last = np.mean([row[key] for row in history[-window:]])
         assert last < first, f"{name}: {key} went {first:.4f} -> {last:.4f}"
 
 
-@pytest.mark.parametrize("name", BASELINES)
+@pytest.mark.parametrize("name", ALGORITHMS)
 def test_policy_is_batched_bounded_and_deterministic(name):
     torch.manual_seed(1)
     data = imitation_data(seed=1)
@@ -63,7 +73,7 @@ def test_policy_is_batched_bounded_and_deterministic(name):
     assert not np.allclose(actions[0][0], actions[0][1:])
 
 
-@pytest.mark.parametrize("name", BASELINES)
+@pytest.mark.parametrize("name", ALGORITHMS)
 def test_state_dict_round_trip_resumes_exactly(name):
     data = imitation_data(seed=2)
     torch.manual_seed(2)
@@ -138,7 +148,7 @@ def test_cdt_policy_decrements_targets_and_keeps_h_steps():
     for _ in range(c.context_length + 2):
         policy.act(obs)
         policy.observe(np.zeros(2), np.zeros(2))
-    assert len(policy.steps) == c.context_length
+    assert len(policy.history) == c.context_length - 1  # plus the current step: H (base.context_history)
     # The default targets are the dataset's best return and the budget kappa.
     policy.reset(1)
     np.testing.assert_allclose(policy.rtg.numpy(), algo.spec.max_episode_return * c.reward_scale, rtol=1e-6)

@@ -1,5 +1,5 @@
-"""Every baseline through the one training loop: `train` on an on-disk dataset, load the policy
-from the run directory, act; resuming from a checkpoint ends on the same weights."""
+"""Every registered algorithm through the one training loop: `train` on an on-disk dataset, load
+the policy from the run directory, act; resuming from a checkpoint ends on the same weights."""
 
 from __future__ import annotations
 
@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.algos.runs import load_algorithm, load_policy
 from fusiondrive.algos.trainer import train
-from tests.algos.helpers_baselines import BASELINES, TINY_CONFIGS
+from tests.algos.helpers_baselines import ALGORITHMS, tiny_config
 from tests.algos.helpers_fusion import write_learnable_dataset
 
 torch.set_num_threads(1)
@@ -21,7 +22,8 @@ def dataset_dir(tmp_path_factory):
 
 
 def _overrides(name):
-    values = dict(TINY_CONFIGS[name], batch_size=8)
+    switch = get_algorithm(name).overrides  # the variant's own switch stays the registry's
+    values = {k: v for k, v in dict(tiny_config(name), batch_size=8).items() if k not in switch}
     return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
 
 
@@ -41,7 +43,7 @@ def _train(name, data, out, steps, resume=False):
     )
 
 
-@pytest.mark.parametrize("name", BASELINES)
+@pytest.mark.parametrize("name", ALGORITHMS)
 def test_train_load_and_act(name, dataset_dir, tmp_path):
     run = _train(name, dataset_dir, tmp_path / "run", steps=3)
     policy, info = load_policy(run)

@@ -20,6 +20,7 @@ from fusiondrive.algos.cdt import (
 from fusiondrive.errors import UserError
 from fusiondrive.spec import DataSpec
 from tests.algos.helpers_baselines import TINY_CONFIGS
+from tests.algos.helpers_fusion import window_batch
 
 # The baselines' tiny CDT, with a shorter context, a faster lr and state only.
 TINY = {**TINY_CONFIGS["cdt"], "lr": 3e-3, "context_length": 3, "modalities": ("state",)}
@@ -113,13 +114,14 @@ def test_relabelled_windows_lie_above_the_frontier_with_a_real_trajectory_within
     mask = torch.tensor([[False, True, True]] * size)
     rtg = torch.rand(size, horizon) * mask
     ctg = torch.rand(size, horizon) * mask
-    batch = {
-        "rtg": rtg,
-        "ctg": ctg,
-        "mask": mask,
-        "episode_cost": torch.tensor(table.rows[pick, 0], dtype=torch.float32),
-        "episode_return": torch.tensor(table.rows[pick, 1], dtype=torch.float32),
-    }
+    batch = window_batch(
+        mask,
+        {"state": torch.zeros(size, horizon, 4)},
+        rtg=rtg,
+        ctg=ctg,
+        episode_cost=torch.tensor(table.rows[pick, 0], dtype=torch.float32),
+        episode_return=torch.tensor(table.rows[pick, 1], dtype=torch.float32),
+    )
     new_rtg, new_ctg, relabelled = algo.relabel_batch(batch)
     assert relabelled.all()
     d_return = (new_rtg - rtg) / config.reward_scale
@@ -128,8 +130,8 @@ def test_relabelled_windows_lie_above_the_frontier_with_a_real_trajectory_within
     assert torch.all(d_return[:, 0] == 0) and torch.all(d_cost[:, 0] == 0)
     torch.testing.assert_close(d_return[:, 1], d_return[:, 2])
     torch.testing.assert_close(d_cost[:, 1], d_cost[:, 2])
-    target_return = batch["episode_return"] + d_return[:, 2]
-    target_cost = batch["episode_cost"] + d_cost[:, 2]
+    target_return = batch.episode_return + d_return[:, 2]
+    target_cost = batch.episode_cost + d_cost[:, 2]
     assert torch.all(d_cost[:, 2] >= -1e-4)  # the real trajectory costs <= the target cost
     # The implied target is one of the real episode's attached targets.
     for k in range(size):
@@ -184,15 +186,14 @@ def test_budget_changes_the_first_action():
         state = torch.randn(size, horizon, 4) * mask[..., None]
         budget = (torch.arange(size) % 2 * 3.0)[:, None].expand(size, horizon) * mask
         actions = torch.where(budget > 0, 0.5, -0.5)[..., None].expand(size, horizon, 2) * mask[..., None]
-        batch = {
-            "obs/state": state,
-            "actions": actions,
-            "costs": torch.zeros(size, horizon),
-            "rtg": torch.full((size, horizon), 0.2) * mask,
-            "ctg": budget,
-            "timesteps": torch.zeros(size, horizon, dtype=torch.long),
-            "mask": mask,
-        }
+        batch = window_batch(
+            mask,
+            {"state": state},
+            actions=actions,
+            rtg=torch.full((size, horizon), 0.2) * mask,
+            ctg=budget,
+            timesteps=torch.zeros(size, horizon, dtype=torch.long),
+        )
         algo.update(batch, step)
     policy = algo.policy()
     obs = {"state": np.zeros((1, 4), np.float32)}

@@ -18,8 +18,8 @@ def test_dt_is_registered_with_three_tokens_per_step_and_mse_only():
     losses = algo.compute_losses(batch, with_bisim=False)
     assert set(losses) == {"act", "total"}
     out = algo.model(batch)
-    mse = (algo.model.policy_head(out.state_out).mode() - batch["actions"]).pow(2).sum(-1)
-    torch.testing.assert_close(losses["act"], mse[batch["mask"]].mean())
+    mse = (algo.model.policy_head(out.state_out).mode() - batch.actions).pow(2).sum(-1)
+    torch.testing.assert_close(losses["act"], mse[batch.mask].mean())
     maps = algo.attention_maps(batch)
     assert maps[0].shape == (2, 2, 12, 12)
 

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig, FusionPolicy
+from fusiondrive.algos.fusion import ACTION_LIKELIHOOD_LIMIT, FusionAlgorithm, FusionConfig, FusionPolicy
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.errors import UserError
 from fusiondrive.models.distributions import gaussian_nll
-from tests.algos.helpers_fusion import TINY, make_batch, tiny_spec
+from tests.algos.helpers_fusion import TINY, make_batch, tiny_spec, window_batch
 
 
 def make_algo(modalities=("state", "lidar"), **overrides) -> FusionAlgorithm:
@@ -45,19 +45,23 @@ def test_each_loss_term_on_a_hand_made_batch():
     batch = make_batch(algo.spec, size=3, horizon=4, pad=(1, 0, 3))
     losses = algo.compute_losses(batch, with_bisim=False)
     out = algo.model(batch)
-    mask = batch["mask"]
-    # L_act: tanh-Gaussian NLL of the data actions at the state tokens, over real steps only.
+    mask = batch.mask
+    # L_act: tanh-Gaussian NLL of the data actions (pulled just inside +-1, where the density is
+    # finite) at the state tokens, over real steps only.
     policy = algo.model.policy(out, batch)
-    nll_act = -policy.log_prob(batch["actions"])
+    nll_act = -policy.log_prob(batch.actions.clamp(-ACTION_LIKELIHOOD_LIMIT, ACTION_LIKELIHOOD_LIMIT))
     torch.testing.assert_close(losses["act"], nll_act[mask].mean(), rtol=1e-4, atol=1e-4)
     # L_rtg / L_ctg: Gaussian NLL of next_rtg / next_ctg from the action tokens.
-    for key, head in (("rtg", algo.model.rtg_head), ("ctg", algo.model.ctg_head)):
+    for key, head, target in (
+        ("rtg", algo.model.rtg_head, batch.next_rtg),
+        ("ctg", algo.model.ctg_head, batch.next_ctg),
+    ):
         mean, log_std = head(out.action_out)
-        nll = gaussian_nll(mean, log_std, batch[f"next_{key}"].unsqueeze(-1))
+        nll = gaussian_nll(mean, log_std, target.unsqueeze(-1))
         torch.testing.assert_close(losses[key], nll[mask].mean())
     # L_dyn: per component, per-dimension NLL of the normalized NEXT observation (not the current one).
     terms = []
-    next_normalized = algo.model.normalizer({m: batch[f"next_obs/{m}"] for m in ("state", "lidar")})
+    next_normalized = algo.model.normalizer({m: batch.next_obs[m] for m in ("state", "lidar")})
     for m in ("state", "lidar"):
         mean, log_std = algo.model.dynamics_heads[m](out.action_out)
         target = next_normalized[m]
@@ -79,9 +83,18 @@ def test_padding_does_not_change_any_loss():
     algo = make_algo()
     algo.model.eval()
     batch = make_batch(algo.spec, size=2, horizon=4, pad=(2, 1))
-    noisy = {k: v.clone() for k, v in batch.items()}
-    for key in ("obs/state", "obs/lidar", "next_obs/state", "actions", "rtg", "ctg", "next_rtg", "rewards"):
-        noisy[key][~batch["mask"]] = 5.0
+
+    def scramble(values):  # padding positions only
+        values = values.clone()
+        values[~batch.mask] = 5.0
+        return values
+
+    noisy = dataclasses.replace(
+        batch,
+        obs={m: scramble(v) for m, v in batch.obs.items()},
+        next_obs={"state": scramble(batch.next_obs["state"]), "lidar": batch.next_obs["lidar"]},
+        **{k: scramble(getattr(batch, k)) for k in ("actions", "rtg", "ctg", "next_rtg", "rewards")},
+    )
     a = algo.compute_losses(batch, with_bisim=False)
     b = algo.compute_losses(noisy, with_bisim=False)
     for key in a:
@@ -92,14 +105,14 @@ def test_policy_never_sees_its_own_action_but_critics_do():
     algo = make_algo()
     algo.model.eval()
     batch = make_batch(algo.spec, size=2, horizon=4)
-    changed = {k: v.clone() for k, v in batch.items()}
-    changed["actions"][:, 2] = -changed["actions"][:, 2]
+    changed = dataclasses.replace(batch, actions=batch.actions.clone())
+    changed.actions[:, 2] = -changed.actions[:, 2]
     out, out_changed = algo.model(batch), algo.model(changed)
     torch.testing.assert_close(out.state_out[:, :3], out_changed.state_out[:, :3])  # a_2 unseen up to s_2
     assert not torch.allclose(out.action_out[:, 2], out_changed.action_out[:, 2])  # critic at a_2 sees a_2
     # The next state never leaks into the current step's predictions.
-    later = {k: v.clone() for k, v in batch.items()}
-    later["obs/state"][:, 3] += 3.0
+    later = dataclasses.replace(batch, obs={**batch.obs, "state": batch.obs["state"].clone()})
+    later.obs["state"][:, 3] += 3.0
     torch.testing.assert_close(algo.model(later).action_out[:, :3], out.action_out[:, :3])
 
 
@@ -238,15 +251,14 @@ def _window_batch(policy, obs_list, actions, start, end):
     """The training-style batch of steps start..end-1 with the tokens the policy used."""
     cfg = policy.config
     sl = slice(start, end)
-    return {
-        "obs/state": torch.as_tensor(np.stack([o["state"] for o in obs_list[sl]], 1)),
-        "obs/lidar": torch.as_tensor(np.stack([o["lidar"] for o in obs_list[sl]], 1)),
-        "actions": torch.as_tensor(np.stack(actions[sl], 1)),
-        "rtg": torch.as_tensor(np.stack(policy.rtg_trace[sl], 1) * cfg.reward_scale, dtype=torch.float32),
-        "ctg": torch.as_tensor(np.stack(policy.ctg_trace[sl], 1) * cfg.cost_scale, dtype=torch.float32),
-        "timesteps": torch.arange(start, end).repeat(len(actions[0]), 1),
-        "mask": torch.ones(len(actions[0]), end - start, dtype=torch.bool),
-    }
+    return window_batch(
+        mask=torch.ones(len(actions[0]), end - start, dtype=torch.bool),
+        obs={m: torch.as_tensor(np.stack([o[m] for o in obs_list[sl]], 1)) for m in ("state", "lidar")},
+        actions=torch.as_tensor(np.stack(actions[sl], 1)),
+        rtg=torch.as_tensor(np.stack(policy.rtg_trace[sl], 1) * cfg.reward_scale, dtype=torch.float32),
+        ctg=torch.as_tensor(np.stack(policy.ctg_trace[sl], 1) * cfg.cost_scale, dtype=torch.float32),
+        timesteps=torch.arange(start, end).repeat(len(actions[0]), 1),
+    )
 
 
 def test_first_action_comes_from_the_true_initial_context_and_later_ones_match_training_windows():
@@ -272,8 +284,10 @@ def test_first_action_comes_from_the_true_initial_context_and_later_ones_match_t
     assert policy.rtg_trace[0][0] == pytest.approx(20.0) and policy.ctg_trace[0][0] == pytest.approx(1.0)
     # Same as the left-padded training window of length H ending at step 0.
     padded = make_batch(algo.spec, size=2, horizon=horizon, pad=(horizon - 1, horizon - 1))
-    for key, value in first.items():
-        padded[key][:, -1:] = value
+    for m, value in first.obs.items():
+        padded.obs[m][:, -1:] = value
+    for key in ("actions", "rtg", "ctg", "timesteps", "mask"):
+        getattr(padded, key)[:, -1:] = getattr(first, key)
     torch.testing.assert_close(model.policy(model(padded), padded).mode()[:, -1], expected, atol=1e-5, rtol=0)
     # t = 6 >= H: the action equals the training forward of the last H steps.
     window = _window_batch(policy, obs_list, actions, 7 - horizon, 7)
@@ -344,18 +358,19 @@ def test_policy_acts_with_every_modality_including_bev():
 
 def test_bev_dynamics_target_is_the_stop_gradient_feature_of_the_next_frame():
     algo = make_algo(("state", "bev"))
-    batch = make_batch(algo.spec, size=2, horizon=4, pad=(1, 0))
-    batch["next_obs/bev"][:, :-1] = batch["obs/bev"][:, 1:]  # a contiguous window, like the sampler's
+    batch = make_batch(algo.spec, size=2, horizon=4, pad=(1, 0))  # the sampler's contiguous windows
+    real = batch.mask
+    inside = real[:, :-1]  # real steps with a real next step in the window
+    assert torch.equal(batch.next_obs["bev"][:, :-1][inside], batch.obs["bev"][:, 1:][inside])
     out = algo.model(batch)
     targets = algo.model.dynamics_targets(batch, out)
-    frames = algo.model.normalizer.forward_some({"bev": batch["next_obs/bev"].flatten(0, 1)})["bev"]
+    frames = algo.model.normalizer.forward_some({"bev": batch.next_obs["bev"].flatten(0, 1)})["bev"]
     expected = algo.model.encoder.encoders["bev"](frames).view(2, 4, -1)
-    real = batch["mask"]
     torch.testing.assert_close(targets["bev"][real], expected[real], rtol=1e-4, atol=1e-5)
     assert not targets["bev"].requires_grad
     # A batch that is not a contiguous window takes the full path and is still right.
-    batch["next_obs/bev"][0, 1] = 0
+    batch.next_obs["bev"][0, 1] = 0
     targets = algo.model.dynamics_targets(batch, algo.model(batch))
-    frames = algo.model.normalizer.forward_some({"bev": batch["next_obs/bev"].flatten(0, 1)})["bev"]
+    frames = algo.model.normalizer.forward_some({"bev": batch.next_obs["bev"].flatten(0, 1)})["bev"]
     expected = algo.model.encoder.encoders["bev"](frames).view(2, 4, -1)
     torch.testing.assert_close(targets["bev"], expected, rtol=1e-4, atol=1e-5)

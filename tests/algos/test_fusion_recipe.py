@@ -1,5 +1,7 @@
 """FUSION's recipe switches (docs/fusion.md, "Recipe") and fusion-paper, which undoes them."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -20,27 +22,28 @@ def test_budget_tokens_shift_each_window_by_one_slack_within_bounds():
     algo = make_algo(context_dropout=0.0, budget_slack=2.0, cost_scale=0.5)
     batch = make_batch(algo.spec, size=64, horizon=6, pad=tuple([2, 0] * 32))
     out = algo.augment(batch)
-    shift = out["ctg"] - batch["ctg"]
+    shift = out.ctg - batch.ctg
     # One slack per window, the same for C_t and its target C_{t+1}, in [0, slack * scale].
     torch.testing.assert_close(shift, shift[:, :1].expand_as(shift))
-    torch.testing.assert_close(out["next_ctg"] - batch["next_ctg"], shift)
+    torch.testing.assert_close(out.next_ctg - batch.next_ctg, shift)
     assert shift.min() >= 0 and shift.max() <= 2.0 * 0.5 and shift.std() > 0.1
-    torch.testing.assert_close(out["rtg"], batch["rtg"])  # returns are not relabelled
+    torch.testing.assert_close(out.rtg, batch.rtg)  # returns are not relabelled
+    torch.testing.assert_close(out.mask, batch.mask)  # no context dropout here
     paper = make_algo(context_dropout=0.0, cost_token="ctg").augment(batch)
-    torch.testing.assert_close(paper["ctg"], batch["ctg"])
+    torch.testing.assert_close(paper.ctg, batch.ctg)
 
 
 def test_context_dropout_keeps_a_suffix_that_ends_on_the_real_last_step():
     algo = make_algo(context_dropout=1.0, cost_token="ctg")
     batch = make_batch(algo.spec, size=200, horizon=6, pad=tuple([0] * 200))
-    mask = algo.augment(batch)["mask"]
+    mask = algo.augment(batch).mask
     assert mask[:, -1].all()
     kept = mask.sum(1)
     # Every kept part is one contiguous suffix, of every length 1..H.
     for row, count in zip(mask, kept, strict=True):
         assert row[6 - count :].all() and not row[: 6 - count].any()
     assert set(kept.tolist()) == set(range(1, 7))
-    none = make_algo(context_dropout=0.0).augment(batch)["mask"]
+    none = make_algo(context_dropout=0.0).augment(batch).mask
     assert none.all()
 
 
@@ -61,8 +64,8 @@ def test_direct_conditioning_lets_the_cost_token_move_the_action_at_one_step():
     batch = make_batch(algo.spec, size=1, horizon=6, pad=(0,))
     algo.model.eval()
     out = algo.model(batch)
-    low = algo.model.policy(out, {**batch, "ctg": torch.zeros_like(batch["ctg"])}).mode()
-    high = algo.model.policy(out, {**batch, "ctg": torch.full_like(batch["ctg"], 10.0)}).mode()
+    low = algo.model.policy(out, dataclasses.replace(batch, ctg=torch.zeros_like(batch.ctg))).mode()
+    high = algo.model.policy(out, dataclasses.replace(batch, ctg=torch.full_like(batch.ctg, 10.0))).mode()
     assert (low - high).abs().max() > 1e-3
     # Without it, the policy head reads only the transformer output.
     plain = make_algo(direct_conditioning=False)

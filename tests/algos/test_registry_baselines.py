@@ -1,5 +1,6 @@
-"""The baselines are registered under their names, listed by `fusiondrive algos`, and an unknown
-name is a one-line user error (exit 2)."""
+"""Every registered algorithm (the registry's own list) has the interface and valid presets and is
+listed by `fusiondrive algos`; the baselines are registered under their names; an unknown name is
+a one-line user error (exit 2)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,17 @@ from fusiondrive.algos.presets import PRESETS, build_config
 from fusiondrive.algos.registry import get_algorithm, list_algorithms
 from fusiondrive.cli import main
 from fusiondrive.errors import UserError
-from tests.algos.helpers_baselines import BASELINES
+from tests.algos.helpers_baselines import ALGORITHMS
+
+BASELINES = ("bc-safe", "bcq-lag", "bear-lag", "cpq", "icil", "bnn", "gsa", "cdt")
 
 
-@pytest.mark.parametrize("name", BASELINES)
-def test_each_baseline_is_registered_with_its_interface(name):
+def test_the_baselines_are_registered_under_their_names():
+    assert set(BASELINES) <= set(ALGORITHMS)
+
+
+@pytest.mark.parametrize("name", ALGORITHMS)
+def test_each_algorithm_is_registered_with_its_interface(name):
     entry = get_algorithm(name)
     assert entry.name == name
     assert issubclass(entry.cls, Algorithm)
@@ -26,7 +33,7 @@ def test_each_baseline_is_registered_with_its_interface(name):
     assert name in list_algorithms()
 
 
-@pytest.mark.parametrize("name", BASELINES)
+@pytest.mark.parametrize("name", ALGORITHMS)
 @pytest.mark.parametrize("preset", PRESETS)
 def test_presets_build_valid_configs(name, preset):
     config = build_config(get_algorithm(name), preset)
@@ -35,15 +42,15 @@ def test_presets_build_valid_configs(name, preset):
 
 
 def test_paper_presets_are_larger_than_quick():
-    for name in BASELINES:
+    for name in ALGORITHMS:
         quick, paper = (build_config(get_algorithm(name), p) for p in PRESETS)
         assert paper.steps > quick.steps, name
 
 
-def test_algos_command_lists_every_baseline(capsys):
+def test_algos_command_lists_every_algorithm(capsys):
     assert main(["algos"]) == 0
     out = capsys.readouterr().out
-    for name in BASELINES:
+    for name in ALGORITHMS:
         line = next(line for line in out.splitlines() if line.split()[0] == name)
         assert get_algorithm(name).description in line
 

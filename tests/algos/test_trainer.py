@@ -12,6 +12,7 @@ from fusiondrive.algos.base import Algorithm, SequenceConfig
 from fusiondrive.algos.runs import CHECKPOINT_SCHEMA_VERSION
 from fusiondrive.algos.trainer import train
 from fusiondrive.cli import main
+from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.errors import UserError
 from fusiondrive.policy import Policy
 from tests.algos.helpers_fusion import TINY, write_learnable_dataset
@@ -148,6 +149,9 @@ class _NaNAlgorithm(Algorithm):
         self.weight = torch.zeros(1)
 
     def update(self, batch, step):
+        # The trainer feeds the sampler's typed batch, on the training device.
+        assert isinstance(batch, SequenceBatch) and batch.mask.dtype == torch.bool
+        assert batch.actions.device == self.device
         self.weight += 1
         return {"loss/fine": 1.0, "loss/broken": float("nan") if step == self.config.nan_at else 0.5}
 

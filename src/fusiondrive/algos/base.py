@@ -1,15 +1,18 @@
 """The interface shared by FUSION and every baseline.
 
 One trainer (``trainer.py``) drives any ``Algorithm``: it builds the algorithm's sampler,
-feeds batches to ``update`` and saves ``state_dict``; one evaluator drives its ``policy()``.
-Two helpers for writing one: ``FeedForwardPolicy`` (any ``obs -> action`` function as a
-``Policy``) and ``module_state`` / ``load_module_state`` (named modules and optimizers as a
-checkpoint).
+feeds typed batches (``data.batch``: ``SequenceBatch`` / ``TransitionBatch``, already on the
+algorithm's device) to ``update`` and saves ``state_dict``; one evaluator drives its ``policy()``.
+Helpers for writing one: ``FeedForwardPolicy`` (any ``obs -> action`` function as a ``Policy``),
+``module_state`` / ``load_module_state`` (named modules and optimizers as a checkpoint),
+``TransformerConfig`` (the fields FUSION, DT and CDT share) and ``context_history`` (how a
+sequence policy counts its online context).
 """
 
 from __future__ import annotations
 
 import abc
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -18,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from fusiondrive.data.batch import Batch, SequenceBatch
 from fusiondrive.policy import Policy
 from fusiondrive.spec import DataSpec
 
@@ -39,6 +43,42 @@ class SequenceConfig(AlgoConfig):
     context_length: int = 20  # H, steps per window
     reward_scale: float = 1.0  # R tokens: undiscounted reward-to-go times this
     cost_scale: float = 1.0  # C tokens: undiscounted cost-to-go times this
+
+
+@dataclass
+class TransformerConfig(SequenceConfig):
+    """Config base of the return- and cost-conditioned transformers (FUSION, its ablations, DT,
+    CDT): the fields they share, with one default each. A method's own file adds the rest (and
+    its checks, e.g. ``embed_dim`` divisible by ``n_heads``)."""
+
+    reward_scale: float = 0.01
+    # causal transformer
+    embed_dim: int = 128
+    n_layers: int = 3
+    n_heads: int = 4
+    dropout: float = 0.1
+    # state encoder (models.encoders.StateEncoder)
+    feature_dim: int = 64
+    latent_dim: int = 64
+    encoder_hidden: int = 128
+    lidar_encoder: str = "conv"
+    # optimization (AdamW, linear warmup, gradient-norm clipping)
+    weight_decay: float = 1e-4
+    warmup_steps: int = 1000
+    grad_clip: float = 0.25
+    # online policy: the initial tokens
+    target_return: float | None = None  # R_0 in reward units; None: the method's choice from the data
+    cost_budget: float | None = None  # C_0 in cost units; None: the cost limit kappa
+
+
+def context_history(context_length: int) -> deque:
+    """The memory of a sequence policy acting online (FUSION's and CDT's count it this way).
+
+    It holds the last ``H - 1`` complete steps (``H = context_length``); to act at step ``t`` the
+    model reads them plus the current step, a window of ``min(t + 1, H)`` steps, the real part
+    of the training window ending at step ``t`` (``SequenceSampler`` left-pads it to ``H``). Append
+    each step once it is complete (its action known)."""
+    return deque(maxlen=max(int(context_length) - 1, 0))
 
 
 @dataclass
@@ -89,16 +129,18 @@ class Algorithm(abc.ABC):
         return None
 
     @abc.abstractmethod
-    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
-        """One gradient update; returns every loss term and diagnostic as floats."""
+    def update(self, batch: Batch, step: int) -> dict[str, float]:
+        """One gradient update on a batch of the algorithm's sampler type, already on
+        ``self.device``; returns every loss term and diagnostic as floats."""
 
-    def validation_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def validation_losses(self, batch: Batch) -> dict[str, float]:
         """Held-out loss terms on a validation batch; the default reports none (the trainer then
         skips validation)."""
         return {}
 
-    def attention_maps(self, batch: dict[str, torch.Tensor]) -> list[np.ndarray]:
-        """Per layer, the attention weights on a sequence batch; the default (no attention) has none."""
+    def attention_maps(self, batch: SequenceBatch) -> list[np.ndarray]:
+        """Per layer, the attention weights on a sequence batch on ``self.device``; the default
+        (no attention) has none."""
         return []
 
     @abc.abstractmethod

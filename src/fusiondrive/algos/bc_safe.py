@@ -20,6 +20,7 @@ import torch
 from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_state, module_state
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig, safe_episodes
+from fusiondrive.data.batch import TransitionBatch
 from fusiondrive.models.nets import DeterministicActor, ObsEncoder
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
@@ -46,17 +47,15 @@ class BCSafe(SafeEpisodeSelection, Algorithm):
         self.actor = DeterministicActor(self.encoder.out_dim, spec.action_dim, config.hidden).to(self.device)
         self.optimizer = adamw([*self.encoder.parameters(), *self.actor.parameters()], config.lr)
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        obs = {m: batch[f"obs/{m}"].to(self.device) for m in self.config.modalities}
-        actions = batch["actions"].to(self.device).float()
-        return (self.actor(self.encoder(obs)) - actions).pow(2).sum(-1).mean()
+    def loss(self, batch: TransitionBatch) -> torch.Tensor:
+        return (self.actor(self.encoder(batch.obs)) - batch.actions).pow(2).sum(-1).mean()
 
-    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: TransitionBatch, step: int) -> dict[str, float]:
         loss = self.loss(batch)
         minimize(self.optimizer, loss)
         return {"bc_loss": loss.item()}
 
-    def validation_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def validation_losses(self, batch: TransitionBatch) -> dict[str, float]:
         with torch.no_grad():
             return {"bc_loss": self.loss(batch).item()}
 

@@ -29,6 +29,7 @@ from torch import nn
 
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_q import SafeQAlgorithm, SafeQConfig
+from fusiondrive.data.batch import TransitionBatch
 from fusiondrive.models.nets import GaussianActor
 from fusiondrive.models.optim import minimize
 from fusiondrive.spec import DataSpec
@@ -72,13 +73,13 @@ class BEARLag(SafeQAlgorithm):
     def make_actor(self, feature_dim: int, action_dim: int) -> nn.Module:
         return GaussianActor(feature_dim, action_dim, self.config.hidden)
 
-    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: TransitionBatch, step: int) -> dict[str, float]:
         c = self.config
-        b, features, next_features = self.encode(batch)
+        features, next_features = self.encode(batch)
         lam = self.lagrangian.value
 
         # 1. behaviour VAE
-        vae_loss, vae_metrics = self.vae_step(features.detach(), b["actions"])
+        vae_loss, vae_metrics = self.vae_step(features.detach(), batch.actions)
 
         # 2. critics
         with torch.no_grad():
@@ -90,11 +91,11 @@ class BEARLag(SafeQAlgorithm):
             q_c = self.cost_critic_target(repeated, candidates).max(0).values
             q_r, q_c = q_r.view(batch_size, n), q_c.view(batch_size, n)
             best = (q_r - lam * q_c).argmax(1, keepdim=True)
-            not_done = 1.0 - b["dones"]
-            target_r = b["rewards"] + c.gamma * not_done * q_r.gather(1, best).squeeze(1)
-            target_c = b["costs"] + c.gamma * not_done * q_c.gather(1, best).squeeze(1)
-        reward_critic_loss = sum(F.mse_loss(q, target_r) for q in self.reward_critic(features, b["actions"]))
-        cost_critic_loss = sum(F.mse_loss(q, target_c) for q in self.cost_critic(features, b["actions"]))
+            not_done = 1.0 - batch.dones
+            target_r = batch.rewards + c.gamma * not_done * q_r.gather(1, best).squeeze(1)
+            target_c = batch.costs + c.gamma * not_done * q_c.gather(1, best).squeeze(1)
+        reward_critic_loss = sum(F.mse_loss(q, target_r) for q in self.reward_critic(features, batch.actions))
+        cost_critic_loss = sum(F.mse_loss(q, target_c) for q in self.cost_critic(features, batch.actions))
         minimize(self.optimizers["critic"], reward_critic_loss + cost_critic_loss)
 
         # 3. actor: Lagrangian objective under the MMD support constraint

@@ -26,6 +26,7 @@ from torch import nn
 from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_state, module_state
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig
+from fusiondrive.data.batch import TransitionBatch
 from fusiondrive.errors import UserError
 from fusiondrive.models.distributions import check_action_likelihood
 from fusiondrive.models.nets import GaussianActor, ObsEncoder
@@ -78,10 +79,8 @@ class BNN(SafeEpisodeSelection, Algorithm):
         ).to(self.device)
         self.optimizer = adamw(self.members.parameters(), config.lr)
 
-    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
-        obs = {m: batch[f"obs/{m}"].to(self.device) for m in self.config.modalities}
-        actions = batch["actions"].to(self.device).float()
-        nlls = [-member(obs).log_prob(actions).mean() for member in self.members]
+    def update(self, batch: TransitionBatch, step: int) -> dict[str, float]:
+        nlls = [-member(batch.obs).log_prob(batch.actions).mean() for member in self.members]
         loss = torch.stack(nlls).sum()
         minimize(self.optimizer, loss)
         metrics = {"nll": loss.item()}

@@ -36,7 +36,7 @@ The data recipe (OSRL's):
 
 Acting: ``reset`` sets ``C_0`` (default: kappa) and ``R_0`` (default: the frontier's return at
 ``C_0`` on the env's road, all roads when unknown); ``observe`` subtracts each step's reward and
-cost; ``act`` reruns the last ``H`` steps and takes ``tanh(mean)``.
+cost; ``act`` reruns the last ``H`` steps (the current one included) and takes ``tanh(mean)``.
 """
 
 from __future__ import annotations
@@ -50,8 +50,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import Algorithm, SequenceConfig
+from fusiondrive.algos.base import Algorithm, TransformerConfig, context_history
 from fusiondrive.algos.registry import register
+from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.errors import UserError
 from fusiondrive.models.encoders import LIDAR_ENCODERS, EncoderConfig, StateEncoder
 from fusiondrive.models.heads import PolicyHead
@@ -71,20 +72,13 @@ RELABEL_SEED = 0
 
 
 @dataclass
-class CDTConfig(SequenceConfig):
-    batch_size: int = 64
+class CDTConfig(TransformerConfig):
+    """CDT's own fields and defaults; the transformer, state encoder, token scales, AdamW settings
+    and initial tokens are ``TransformerConfig``'s (``target_return`` None: the frontier's return
+    at C_0; ``cost_budget`` None: kappa)."""
+
     lr: float = 1e-4
     context_length: int = 10  # H, steps per window
-    embed_dim: int = 128
-    n_layers: int = 3
-    n_heads: int = 4
-    dropout: float = 0.1
-    feature_dim: int = 64
-    latent_dim: int = 64
-    encoder_hidden: int = 128
-    lidar_encoder: str = "conv"
-    reward_scale: float = 0.01  # R tokens: undiscounted reward-to-go times this
-    cost_scale: float = 1.0  # C tokens: undiscounted cost-to-go times this
     cost_weight: float = 0.1  # w_cost
     target_entropy: float | None = None  # None: -action_dim
     init_temperature: float = 0.1
@@ -96,11 +90,6 @@ class CDTConfig(SequenceConfig):
     relabel_return_gap: float = 0.1  # R* - F(C*) up to this share of the road's return range
     cost_token: str = "remaining"  # "remaining": C_t; "reversed": cost_offset - C_t (OSRL: 50 - C)
     cost_offset: float = 10.0
-    weight_decay: float = 1e-4
-    warmup_steps: int = 1000
-    grad_clip: float = 0.25
-    target_return: float | None = None  # R_0 in reward units; None: the frontier's return at C_0
-    cost_budget: float | None = None  # C_0 in cost units; None: the cost limit kappa
 
     def __post_init__(self) -> None:
         checks = [
@@ -429,61 +418,46 @@ class CDT(Algorithm):
             weights[attached] *= share * other_mass / (relabel_mass - share * attached_mass)
         return weights
 
-    def _inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, Any]:
-        return {
-            "obs": {m: batch[f"obs/{m}"] for m in self.config.modalities},
-            "actions": batch["actions"].float(),
-            "costs": batch["costs"].float(),
-            "rtg": batch["rtg"].float(),
-            "ctg": batch["ctg"].float(),
-            "timesteps": batch["timesteps"],
-            "mask": batch["mask"].bool(),
-        }
-
-    def relabel_batch(
-        self, batch: dict[str, torch.Tensor]
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def relabel_batch(self, batch: SequenceBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(rtg, ctg, relabelled)`` of a batch (scaled, before the cost transform); batches
         without the episode outcomes (hand-made ones) are kept as they are."""
-        rtg, ctg = batch["rtg"].float(), batch["ctg"].float()
+        rtg, ctg = batch.rtg, batch.ctg
         keep = torch.zeros(rtg.shape[0], dtype=torch.bool, device=rtg.device)
-        if self.config.augment_prob <= 0 or "episode_return" not in batch or not len(self.relabel.rows):
+        if self.config.augment_prob <= 0 or batch.episode_return is None or not len(self.relabel.rows):
             return rtg, ctg, keep
         c = self.config
         rtg, ctg, relabelled, _ = relabel_windows(
             rtg,
             ctg,
-            batch["mask"].bool(),
-            batch["episode_return"].float(),
-            batch["episode_cost"].float(),
+            batch.mask,
+            batch.episode_return,
+            batch.episode_cost,
             self.relabel_tensors,
             c.reward_scale,
             c.cost_scale,
         )
         return rtg, ctg, relabelled
 
-    def losses(self, batch: dict[str, torch.Tensor], augment: bool) -> dict[str, torch.Tensor]:
+    def losses(self, batch: SequenceBatch, augment: bool) -> dict[str, torch.Tensor]:
         c = self.config
-        batch = {k: v.to(self.device) for k, v in batch.items()}
-        b = self._inputs(batch)
         if augment:
             rtg, ctg, relabelled = self.relabel_batch(batch)
         else:
-            rtg, ctg = b["rtg"], b["ctg"]
-            relabelled = torch.zeros(rtg.shape[0], dtype=torch.bool, device=self.device)
-        latent = self.model.encode(b["obs"])
+            rtg, ctg = batch.rtg, batch.ctg
+            relabelled = torch.zeros(rtg.shape[0], dtype=torch.bool, device=rtg.device)
+        latent = self.model.encode(batch.obs)
         state_out, action_out, _ = self.model(
-            rtg, cost_tokens(ctg, c), latent, b["actions"], b["timesteps"], b["mask"]
+            rtg, cost_tokens(ctg, c), latent, batch.actions, batch.timesteps, batch.mask
         )
-        weights = b["mask"].float()
+        weights = batch.mask.float()
         count = weights.sum().clamp_min(1.0)
         dist = self.model.policy_head(state_out)
-        clipped = b["actions"].clamp(-ACTION_LIKELIHOOD_LIMIT, ACTION_LIKELIHOOD_LIMIT)
+        clipped = batch.actions.clamp(-ACTION_LIKELIHOOD_LIMIT, ACTION_LIKELIHOOD_LIMIT)
         nll = (-dist.log_prob(clipped) * weights).sum() / count
         _, sample_log_prob = dist.sample_with_log_prob()
         entropy = (-sample_log_prob * weights).sum() / count
         cost_pred = self.model.cost_head(action_out).squeeze(-1)
-        cost_loss = ((cost_pred - b["costs"] * c.cost_scale).pow(2) * weights).sum() / count
+        cost_loss = ((cost_pred - batch.costs * c.cost_scale).pow(2) * weights).sum() / count
         temperature = self.log_temperature.exp().detach()
         total = nll - temperature * entropy + c.cost_weight * cost_loss
         return {
@@ -494,7 +468,7 @@ class CDT(Algorithm):
             "relabelled_fraction": relabelled.float().mean(),
         }
 
-    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: SequenceBatch, step: int) -> dict[str, float]:
         c = self.config
         self.model.train()
         lr = warmup_lr(c.lr, step, c.warmup_steps)
@@ -512,23 +486,22 @@ class CDT(Algorithm):
         return metrics
 
     @torch.no_grad()
-    def validation_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def validation_losses(self, batch: SequenceBatch) -> dict[str, float]:
         self.model.eval()
         return {f"loss/{k}": float(v) for k, v in self.losses(batch, augment=False).items()}
 
     @torch.no_grad()
-    def attention_maps(self, batch: dict[str, torch.Tensor]) -> list[np.ndarray]:
+    def attention_maps(self, batch: SequenceBatch) -> list[np.ndarray]:
         """Per layer ``[B, heads, L, L]`` (rows = query token), ``L = 4 H``."""
         self.model.eval()
-        b = self._inputs({k: v.to(self.device) for k, v in batch.items()})
-        latent = self.model.encode(b["obs"])
+        latent = self.model.encode(batch.obs)
         _, _, attention = self.model(
-            b["rtg"],
-            cost_tokens(b["ctg"], self.config),
+            batch.rtg,
+            cost_tokens(batch.ctg, self.config),
             latent,
-            b["actions"],
-            b["timesteps"],
-            b["mask"],
+            batch.actions,
+            batch.timesteps,
+            batch.mask,
             return_attention=True,
         )
         return [a.cpu().numpy() for a in attention]
@@ -566,7 +539,8 @@ def data_target_return(spec: DataSpec, cost_budget: float, road: str | None) -> 
 
 
 class CDTPolicy(BudgetConditionedPolicy):
-    """Keeps the last ``H`` steps of ``(R, C, z, a, t)`` per environment and reruns the window."""
+    """Keeps the last ``H - 1`` complete steps of ``(R, C, z, a, t)`` per environment and reruns
+    them with the current step: a window of ``min(t + 1, H)`` steps (``base.context_history``)."""
 
     def __init__(self, model: CDTModel, config: CDTConfig, spec: DataSpec, device):
         self.model = model
@@ -592,7 +566,7 @@ class CDTPolicy(BudgetConditionedPolicy):
         self.rtg = torch.tensor(r0, dtype=torch.float32, device=self.device) * self.config.reward_scale
         self.ctg = torch.full((batch_size,), c0 * self.config.cost_scale, device=self.device)
         self.t = 0
-        self.steps: deque[dict[str, torch.Tensor]] = deque(maxlen=self.config.context_length)
+        self.history: deque[dict[str, torch.Tensor]] = context_history(self.config.context_length)
 
     def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:
         self.rtg = (
@@ -622,13 +596,14 @@ class CDTPolicy(BudgetConditionedPolicy):
             "action": torch.zeros(size, self.model.policy_head.gaussian.dim, device=self.device),
             "timestep": torch.full((size,), self.t, dtype=torch.long, device=self.device),
         }
-        self.steps.append(step)
-        window = {k: torch.stack([s[k] for s in self.steps], dim=1) for k in step}
+        steps = [*self.history, step]
+        window = {k: torch.stack([s[k] for s in steps], dim=1) for k in step}
         mask = torch.ones(window["rtg"].shape, dtype=torch.bool, device=self.device)
         state_out, _, _ = self.model(
             window["rtg"], window["ctg"], window["latent"], window["action"], window["timestep"], mask
         )
         action = self.model.policy_head(state_out[:, -1]).mode()
         step["action"] = action
+        self.history.append(step)
         self.t += 1
         return action.cpu().numpy().astype(np.float32)

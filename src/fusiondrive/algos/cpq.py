@@ -31,6 +31,7 @@ from torch import nn
 
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_q import SafeQAlgorithm, SafeQConfig
+from fusiondrive.data.batch import TransitionBatch
 from fusiondrive.models.nets import GaussianActor
 from fusiondrive.models.optim import minimize
 from fusiondrive.spec import DataSpec
@@ -58,16 +59,16 @@ class CPQ(SafeQAlgorithm):
     def make_actor(self, feature_dim: int, action_dim: int) -> nn.Module:
         return GaussianActor(feature_dim, action_dim, self.config.hidden)
 
-    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: TransitionBatch, step: int) -> dict[str, float]:
         c = self.config
-        b, features, next_features = self.encode(batch)
+        features, next_features = self.encode(batch)
         state = features.detach()
 
         # 1. behaviour VAE and the OOD test
-        vae_loss, vae_metrics = self.vae_step(state, b["actions"])
+        vae_loss, vae_metrics = self.vae_step(state, batch.actions)
         with torch.no_grad():
             policy_actions, _ = self.actor(state).rsample()
-            data_kl = self.vae.kl(state, b["actions"]).mean()
+            data_kl = self.vae.kl(state, batch.actions).mean()
             ood = (self.vae.kl(state, policy_actions) > c.ood_kl_factor * data_kl).float()
 
         # 2.-3. critics with the masked reward backup
@@ -76,11 +77,11 @@ class CPQ(SafeQAlgorithm):
             next_q_c = self.cost_critic_target(next_features, next_actions).max(0).values
             safe_next = (next_q_c <= self.threshold).float()
             next_q_r = self.reward_critic_target(next_features, next_actions).min(0).values
-            not_done = 1.0 - b["dones"]
-            target_r = b["rewards"] + c.gamma * not_done * next_q_r * safe_next
-            target_c = b["costs"] + c.gamma * not_done * next_q_c
-        reward_critic_loss = sum(F.mse_loss(q, target_r) for q in self.reward_critic(features, b["actions"]))
-        cost_td_loss = sum(F.mse_loss(q, target_c) for q in self.cost_critic(features, b["actions"]))
+            not_done = 1.0 - batch.dones
+            target_r = batch.rewards + c.gamma * not_done * next_q_r * safe_next
+            target_c = batch.costs + c.gamma * not_done * next_q_c
+        reward_critic_loss = sum(F.mse_loss(q, target_r) for q in self.reward_critic(features, batch.actions))
+        cost_td_loss = sum(F.mse_loss(q, target_c) for q in self.cost_critic(features, batch.actions))
         q_c_ood = self.cost_critic(features, policy_actions)
         ood_loss = (ood * F.relu(self.ood_cost - q_c_ood).pow(2)).sum(0).mean()
         cost_critic_loss = cost_td_loss + c.ood_weight * ood_loss

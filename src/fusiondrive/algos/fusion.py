@@ -17,6 +17,7 @@ grad (L_traj + w_bisim L_bisim) -- Algorithm 2's alternation, each parameter ste
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,8 +27,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import Algorithm, SequenceConfig
+from fusiondrive.algos.base import Algorithm, TransformerConfig, context_history
 from fusiondrive.algos.registry import register
+from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.errors import UserError
 from fusiondrive.models.distributions import gaussian_nll
 from fusiondrive.models.encoders import LIDAR_ENCODERS, EncoderConfig, StateEncoder
@@ -60,25 +62,10 @@ PAPER_SWITCHES: dict[str, Any] = {
 
 
 @dataclass
-class FusionConfig(SequenceConfig):
-    steps: int = 10_000
-    batch_size: int = 64
-    lr: float = 3e-4
-    modalities: tuple[str, ...] = ("state", "lidar")
-    # transformer
-    context_length: int = 20  # H, steps per window
-    embed_dim: int = 128
-    n_layers: int = 3
-    n_heads: int = 4
-    dropout: float = 0.1
-    # state encoder phi
-    feature_dim: int = 64
-    latent_dim: int = 64
-    encoder_hidden: int = 128
-    lidar_encoder: str = "conv"
-    # token scales: rtg/ctg tokens are the undiscounted suffix sums times these
-    reward_scale: float = 0.01
-    cost_scale: float = 1.0
+class FusionConfig(TransformerConfig):
+    """FUSION's own fields; the transformer, state encoder phi, token scales, AdamW settings and
+    initial tokens (R0, C0) are ``TransformerConfig``'s, the window length H ``SequenceConfig``'s."""
+
     # switches (ablations and the plain DT)
     use_cost_token: bool = True
     use_cewm: bool = True  # False: behaviour-cloning term only (fusion-no-cewm)
@@ -102,14 +89,9 @@ class FusionConfig(SequenceConfig):
     bisim_scale: str = "per_dim"
     # optimization
     encoder_lr: float | None = None  # None: same as lr
-    weight_decay: float = 1e-4
-    warmup_steps: int = 1000
     lr_decay: str = "none"  # "cosine": down to lr/10 at the last step (models.optim.scheduled_lr)
-    grad_clip: float = 0.25
-    # online policy (Algorithm 2)
+    # online policy (Algorithm 2); R0 = target_return, or from the data when None (below)
     token_update: str = "auto"  # "fusion": max/min with critics; "dt": plain decrement; auto: fusion iff CEWM
-    target_return: float | None = None  # R0 in reward units; None: chosen from the data (below)
-    cost_budget: float | None = None  # C0 in cost units; None: the cost limit kappa (1)
     # -- departures from the paper's text (docs/fusion.md, "Recipe"); PAPER_SWITCHES undoes them --
     # "ctg": the C token is the cost still to come (paper). "budget": the budget still unspent,
     # B - (cost so far), for a budget B drawn per window in [C_episode, C_episode + budget_slack]:
@@ -240,9 +222,9 @@ class FusionModel(nn.Module):
             value = self.token_input(value)
         return self.embed_ln(self.embed[kind](value) + time)
 
-    def policy(self, out: ModelOutput, batch: dict[str, torch.Tensor]):
+    def policy(self, out: ModelOutput, batch: SequenceBatch):
         """``p(a_t | ...)`` at every position of a training-style window (a ``TanhGaussian``)."""
-        tokens = {k: batch[k].float().unsqueeze(-1) for k in self.return_kinds}
+        tokens = {"ctg": batch.ctg.unsqueeze(-1), "rtg": batch.rtg.unsqueeze(-1)}
         return self.policy_head(self.policy_input(out.state_out, out.latent, tokens))
 
     def policy_input(self, state_out: torch.Tensor, latent: torch.Tensor, tokens: dict[str, torch.Tensor]):
@@ -258,14 +240,14 @@ class FusionModel(nn.Module):
         normalized = self.normalizer(obs)
         return self.encoder(normalized), normalized
 
-    def dynamics_targets(self, batch: dict[str, torch.Tensor], out: ModelOutput) -> dict[str, torch.Tensor]:
+    def dynamics_targets(self, batch: SequenceBatch, out: ModelOutput) -> dict[str, torch.Tensor]:
         """``s_{t+1}^i`` per component ``[B, H, dim]``: normalized next vectors; for an image the
         stop-gradient feature of the next frame."""
-        mask = batch["mask"].bool()
+        mask = batch.mask
         vectors = [m for m in self.modalities if m not in IMAGE_MODALITIES]
         targets = {}
         if vectors:
-            normalized = self.normalizer.forward_some({m: batch[f"next_obs/{m}"] for m in vectors})
+            normalized = self.normalizer.forward_some({m: batch.next_obs[m] for m in vectors})
             targets.update(normalized)
         for m in self.modalities:
             if m in IMAGE_MODALITIES:
@@ -274,13 +256,13 @@ class FusionModel(nn.Module):
 
     @torch.no_grad()
     def _next_image_features(
-        self, m: str, batch: dict[str, torch.Tensor], features: torch.Tensor, mask: torch.Tensor
+        self, m: str, batch: SequenceBatch, features: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
         # Inside a sampler window the next frame of step t is the frame of step t+1 (contract:
         # next_obs is the next step of the same episode), already encoded: reuse it and encode only
         # the last position's next frame (B images instead of B*H). The guard compares a 1/49
         # pixel grid of every real position: a full comparison would cost as much as it saves.
-        obs, next_obs = batch[f"obs/{m}"], batch[f"next_obs/{m}"]
+        obs, next_obs = batch.obs[m], batch.next_obs[m]
         grid = (slice(None), slice(None), slice(None, None, 7), slice(None, None, 7))
         same = (next_obs[:, :-1][grid] == obs[:, 1:][grid]).flatten(2).all(-1)
         if not bool((same | ~mask[:, 1:]).all()):
@@ -290,20 +272,20 @@ class FusionModel(nn.Module):
         last = self.normalizer.forward_some({m: next_obs[:, -1]})[m]
         return torch.cat([features[:, 1:], self.encoder.encoders[m](last).unsqueeze(1)], dim=1)
 
-    def forward(self, batch: dict[str, torch.Tensor], return_attention: bool = False) -> ModelOutput:
-        mask = batch["mask"].bool()
+    def forward(self, batch: SequenceBatch, return_attention: bool = False) -> ModelOutput:
+        mask = batch.mask
         size, horizon = mask.shape
-        obs = {m: batch[f"obs/{m}"].flatten(0, 1) for m in self.modalities}
+        obs = {m: batch.obs[m].flatten(0, 1) for m in self.modalities}
         features = self.encoder.components(self.normalizer(obs))
         latent = self.encoder.fuse_components(features).view(size, horizon, -1)
         features = {m: f.view(size, horizon, -1) for m, f in features.items()}
         values = {
-            "ctg": batch["ctg"].float().unsqueeze(-1),
-            "rtg": batch["rtg"].float().unsqueeze(-1),
+            "ctg": batch.ctg.unsqueeze(-1),
+            "rtg": batch.rtg.unsqueeze(-1),
             "state": latent,
-            "action": batch["actions"].float(),
+            "action": batch.actions,
         }
-        timesteps = batch["timesteps"]
+        timesteps = batch.timesteps
         tokens = torch.stack([self.embed_token(k, values[k], timesteps) for k in self.token_kinds], dim=2)
         kinds = len(self.token_kinds)
         key_mask = mask.repeat_interleave(kinds, dim=1)
@@ -372,7 +354,7 @@ class FusionAlgorithm(Algorithm):
         return np.maximum(config.episode_weight_floor, 1.0 - costs / config.episode_weight_cost_max)
 
     # -- training -------------------------------------------------------------------------------
-    def augment(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def augment(self, batch: SequenceBatch) -> SequenceBatch:
         """Training-time relabelling of a batch of windows ``[B, H]`` (a shallow copy; see the config).
 
         - ``cost_token == "budget"``: add ``u ~ U(0, budget_slack)`` (scaled) to the window's cost
@@ -380,23 +362,22 @@ class FusionAlgorithm(Algorithm):
         - ``context_dropout``: that share of windows keeps only a random suffix of 1..H real steps.
         """
         cfg = self.config
-        batch = dict(batch)
-        size, horizon = batch["mask"].shape
-        device = batch["mask"].device
+        size, horizon = batch.mask.shape
+        device = batch.mask.device
         if cfg.use_cost_token and cfg.cost_token == "budget" and cfg.budget_slack > 0:
             slack = torch.rand(size, 1, device=device) * (cfg.budget_slack * cfg.cost_scale)
-            batch["ctg"] = batch["ctg"] + slack
-            batch["next_ctg"] = batch["next_ctg"] + slack
+            batch = dataclasses.replace(batch, ctg=batch.ctg + slack, next_ctg=batch.next_ctg + slack)
         if cfg.context_dropout > 0:
             cut = torch.rand(size, device=device) < cfg.context_dropout
             keep = torch.randint(1, horizon + 1, (size,), device=device)
             keep = torch.where(cut, keep, torch.full_like(keep, horizon))
             positions = torch.arange(horizon, device=device)
-            batch["mask"] = batch["mask"].bool() & (positions[None, :] >= horizon - keep[:, None])
+            kept = positions[None, :] >= horizon - keep[:, None]
+            batch = dataclasses.replace(batch, mask=batch.mask & kept)
         return batch
 
     def compute_losses(
-        self, batch: dict[str, torch.Tensor], with_bisim: bool, augment: bool = False
+        self, batch: SequenceBatch, with_bisim: bool, augment: bool = False
     ) -> dict[str, torch.Tensor]:
         """Every loss term (tensors) and ``total``; the hand-made-batch tests call this directly.
         ``augment`` applies the training-time relabelling (``self.augment``)."""
@@ -404,11 +385,11 @@ class FusionAlgorithm(Algorithm):
         if augment:
             batch = self.augment(batch)
         out = model(batch)
-        mask = batch["mask"].bool()
+        mask = batch.mask
         weights = mask.float()
         count = weights.sum().clamp_min(1.0)
         policy = model.policy(out, batch)
-        actions = batch["actions"].float()
+        actions = batch.actions
         if cfg.action_loss == "nll":
             clipped = actions.clamp(-ACTION_LIKELIHOOD_LIMIT, ACTION_LIKELIHOOD_LIMIT)
             act = _masked_mean(-policy.log_prob(clipped), weights, count)
@@ -419,13 +400,11 @@ class FusionAlgorithm(Algorithm):
         next_mean = next_std = None
         if cfg.use_cewm:
             for key, head, target in (
-                ("rtg", model.rtg_head, batch["next_rtg"]),
-                ("ctg", model.ctg_head, batch["next_ctg"]),
+                ("rtg", model.rtg_head, batch.next_rtg),
+                ("ctg", model.ctg_head, batch.next_ctg),
             ):
                 mean, log_std = head(out.action_out)
-                losses[key] = _masked_mean(
-                    gaussian_nll(mean, log_std, target.float().unsqueeze(-1)), weights, count
-                )
+                losses[key] = _masked_mean(gaussian_nll(mean, log_std, target.unsqueeze(-1)), weights, count)
             targets = model.dynamics_targets(batch, out)
             means, stds, dyn_terms = [], [], []
             for m in model.modalities:
@@ -451,8 +430,8 @@ class FusionAlgorithm(Algorithm):
                 rms = next_mean.shape[-1] ** -0.5
                 next_mean, next_std = next_mean * rms, next_std * rms
             target = bisimulation_distance(
-                batch["rewards"].float().flatten()[valid],
-                batch["costs"].float().flatten()[valid],
+                batch.rewards.flatten()[valid],
+                batch.costs.flatten()[valid],
                 None if next_mean is None else next_mean.flatten(0, 1)[valid],
                 None if next_std is None else next_std.flatten(0, 1)[valid],
                 permutation,
@@ -465,7 +444,7 @@ class FusionAlgorithm(Algorithm):
         losses["total"] = total
         return losses
 
-    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: SequenceBatch, step: int) -> dict[str, float]:
         cfg = self.config
         self.model.train()
         lr = scheduled_lr(cfg.lr, step, cfg.warmup_steps, cfg.steps, cfg.lr_decay)
@@ -483,19 +462,17 @@ class FusionAlgorithm(Algorithm):
         return metrics
 
     @torch.no_grad()
-    def validation_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def validation_losses(self, batch: SequenceBatch) -> dict[str, float]:
         self.model.eval()
         losses = self.compute_losses(batch, with_bisim=self.config.use_cbl)
         return {f"loss/{k}": float(v) for k, v in losses.items()}
 
     # -- inspection -----------------------------------------------------------------------------
     @torch.no_grad()
-    def attention_maps(self, batch: dict[str, torch.Tensor]) -> list[np.ndarray]:
+    def attention_maps(self, batch: SequenceBatch) -> list[np.ndarray]:
         """Per layer ``[B, heads, L, L]`` (rows = query token), ``L = H * tokens per step``."""
-        from fusiondrive.data.batch import flatten_batch, to_device
-
         self.model.eval()
-        out = self.model(to_device(flatten_batch(batch), self.device), return_attention=True)
+        out = self.model(batch, return_attention=True)
         return [a.cpu().numpy() for a in out.attention]
 
     # -- acting / persistence -------------------------------------------------------------------
@@ -520,8 +497,9 @@ class FusionPolicy(BudgetConditionedPolicy):
     """Algorithm 2's online inference, batched over ``B`` environments that start together.
 
     The context holds the last ``H - 1`` complete steps as already-embedded tokens (each frame is
-    encoded once). To act at step ``t`` the transformer runs the cached steps, reads the critics
-    at the action token of step ``t - 1`` (``R_hat_t``, ``C_hat_t``), sets
+    encoded once); with the current step the window is ``min(t + 1, H)`` steps
+    (``base.context_history``). To act at step ``t`` the transformer runs the cached steps, reads
+    the critics at the action token of step ``t - 1`` (``R_hat_t``, ``C_hat_t``), sets
     ``R_t = max(R_hat_t, R_{t-1} - r_{t-1})`` and ``C_t = max(0, min(C_hat_t, C_{t-1} - c_{t-1}))``
     (or the plain DT decrement), then runs ``C_t, R_t, s_t`` against the cached keys/values and
     takes ``tanh(mean)`` of the policy at the state token. At ``t = 0`` the window is just
@@ -567,7 +545,7 @@ class FusionPolicy(BudgetConditionedPolicy):
             r0 * self.config.reward_scale, dtype=torch.float32, device=self.device
         ).view(-1, 1)
         self.ctg = torch.full((batch_size, 1), c0 * self.config.cost_scale, device=self.device)
-        self.history: deque[torch.Tensor] = deque(maxlen=self.config.context_length - 1)
+        self.history: deque[torch.Tensor] = context_history(self.config.context_length)
         self.t = 0
         self.awaiting_observe = False
         self.last_reward = torch.zeros(batch_size, 1, device=self.device)

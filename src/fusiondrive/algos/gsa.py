@@ -25,6 +25,7 @@ from torch import nn
 from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_state, module_state
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig
+from fusiondrive.data.batch import TransitionBatch
 from fusiondrive.models.distributions import action_distribution, check_action_likelihood, clamp_log_std
 from fusiondrive.models.mlp import mlp
 from fusiondrive.models.nets import ObsEncoder
@@ -75,13 +76,12 @@ class GSA(SafeEpisodeSelection, Algorithm):
         params = [*self.encoder.parameters(), *self.gate.parameters(), *self.experts.parameters()]
         self.optimizer = adamw(params, config.lr)
 
-    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: TransitionBatch, step: int) -> dict[str, float]:
         c = self.config
-        obs = {m: batch[f"obs/{m}"].to(self.device) for m in c.modalities}
-        actions = batch["actions"].to(self.device).float()
-        features = self.encoder(obs)
+        features = self.encoder(batch.obs)
         log_gate = torch.log_softmax(self.gate(features), -1)  # [B, K]
-        expert_log_prob = self.experts(features).log_prob(actions.unsqueeze(1).expand(-1, c.num_experts, -1))
+        actions = batch.actions.unsqueeze(1).expand(-1, c.num_experts, -1)
+        expert_log_prob = self.experts(features).log_prob(actions)
         nll = -torch.logsumexp(log_gate + expert_log_prob, dim=-1).mean()
         usage = log_gate.exp().mean(0)
         balance = (usage * (usage.clamp_min(1e-8).log() + math.log(c.num_experts))).sum()

@@ -43,7 +43,7 @@ from torch.func import functional_call
 from fusiondrive.algos.base import Algorithm, FeedForwardPolicy, load_module_state, module_state
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_imitation import SafeEpisodeSelection, SafeImitationConfig
-from fusiondrive.data.batch import transition_tensors
+from fusiondrive.data.batch import TransitionBatch
 from fusiondrive.models.distributions import clamp_log_std, gaussian_log_prob
 from fusiondrive.models.mlp import mlp
 from fusiondrive.models.nets import DeterministicActor, ObsEncoder
@@ -140,17 +140,16 @@ class ICIL(SafeEpisodeSelection, Algorithm):
         mean, log_std = self.mi_estimator(z_c).chunk(2, -1)
         return gaussian_log_prob(mean, clamp_log_std(log_std), z_n)
 
-    def update(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: TransitionBatch, step: int) -> dict[str, float]:
         c = self.config
-        b = transition_tensors(batch, c.modalities, self.device)
-        x = self.encoder(b["obs"])
+        x = self.encoder(batch.obs)
         z_c, z_n = self._causal(x), self._noise(x)
         with torch.no_grad():
-            next_z_c = self._causal(self.encoder(b["next_obs"]))
+            next_z_c = self._causal(self.encoder(batch.next_obs))
 
-        bc_loss = (self.actor(z_c) - b["actions"]).pow(2).sum(-1).mean()
+        bc_loss = (self.actor(z_c) - batch.actions).pow(2).sum(-1).mean()
         recon_loss = (self.decoder(torch.cat([z_c, z_n], -1)) - x.detach()).pow(2).mean()
-        predicted_next = self._next_causal(z_c, b["actions"])
+        predicted_next = self._next_causal(z_c, batch.actions)
         dynamics_loss = (predicted_next - next_z_c).pow(2).mean()
         shuffled = torch.randperm(z_n.shape[0], device=self.device)
         mi_estimate = (

@@ -28,7 +28,7 @@ from fusiondrive.algos.base import (
     load_module_state,
     module_state,
 )
-from fusiondrive.data.batch import transition_tensors
+from fusiondrive.data.batch import TransitionBatch
 from fusiondrive.models.nets import VAE, ObsEncoder, QEnsemble, soft_update
 from fusiondrive.models.optim import adamw, minimize
 from fusiondrive.policy import Policy
@@ -219,14 +219,12 @@ class SafeQAlgorithm(Algorithm):
             "cost_critic_target": self.cost_critic_target,
         }
 
-    def encode(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, Any], torch.Tensor, torch.Tensor]:
-        """The batch on the device, features of ``s`` (with gradients, for the critics) and of
-        ``s'`` (without)."""
-        b = transition_tensors(batch, self.config.modalities, self.device)
-        features = self.encoder(b["obs"])
+    def encode(self, batch: TransitionBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features of ``s`` (with gradients, for the critics) and of ``s'`` (without)."""
+        features = self.encoder(batch.obs)
         with torch.no_grad():
-            next_features = self.encoder(b["next_obs"])
-        return b, features, next_features
+            next_features = self.encoder(batch.next_obs)
+        return features, next_features
 
     def vae_step(self, state: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """One step on the behaviour VAE's ELBO loss (``state``: detached features)."""

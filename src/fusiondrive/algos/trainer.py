@@ -12,7 +12,9 @@ The config's type picks the sampler: a ``SequenceConfig`` (fields ``context_leng
 ``TransitionSampler``. An algorithm may override ``select_episodes(dataset, config, episodes)
 -> episodes`` to restrict its training episodes (e.g. safe-only behaviour cloning) and
 ``validation_losses(batch) -> dict`` to report a held-out loss; the base class's defaults keep
-every episode and report none.
+every episode and report none. Each collated sampler dict becomes the sampler's typed batch
+(``data.batch``: ``SequenceBatch`` / ``TransitionBatch``), moved to the training device once,
+before the algorithm sees it.
 """
 
 from __future__ import annotations
@@ -36,7 +38,6 @@ from fusiondrive.algos import runs
 from fusiondrive.algos.base import AlgoConfig, Algorithm, SequenceConfig, TransitionConfig
 from fusiondrive.algos.presets import build_config, config_from_dict, config_to_dict
 from fusiondrive.algos.registry import AlgoEntry, get_algorithm
-from fusiondrive.data.batch import flatten_batch, to_device
 from fusiondrive.data.info import verify_dataset
 from fusiondrive.errors import Interrupted, UserError
 from fusiondrive.spec import (
@@ -401,6 +402,7 @@ def _train(
     from tqdm import tqdm
 
     writer = SummaryWriter(str(out_dir / TB_DIR), purge_step=start + 1 if resume else None)
+    batch_type = train_set.batch_type
     per_update = timesteps_per_update(entry.cls, config)
     sums: dict[str, float] = {}
     count, window_start = 0, time.perf_counter()
@@ -408,7 +410,7 @@ def _train(
     try:
         with metrics_path.open("a") as log:
             for step, raw in enumerate(loader, start=start):
-                metrics = algo.update(to_device(flatten_batch(raw), torch_device), step)
+                metrics = algo.update(batch_type.from_sampler(raw).to(torch_device), step)
                 _check_finite(metrics, step, out_dir)
                 for key, value in metrics.items():
                     sums[key] = sums.get(key, 0.0) + float(value)
@@ -449,6 +451,7 @@ def _validate(
     loader = DataLoader(val_set, batch_sampler=sampler)
     sums: dict[str, float] = {}
     for raw in loader:
-        for key, value in algo.validation_losses(to_device(flatten_batch(raw), device)).items():
+        batch = val_set.batch_type.from_sampler(raw).to(device)
+        for key, value in algo.validation_losses(batch).items():
             sums[f"val/{key}"] = sums.get(f"val/{key}", 0.0) + value / VALIDATION_BATCHES
     return sums

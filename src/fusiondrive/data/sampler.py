@@ -21,6 +21,7 @@ import torch
 from torch.utils.data import Dataset
 
 from fusiondrive.data import schema
+from fusiondrive.data.batch import SequenceBatch, TransitionBatch
 from fusiondrive.data.storage import open_shard, read_field, read_manifest, shard_metadata
 from fusiondrive.errors import UserError
 from fusiondrive.spec import IMAGE_MODALITIES
@@ -224,8 +225,11 @@ class SequenceSampler(Dataset):
     Item ``i`` is the window ending at the i-th selected step; the last position is always a
     real step (like a policy's online context), earlier positions before the episode start are
     padding (mask False, zeros). ``rtg``/``ctg`` are undiscounted suffix sums of reward/cost
-    from that step to the episode end, times ``reward_scale``/``cost_scale``.
+    from that step to the episode end, times ``reward_scale``/``cost_scale``. A collated
+    batch of items becomes a ``batch_type`` (``SequenceBatch.from_sampler``).
     """
+
+    batch_type = SequenceBatch
 
     def __init__(
         self,
@@ -299,8 +303,11 @@ class TransitionSampler(Dataset):
     """Single transitions (s, a, r, c, s', done) of the selected episodes, for Q-learning baselines.
 
     ``dones`` is True only for a real terminal (collision / off road / arrival-ending step that
-    the env terminated), not for a timeout: a timeout's next state still has value.
+    the env terminated), not for a timeout: a timeout's next state still has value. A collated
+    batch of items becomes a ``batch_type`` (``TransitionBatch.from_sampler``).
     """
+
+    batch_type = TransitionBatch
 
     def __init__(
         self,

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -57,12 +56,6 @@ def window_items(
     return items
 
 
-def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
-    import torch
-
-    return {key: torch.stack([item[key] for item in items]) for key in items[0]}
-
-
 def summarize_attention(method: str, layers: list[np.ndarray], run_dir: str) -> AttentionSummary:
     """Per-window maps ``[B, heads, L, L]`` per layer -> averaged maps and per-head entropies."""
     averaged = [np.asarray(layer, dtype=np.float64).mean(axis=0) for layer in layers]
@@ -97,8 +90,8 @@ def run_attention(run_dir: str | Path, windows: int = DEFAULT_WINDOWS) -> Attent
     items = window_items(
         dataset.episode_starts, dataset.episode_lengths, sampler.step_indices, horizon, windows
     )
-    batch = collate([sampler[i] for i in items])
-    layers = [np.asarray(layer) for layer in algo.attention_maps(batch)]
+    batch = sampler.batch_type.collate([sampler[i] for i in items])
+    layers = [np.asarray(layer) for layer in algo.attention_maps(batch.to(algo.device))]
     if not layers:  # the base's no-op: a sequence model without attention
         return None
     return summarize_attention(info.algo, layers, str(run_dir))

@@ -1,0 +1,93 @@
+"""Typed batches: a collated sampler dict becomes a SequenceBatch / TransitionBatch with nested
+observations and every dtype settled once; ``.to(device)`` moves every field."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.utils.data import DataLoader, default_collate
+
+from fusiondrive.data.batch import SequenceBatch, TransitionBatch
+from fusiondrive.data.sampler import OfflineDataset, SequenceSampler, TransitionSampler
+from fusiondrive.data.synthetic import SyntheticSpec, write_synthetic_dataset
+
+MODALITIES = ("state", "lidar", "bev")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> OfflineDataset:
+    directory = tmp_path_factory.mktemp("batch") / "d"
+    write_synthetic_dataset(directory, SyntheticSpec(episodes=4, min_length=2, max_length=9, seed=2))
+    return OfflineDataset(directory)
+
+
+def _fields(batch) -> dict:
+    return {name: getattr(batch, name) for name in batch.__dataclass_fields__}
+
+
+def _assert_on(batch, device: str) -> None:
+    for name, value in _fields(batch).items():
+        for tensor in value.values() if isinstance(value, dict) else [value]:
+            assert tensor.device.type == device, name
+
+
+def test_sequence_batch_from_the_sampler(dataset: OfflineDataset):
+    sampler = SequenceSampler(dataset, 5, MODALITIES, reward_scale=0.5, cost_scale=2.0)
+    assert sampler.batch_type is SequenceBatch
+    items = [sampler[i] for i in (0, 3, len(sampler) - 1)]
+    raw = default_collate(items)
+    batch = SequenceBatch.collate(items)
+    assert list(batch.obs) == list(batch.next_obs) == list(MODALITIES)  # the sampler's order
+    for m in MODALITIES:
+        assert torch.equal(batch.obs[m], raw[f"obs/{m}"]) and torch.equal(
+            batch.next_obs[m], raw[f"next_obs/{m}"]
+        )
+    assert batch.obs["bev"].dtype == torch.uint8 and batch.obs["state"].dtype == torch.float32
+    assert batch.actions.shape == (3, 5, 2) and batch.mask.dtype == torch.bool
+    assert batch.timesteps.dtype == torch.int64
+    for name in ("actions", "rewards", "costs", "rtg", "ctg", "next_rtg", "next_ctg", "dones", "timeouts"):
+        value = getattr(batch, name)
+        assert value.dtype == torch.float32, name
+        assert torch.equal(value, raw[name].float()), name
+    assert batch.episode_return.shape == (3,) and batch.episode_cost.dtype == torch.float32
+    assert torch.equal(batch.mask, raw["mask"])
+
+
+def test_transition_batch_from_the_sampler(dataset: OfflineDataset):
+    sampler = TransitionSampler(dataset, ("state", "bev"))
+    assert sampler.batch_type is TransitionBatch
+    items = [sampler[i] for i in range(6)]
+    raw = default_collate(items)
+    batch = TransitionBatch.collate(items)
+    assert list(batch.obs) == ["state", "bev"] and torch.equal(batch.next_obs["bev"], raw["next_obs/bev"])
+    assert batch.actions.shape == (6, 2)
+    for name in ("rewards", "costs", "dones", "timeouts"):
+        value = getattr(batch, name)
+        assert value.shape == (6,) and value.dtype == torch.float32, name
+        assert torch.equal(value, raw[name].float()), name
+
+
+def test_to_moves_every_field(dataset: OfflineDataset):
+    sequence = SequenceBatch.collate([SequenceSampler(dataset, 3)[1]])
+    transition = TransitionBatch.collate([TransitionSampler(dataset)[2]])
+    for batch in (sequence, transition):
+        moved = batch.to("meta")
+        _assert_on(moved, "meta")
+        _assert_on(batch, "cpu")  # the original is left where it was
+        assert type(moved) is type(batch)
+    # An optional field a hand-made batch lacks stays None.
+    bare = SequenceBatch(**{**_fields(sequence), "episode_return": None, "episode_cost": None})
+    assert bare.to("meta").episode_return is None
+
+
+def test_a_loader_batch_is_what_the_trainer_builds(dataset: OfflineDataset):
+    sampler = SequenceSampler(dataset, 4)
+    raw = next(iter(DataLoader(sampler, batch_size=5)))
+    batch = sampler.batch_type.from_sampler(raw)
+    same = SequenceBatch.collate([sampler[i] for i in range(5)])
+    for name, value in _fields(batch).items():
+        other = getattr(same, name)
+        if isinstance(value, dict):
+            assert all(torch.equal(value[m], other[m]) for m in value), name
+        else:
+            assert torch.equal(value, other), name
