@@ -9,6 +9,7 @@ import torch
 
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
+from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.spec import DataSpec
 
 STATE_DIM = 19  # any width works; this is about the size of the ego/navigation vector
@@ -32,9 +33,7 @@ def build(name: str, preset: str, device: str, **overrides):
     return entry.cls(config, spec, device), config, spec
 
 
-def sequence_batch(
-    spec: DataSpec, size: int, horizon: int, device: str, seed: int = 0
-) -> dict[str, torch.Tensor]:
+def sequence_batch(spec: DataSpec, size: int, horizon: int, device: str, seed: int = 0) -> SequenceBatch:
     gen = torch.Generator().manual_seed(seed)
     batch: dict[str, torch.Tensor] = {}
     for m in spec.modalities:
@@ -53,7 +52,8 @@ def sequence_batch(
     mask = torch.ones(size, horizon, dtype=torch.bool)
     mask[: size // 4, : horizon // 2] = False  # some left padding, like episode starts
     batch["mask"] = mask
-    return {k: v.to(device) for k, v in batch.items()}
+    batch["dones"] = batch["timeouts"] = torch.zeros(size, horizon)
+    return SequenceBatch.from_sampler(batch).to(device)
 
 
 def random_obs(spec: DataSpec, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:

@@ -18,12 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import default_collate
 
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.algos.trainer import build_sampler, timesteps_per_update
-from fusiondrive.data.batch import flatten_batch
 from fusiondrive.spec import DataSpec
 
 ALGORITHMS = ("fusion", "bc-safe", "bcq-lag", "bear-lag", "cpq", "icil", "bnn", "gsa", "cdt")
@@ -53,8 +51,8 @@ def measure(name: str, dataset, preset: str, updates: int, warmup: int, seed: in
     algo = entry.cls(config, spec, "cpu")
     start = time.perf_counter()
     batches = [
-        flatten_batch(
-            default_collate([sampler[int(i)] for i in rng.integers(0, len(sampler), config.batch_size)])
+        sampler.batch_type.collate(
+            [sampler[int(i)] for i in rng.integers(0, len(sampler), config.batch_size)]
         )
         for _ in range(warmup + updates)
     ]
