@@ -368,6 +368,14 @@ def test_bev_dynamics_target_is_the_stop_gradient_feature_of_the_next_frame():
     expected = algo.model.encoder.encoders["bev"](frames).view(2, 4, -1)
     torch.testing.assert_close(targets["bev"][real], expected[real], rtol=1e-4, atol=1e-5)
     assert not targets["bev"].requires_grad
+    # A left-padded sampler window takes the fast path: only the last step's next frame (B images,
+    # not B x H) is encoded for the targets.
+    encoder = algo.model.encoder.encoders["bev"]
+    encoded: list[int] = []
+    hook = encoder.register_forward_hook(lambda module, args, output: encoded.append(args[0].shape[0]))
+    algo.model.dynamics_targets(batch, out)
+    hook.remove()
+    assert encoded == [2]
     # A batch that is not a contiguous window takes the full path and is still right.
     batch.next_obs["bev"][0, 1] = 0
     targets = algo.model.dynamics_targets(batch, algo.model(batch))

@@ -265,7 +265,7 @@ class FusionModel(nn.Module):
         obs, next_obs = batch.obs[m], batch.next_obs[m]
         grid = (slice(None), slice(None), slice(None, None, 7), slice(None, None, 7))
         same = (next_obs[:, :-1][grid] == obs[:, 1:][grid]).flatten(2).all(-1)
-        if not bool((same | ~mask[:, 1:]).all()):
+        if not bool((same | ~mask[:, :-1]).all()):  # a padded step t has no next-frame target
             # Not a contiguous window (hand-made batch): encode every next frame.
             flat = self.normalizer.forward_some({m: next_obs.flatten(0, 1)})[m]
             return self.encoder.encoders[m](flat).view(*mask.shape, -1)
