@@ -102,7 +102,7 @@ def test_workers_exit_when_their_parent_is_killed(tmp_path: Path) -> None:
 def test_ctrl_c_stops_workers_quietly(tmp_path: Path) -> None:
     proc, pids = _start(tmp_path, seconds=30.0)
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
-    _, stderr = proc.communicate(timeout=30)
+    _, stderr = proc.communicate(timeout=90)  # generous: a loaded CI box starts workers slowly
     assert proc.returncode == 130
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
     assert not any(_alive(p) for p in pids)

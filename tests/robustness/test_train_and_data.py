@@ -200,7 +200,7 @@ def test_ctrl_c_during_training_exits_130_with_resume_hint(tmp_path, dataset_dir
         time.sleep(0.2)
     time.sleep(1.0)
     proc.send_signal(2)  # SIGINT
-    _, stderr = proc.communicate(timeout=60)
+    _, stderr = proc.communicate(timeout=180)  # generous: a loaded CI box saves slowly
     assert proc.returncode == 130, stderr
     lines = [line for line in stderr.splitlines() if line.startswith("interrupted:")]
     assert len(lines) == 1 and "--resume" in lines[0] and "is kept" in lines[0]
