@@ -1934,7 +1934,7 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
 
 def demo_verdict(paths: DemoPaths) -> str:
     """One line: FUSION's success and cost against Safe-BC's in both settings, and what to do
-    if FUSION trails (the demo's budget is small; the cpu preset is the one of docs/results.md)."""
+    if FUSION trails (the demo's budget is small; the cpu preset is the one of docs/results_fusion_cpu.md)."""
     from fusiondrive.eval.evaluate import load_evaluation
 
     def overall(name: str, setting: str) -> dict[str, Any]:
@@ -1953,7 +1953,7 @@ def demo_verdict(paths: DemoPaths) -> str:
     if trails:
         line += (
             f" -- FUSION trails {DEMO_BASELINE} on the demo's 180 episodes; it leads only with "
-            "720 (collect --episodes 720, train --preset cpu: docs/results.md, docs/fusion.md)"
+            "720 (collect --episodes 720, train --preset cpu: docs/results_fusion_cpu.md, docs/fusion.md)"
         )
     return line
 
