@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -39,3 +40,14 @@ def slow_marker_task(state: dict, task: tuple[str, float]) -> int:
 
 def none_init() -> None:
     return None
+
+
+def default_sigint() -> None:
+    """``preexec_fn`` for the Ctrl-C tests' children: SIGINT at its default disposition.
+
+    A process started in the background by a non-interactive shell (``cmd &``, as a CI script
+    or ``nohup`` may do) inherits SIGINT *ignored*, and Python then installs no
+    KeyboardInterrupt handler, so a child started from there would ignore the test's Ctrl-C.
+    The tests check how fusiondrive handles Ctrl-C, so they give the child a terminal's default.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

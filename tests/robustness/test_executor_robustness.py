@@ -70,6 +70,7 @@ def _start(tmp_path: Path, seconds: float) -> tuple[subprocess.Popen, list[int]]
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
+        preexec_fn=helpers.default_sigint,
     )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and len(list(tmp_path.glob("started-*"))) < 2:
@@ -102,7 +103,7 @@ def test_workers_exit_when_their_parent_is_killed(tmp_path: Path) -> None:
 def test_ctrl_c_stops_workers_quietly(tmp_path: Path) -> None:
     proc, pids = _start(tmp_path, seconds=30.0)
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
-    _, stderr = proc.communicate(timeout=90)  # generous: a loaded CI box starts workers slowly
+    _, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 130
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
     assert not any(_alive(p) for p in pids)

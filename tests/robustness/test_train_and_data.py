@@ -20,6 +20,7 @@ from fusiondrive import locks
 from fusiondrive.cli import main
 from fusiondrive.data import schema
 from fusiondrive.errors import UserError
+from tests.robustness import helpers
 from tests.robustness.conftest import set_args
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -192,7 +193,12 @@ def test_ctrl_c_during_training_exits_130_with_resume_hint(tmp_path, dataset_dir
     exe = Path(sys.executable).parent / "fusiondrive"
     env = {**os.environ, "SDL_AUDIODRIVER": "dummy", "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
-        [str(exe), *args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env
+        [str(exe), *args],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        env=env,
+        preexec_fn=helpers.default_sigint,
     )
     last = out / "checkpoints" / "last.pt"
     deadline = time.monotonic() + 120
@@ -200,7 +206,7 @@ def test_ctrl_c_during_training_exits_130_with_resume_hint(tmp_path, dataset_dir
         time.sleep(0.2)
     time.sleep(1.0)
     proc.send_signal(2)  # SIGINT
-    _, stderr = proc.communicate(timeout=180)  # generous: a loaded CI box saves slowly
+    _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
     lines = [line for line in stderr.splitlines() if line.startswith("interrupted:")]
     assert len(lines) == 1 and "--resume" in lines[0] and "is kept" in lines[0]
