@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,10 +18,12 @@ from fusiondrive.pipeline import (
     BUILTIN_SPECS,
     TEST_SEED_START,
     VALIDATION_SEED_START,
+    _run_evaluate,
     load_spec,
     make_plan,
     parse_spec,
 )
+from fusiondrive.spec import CALIBRATION_FILE
 from tests.eval.test_evaluate import run as run_fake_evaluation
 
 BASE = {
@@ -59,7 +62,7 @@ def spec_with(**changes):
         ({"evaluate__start_seed": 5}, "overlaps the data seeds"),
         (
             {"curves": {"checkpoints": 2, "episodes": 10, "start_seed": TEST_SEED_START + 1}},
-            "validation seeds 1000001..1000010 overlap the test seeds 1000000..1000001",
+            "curves seeds 1000001..1000010 overlap the test seeds 1000000..1000001",
         ),
         ({"train__methods": {"bc-safe": {"overrides": {"no_such_field": 1}}}}, "training config of bc-safe"),
         ({"bogus": 1}, "unknown key(s) ['bogus']"),
@@ -85,7 +88,7 @@ def spec_with(**changes):
                 "evaluate__start_seed": VALIDATION_SEED_START,
                 "calibrate": {"methods": ["fusion"], "start_seed": VALIDATION_SEED_START + 1},
             },
-            "calibration seeds 2000001..2000020 overlap the test seeds 2000000..2000001",
+            "calibrate seeds 2000001..2000020 overlap the test seeds 2000000..2000001",
         ),
         ({"train__methods": {"bc-safe": {"preset": "cpu"}}}, "unknown train.methods.bc-safe.preset 'cpu'"),
     ],
@@ -176,6 +179,28 @@ def test_calibrated_methods_are_evaluated_after_their_calibration_job(tmp_path):
     assert jobs["evaluate.dt-seed0.policy-mismatch"].deps == ("train.dt-seed0",)
     assert jobs["evaluate.bc-safe-seed0.policy-mismatch"].deps == ("train.bc-safe-seed0",)
     assert not any(j.startswith("calibrate.dt") or j.startswith("calibrate.bc-safe") for j in jobs)
+
+
+def test_an_uncalibrated_budget_method_refuses_a_leftover_calibration(tmp_path):
+    # Calibrated once, then taken out of calibrate.methods: its evaluations depend on the train
+    # job again, and a calibration.json left in the run must not silently set their C0.
+    calibrated = {
+        j.id: j
+        for j in make_plan(
+            parse_spec(spec_with(methods=["fusion", "bc-safe"], calibrate={"methods": "all"})), tmp_path
+        )
+    }
+    plain = {j.id: j for j in make_plan(parse_spec(spec_with(methods=["fusion", "bc-safe"])), tmp_path)}
+    assert "uncalibrated" not in calibrated["evaluate.fusion-seed0.policy-mismatch"].params
+    assert "uncalibrated" not in plain["evaluate.bc-safe-seed0.policy-mismatch"].params  # no C0 at all
+    job = plain["evaluate.fusion-seed0.policy-mismatch"]
+    assert job.params["uncalibrated"] is True and job.deps == ("train.fusion-seed0",)
+    run = Path(job.params["target"])
+    run.mkdir(parents=True)
+    (run / CALIBRATION_FILE).write_text('{"cost_budget": 0.5}')
+    with pytest.raises(UserError, match="left from an earlier calibration of fusion"):
+        _run_evaluate(job, {"threads": 1}, resume=False)
+    assert (run / CALIBRATION_FILE).is_file()  # refused, nothing deleted
 
 
 def test_a_method_may_train_at_its_own_preset(tmp_path):

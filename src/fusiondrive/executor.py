@@ -327,12 +327,20 @@ def ray_cluster_gpus(address: str | None) -> float:
     """The GPUs the Ray cluster at ``address`` (None: a local one) offers; connects if needed
     (the connection stays for the tasks that follow)."""
     ray = _import_ray()
-    if not ray.is_initialized():
-        try:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
-        except ConnectionError as err:
-            raise UserError(f"cannot reach the Ray cluster at {address!r}: {err}") from err
+    _connect_ray(ray, address)
     return float(ray.cluster_resources().get("GPU", 0.0))
+
+
+def _connect_ray(ray: Any, address: str | None) -> bool:
+    """Connects to the cluster at ``address`` (None: starts a local one) unless already
+    connected; True when this call made the connection."""
+    if ray.is_initialized():
+        return False
+    try:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    except ConnectionError as err:
+        raise UserError(f"cannot reach the Ray cluster at {address!r}: {err}") from err
+    return True
 
 
 def _run_ray(
@@ -345,13 +353,7 @@ def _run_ray(
 ) -> Iterator[tuple[int, Any]]:
     if not tasks:
         return
-    started_here = False
-    if not ray.is_initialized():
-        try:
-            ray.init(address=config.address, include_dashboard=False, log_to_driver=False)
-        except ConnectionError as err:
-            raise UserError(f"cannot reach the Ray cluster at {config.address!r}: {err}") from err
-        started_here = True
+    started_here = _connect_ray(ray, config.address)
 
     @ray.remote(num_cpus=config.cpus_per_worker, num_gpus=config.gpus_per_worker, max_restarts=0)
     class _Actor:

@@ -151,6 +151,11 @@ def _fail(source: str, message: str) -> UserError:
     return UserError(f"study spec {source}: {message}")
 
 
+def _is_real(value: Any) -> bool:
+    """A finite number as a spec may write it (YAML booleans are not numbers)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _count(source: str, what: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise _fail(source, f"{what} must be an integer >= {minimum}, got {value!r}")
@@ -309,10 +314,7 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
     if (
         not isinstance(calibrate_budgets, list)
         or len(calibrate_budgets) < 2
-        or any(
-            isinstance(b, bool) or not isinstance(b, (int, float)) or not math.isfinite(b) or b < 0
-            for b in calibrate_budgets
-        )
+        or any(not _is_real(b) or b < 0 for b in calibrate_budgets)
     ):
         raise _fail(
             source, f"calibrate.budgets must list at least two budgets >= 0, got {calibrate_budgets!r}"
@@ -326,13 +328,6 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
             source,
             f"calibrate.start_seed {calibrate_start} is below the validation range "
             f"(>= {VALIDATION_SEED_START}); no test scenario may choose C0",
-        )
-    calibration_end = calibrate_start + calibrate_episodes
-    if calibrate_methods and calibrate_start < start_seed + episodes and start_seed < calibration_end:
-        raise _fail(
-            source,
-            f"calibration seeds {calibrate_start}..{calibration_end - 1} overlap the test seeds "
-            f"{start_seed}..{start_seed + episodes - 1}; move evaluate.start_seed or calibrate.start_seed",
         )
     # ---- shifts
     shift = _mapping(
@@ -350,12 +345,7 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
             source, f"shift.drop_level {drop_level!r} is not a driver level ({', '.join(DRIVER_LEVELS)})"
         )
     factor = shift.get("stress_density_factor", 2.0)
-    if (
-        isinstance(factor, bool)
-        or not isinstance(factor, (int, float))
-        or not math.isfinite(factor)
-        or factor <= 0
-    ):
+    if not _is_real(factor) or factor <= 0:
         raise _fail(source, f"shift.stress_density_factor must be a positive number, got {factor!r}")
     shift_episodes = shift.get("episodes")
     if shift_episodes is not None:
@@ -365,7 +355,15 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
             source, "road-shift and style-shift collect their own datasets: give dataset.preset, not a path"
         )
     workers = _count(source, "workers", data.get("workers", 2))
-    _check_seed_ranges(source, start_seed, episodes, curve_start, curve_episodes if curve_methods else 0)
+    _check_seed_ranges(
+        source,
+        start_seed,
+        episodes,
+        {
+            "curves": (curve_start, curve_episodes if curve_methods else 0),
+            "calibrate": (calibrate_start, calibrate_episodes if calibrate_methods else 0),
+        },
+    )
     return StudySpec(
         name=name,
         description=str(data.get("description", "")),
@@ -397,7 +395,11 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
     )
 
 
-def _check_seed_ranges(source: str, start: int, episodes: int, vstart: int, vepisodes: int) -> None:
+def _check_seed_ranges(
+    source: str, start: int, episodes: int, validation: dict[str, tuple[int, int]]
+) -> None:
+    """Test seeds sit above the data seeds, and no validation range (``{section: (start,
+    episodes)}``, 0 episodes = unused) overlaps them."""
     test = range(start, start + episodes)
     if start < TEST_SEED_START:
         raise _fail(
@@ -405,16 +407,21 @@ def _check_seed_ranges(source: str, start: int, episodes: int, vstart: int, vepi
             f"evaluate.start_seed {start} overlaps the data seeds (< {TEST_SEED_START}); test seeds start at "
             f"{TEST_SEED_START}",
         )
-    if vepisodes:
-        validation = range(vstart, vstart + vepisodes)
+    for section, (vstart, vepisodes) in validation.items():
+        if not vepisodes:
+            continue
+        seeds = range(vstart, vstart + vepisodes)
         if vstart < TEST_SEED_START:
-            raise _fail(source, f"curves.start_seed {vstart} overlaps the data seeds (< {TEST_SEED_START})")
-        if validation.start < test.stop and test.start < validation.stop:
+            raise _fail(
+                source, f"{section}.start_seed {vstart} overlaps the data seeds (< {TEST_SEED_START})"
+            )
+        if seeds.start < test.stop and test.start < seeds.stop:
             raise _fail(
                 source,
-                f"validation seeds {vstart}..{validation.stop - 1} overlap the test seeds "
+                f"{section} seeds {vstart}..{seeds.stop - 1} overlap the test seeds "
                 f"{start}..{test.stop - 1}; "
-                f"validation seeds start at {VALIDATION_SEED_START}",
+                f"move evaluate.start_seed or {section}.start_seed (validation seeds start at "
+                f"{VALIDATION_SEED_START})",
             )
 
 
@@ -687,6 +694,9 @@ def make_plan(spec: StudySpec, out: Path) -> list[Job]:
                     "data": None,
                     "out": str(out / "evals" / f"{method}-seed{seed}" / f"{setting}.json"),
                 }
+                if spec.budgets[method].budget_conditioned and method not in spec.calibrate_methods:
+                    # Only here, so the inputs (and hashes) of every other evaluation stay as they were.
+                    params["uncalibrated"] = True
                 jobs.append(
                     Job(
                         f"evaluate.{method}-seed{seed}.{setting}",
@@ -1143,6 +1153,14 @@ def _run_evaluate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, A
     from fusiondrive.eval.evaluate import evaluate
 
     p = job.params
+    leftover = Path(p["target"]) / CALIBRATION_FILE
+    if p.get("uncalibrated") and leftover.is_file():
+        # load_policy would silently take its C0 although the spec no longer calibrates this method.
+        raise UserError(
+            f"{leftover} is left from an earlier calibration of {p['method']}, which the spec no longer "
+            f"calibrates; delete it (and {leftover.parent / CALIBRATION_DIR}) or add {p['method']} to "
+            "calibrate.methods"
+        )
     evaluate(
         p["target"],
         p["evaluate_setting"],
