@@ -1082,16 +1082,18 @@ def _run_train(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]
                 data_dir,
                 run,
                 preset=p["preset"],
-                steps=step,
+                steps=p["steps"],
                 seed=p["seed"],
                 device=worker.get("device", "cpu"),
                 resume=has_run,
                 overrides=None if has_run else dict(p["overrides"]),
                 progress=False,
                 threads=worker["threads"],
+                stop_at=step,
             )
-            # Each segment ends on the weights an uninterrupted run has at that step (resume-exact).
-            _copy_atomic(ckpt / FINAL_CHECKPOINT, snapshot)
+            # Each segment stops inside the one run (its lr schedule spans all of it) on the
+            # weights an uninterrupted run has at that step (resume-exact).
+            _copy_atomic(ckpt / LAST_CHECKPOINT, snapshot)
         snapshots[str(step)] = weights_fingerprint(snapshot)
     return {
         "run_dir": str(run),

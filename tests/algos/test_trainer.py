@@ -101,6 +101,36 @@ def test_resume_reaches_the_same_final_weights_bit_exactly(data_dir, tmp_path):
     assert steps == sorted(set(steps))  # no duplicated log rows after the resume
 
 
+def test_stop_at_segments_keep_the_runs_lr_schedule(data_dir, tmp_path):
+    # The study trains its checkpoint curves in segments; with a cosine decay over the run, each
+    # segment must stop inside the one schedule, not end a shorter run of its own.
+    cosine = {**SMALL, "lr_decay": "cosine", "warmup_steps": 1}
+
+    def fresh(out, steps, **kwargs):
+        return train(
+            "fusion", data_dir, out, steps=steps, device="cpu", overrides=cosine, progress=False, **kwargs
+        )
+
+    def resume(out, steps, **kwargs):
+        return train(
+            "fusion", data_dir, out, steps=steps, device="cpu", resume=True, progress=False, **kwargs
+        )
+
+    straight = fresh(tmp_path / "straight", 10, checkpoint_every=100)
+    segmented = fresh(tmp_path / "segmented", 10, stop_at=4)
+    assert not (segmented / "checkpoints" / "final.pt").exists()  # not finished: only last.pt
+    assert torch.load(segmented / "checkpoints" / "last.pt", weights_only=False)["step"] == 4
+    resume(segmented, 10, stop_at=10)
+    assert_same_state(weights(straight), weights(segmented))
+    # Ending a 4-step run and raising --steps instead restarts the cosine: other weights.
+    raised = fresh(tmp_path / "raised", 4)
+    resume(raised, 10)
+    with pytest.raises(AssertionError):
+        assert_same_state(weights(straight), weights(raised))
+    with pytest.raises(UserError, match="cannot stop at update 12"):
+        resume(segmented, 10, stop_at=12)
+
+
 def test_resume_from_a_mid_run_checkpoint(data_dir, tmp_path):
     straight = run(data_dir, tmp_path / "straight", steps=9)
     crashed = run(data_dir, tmp_path / "crashed", steps=9, checkpoint_every=4)

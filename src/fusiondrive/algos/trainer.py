@@ -284,12 +284,16 @@ def _train(
     val_every: int = 1000,
     progress: bool = True,
     threads: int | None = None,
+    stop_at: int | None = None,
 ) -> Path:
     """Train algorithm ``name`` on the dataset at ``data_dir`` into run directory ``out_dir``.
 
     ``data_dir`` may also be an opened dataset. Returns the run directory. With ``resume`` the
     run continues from ``checkpoints/last.pt`` with the config recorded in ``run.json``
     (``steps`` may raise the total) and ends on the same weights as an uninterrupted run.
+    ``stop_at`` ends this call after that many updates with ``last.pt`` written, leaving
+    ``config.steps`` (and so any lr schedule over the run) as it is; ``final.pt`` is written
+    only when the run reaches ``config.steps``.
     """
     out_dir = Path(out_dir)
     if threads is not None:
@@ -356,6 +360,9 @@ def _train(
         start = int(payload["step"])
         if start > config.steps:
             raise UserError(f"the run is already at step {start} > --steps {config.steps}; raise --steps")
+    end = config.steps if stop_at is None else stop_at
+    if not start <= end <= config.steps:
+        raise UserError(f"cannot stop at update {end}: the run is at {start} and ends at {config.steps}")
 
     out_dir.mkdir(parents=True, exist_ok=True)
     runs.write_json_atomic(out_dir / RUN_FILE, record)
@@ -386,9 +393,7 @@ def _train(
     if episode_weights is not None:
         # Each item is one step (window end) of the selected episodes, in train_set.episodes order.
         item_weights = np.repeat(episode_weights, dataset.episode_lengths[train_set.episodes])
-    batch_sampler = StepBatchSampler(
-        len(train_set), config.batch_size, seed, start, config.steps, item_weights
-    )
+    batch_sampler = StepBatchSampler(len(train_set), config.batch_size, seed, start, end, item_weights)
     loader = DataLoader(
         train_set,
         batch_sampler=batch_sampler,
@@ -416,12 +421,12 @@ def _train(
                     sums[key] = sums.get(key, 0.0) + float(value)
                 count += 1
                 done = step + 1
-                if done % log_every == 0 or done == config.steps:
+                if done % log_every == 0 or done == end:
                     elapsed = time.perf_counter() - window_start
                     row = {k: v / count for k, v in sums.items()}
                     row["updates_per_s"] = count / elapsed
                     row["timesteps_per_s"] = count * per_update / elapsed
-                    if val_set is not None and (done % val_every == 0 or done == config.steps):
+                    if val_set is not None and (done % val_every == 0 or done == end):
                         row.update(_validate(algo, val_set, config.batch_size, seed, torch_device))
                     log.write(json.dumps({"step": done, **row}) + "\n")
                     log.flush()
@@ -429,11 +434,12 @@ def _train(
                         writer.add_scalar(key, value, done)
                     bar.set_postfix({k: f"{v:.3g}" for k, v in list(row.items())[:3]})
                     sums, count, window_start = {}, 0, time.perf_counter()
-                if done % checkpoint_every == 0 and done != config.steps:
+                if done % checkpoint_every == 0 and done != end:
                     checkpoint(done, last_path)
                 bar.update(1)
-        checkpoint(config.steps, last_path)
-        checkpoint(config.steps, ckpt_dir / FINAL_CHECKPOINT)
+        checkpoint(end, last_path)
+        if end == config.steps:
+            checkpoint(end, ckpt_dir / FINAL_CHECKPOINT)
     finally:
         bar.close()
         writer.close()
