@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from fusiondrive.algos.bear_lag import mmd_laplacian
+from fusiondrive.algos.bear_lag import BEARLagConfig, mmd_squared_laplacian
 from fusiondrive.algos.safe_q import PIDLagrangian, per_step_cost_threshold
 from fusiondrive.errors import UserError
 from fusiondrive.models.nets import VAE, GaussianActor, ObsEncoder, QEnsemble, soft_update
@@ -77,7 +77,21 @@ def test_mmd_is_small_for_same_distribution_and_large_for_different():
     x = torch.rand(4, 32, 2) * 0.2
     same = torch.rand(4, 32, 2) * 0.2
     different = torch.rand(4, 32, 2) * 0.2 + 0.7
-    assert (mmd_laplacian(x, same, 0.4) < 0.5 * mmd_laplacian(x, different, 0.4)).all()
+    assert (mmd_squared_laplacian(x, same, 0.4) < 0.25 * mmd_squared_laplacian(x, different, 0.4)).all()
+
+
+def test_bears_support_constraint_can_be_met_with_five_samples():
+    # BEAR-Lag compares 5 actor with 5 VAE samples per state against eps = 0.05 (sigma 0.4).
+    # Drawn from one distribution, the unbiased MMD^2 averages under eps^2; the biased estimate's
+    # root stays far above eps, so with it the dual alpha could only grow.
+    torch.manual_seed(0)
+    eps = BEARLagConfig().mmd_epsilon
+    for std in (0.05, 0.2, 0.5):
+        x, y = (torch.randn(2, 4096, 5, 2) * std).tanh()
+        assert mmd_squared_laplacian(x, y, 0.4).mean() < eps**2
+        assert mmd_squared_laplacian(x, y, 0.4, unbiased=False).sqrt().mean() > 4 * eps
+        shifted = (y + 0.8).clamp(-1, 1)  # a policy off the data's support
+        assert mmd_squared_laplacian(x, shifted, 0.4).mean() > (4 * eps) ** 2
 
 
 def test_q_ensemble_shape_and_soft_update():

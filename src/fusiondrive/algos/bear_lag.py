@@ -8,10 +8,11 @@ Per update, on a batch of transitions ``(s, a, r, c, s', d)``:
    clipped double-Q mix of the target reward critics and the pessimistic (max) target cost
    critic, keep the one maximizing ``Q_r - lambda Q_c``; ``y = r + gamma (1 - d) Q'`` for the
    reward and ``y_c = c + gamma (1 - d) Q_c'`` for the cost.
-3. Actor: ``L = -min_i Q_r,i(s, a_pi) + lambda Q_c(s, a_pi) + alpha (MMD(pi, beta) - eps)``
-   with ``a_pi`` a reparameterized tanh-Gaussian sample and MMD a Laplacian-kernel distance
-   between ``k`` actor samples and ``k`` VAE samples at the same state (the support constraint).
-4. Dual ``alpha``: gradient ascent on ``alpha (MMD - eps)`` (``log alpha`` clipped).
+3. Actor: ``L = -min_i Q_r,i(s, a_pi) + lambda Q_c(s, a_pi) + alpha (MMD^2(pi, beta) - eps^2)``
+   with ``a_pi`` a reparameterized tanh-Gaussian sample and MMD^2 the unbiased Laplacian-kernel
+   estimate between ``k`` actor samples and ``k`` VAE samples at the same state (the support
+   constraint; ``mmd_estimator: biased`` restores the per-state ``MMD - eps`` of BEAR's code).
+4. Dual ``alpha``: gradient ascent on ``alpha`` times the same violation (``log alpha`` clipped).
 5. ``lambda <- PID(mean Q_c(s, a_pi) - threshold)``.
 
 Acting (deterministic): ``tanh(mean)``.
@@ -30,9 +31,12 @@ from torch import nn
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_q import SafeQAlgorithm, SafeQConfig
 from fusiondrive.data.batch import TransitionBatch
+from fusiondrive.errors import UserError
 from fusiondrive.models.nets import GaussianActor
 from fusiondrive.models.optim import minimize
 from fusiondrive.spec import DataSpec
+
+MMD_ESTIMATORS = ("unbiased", "biased")
 
 
 @dataclass
@@ -41,21 +45,43 @@ class BEARLagConfig(SafeQConfig):
     num_mmd_samples: int = 5  # actor and VAE samples per state in the MMD
     mmd_sigma: float = 0.4  # Laplacian kernel width, in action units ([-1, 1] box)
     mmd_epsilon: float = 0.05  # the support constraint MMD <= eps
+    # "unbiased": within-set kernel means leave out i == j and the constraint is E[MMD^2] <= eps^2;
+    # "biased": the plain means and MMD <= eps per state, a floor of 0.2-0.5 with 5 samples, above
+    # eps, so alpha only ever grew (mmd_squared_laplacian, docs/baselines.md).
+    mmd_estimator: str = "unbiased"
+
+    def __post_init__(self) -> None:
+        if self.mmd_estimator not in MMD_ESTIMATORS:
+            raise UserError(
+                f"bad BEARLagConfig: mmd_estimator must be one of {', '.join(MMD_ESTIMATORS)}, "
+                f"got {self.mmd_estimator!r}"
+            )
+
     init_log_alpha: float = 0.0
     log_alpha_range: tuple[float, float] = (-5.0, 10.0)
     alpha_lr: float = 1e-3
     double_q_mix: float = 0.75
 
 
-def mmd_laplacian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor:
-    """MMD between sample sets ``x [B, n, A]`` and ``y [B, m, A]`` per state ``[B]``,
-    kernel ``exp(-|x - y|_1 / (2 sigma))``."""
+def mmd_squared_laplacian(
+    x: torch.Tensor, y: torch.Tensor, sigma: float, unbiased: bool = True
+) -> torch.Tensor:
+    """Squared MMD between sample sets ``x [B, n, A]`` and ``y [B, m, A]`` per state ``[B]``,
+    kernel ``exp(-|x - y|_1 / (2 sigma))``.
 
-    def mean_kernel(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        return torch.exp(-(a.unsqueeze(2) - b.unsqueeze(1)).abs().sum(-1) / (2.0 * sigma)).mean((1, 2))
+    ``unbiased`` leaves each sample's kernel with itself out of the within-set means, so the
+    estimate averages to the true MMD^2 (and can be negative for one state). With the plain
+    means (``unbiased=False``) and 5 samples per set, two sets drawn from one distribution score
+    an MMD of 0.2-0.5 at sigma 0.4, far above the constraint's eps of 0.05."""
 
-    squared = mean_kernel(x, x) + mean_kernel(y, y) - 2.0 * mean_kernel(x, y)
-    return torch.sqrt(squared.clamp(min=0.0) + 1e-6)
+    def mean_kernel(a: torch.Tensor, b: torch.Tensor, same: bool) -> torch.Tensor:
+        kernel = torch.exp(-(a.unsqueeze(2) - b.unsqueeze(1)).abs().sum(-1) / (2.0 * sigma))
+        n = a.shape[1]
+        if same and unbiased and n > 1:
+            return (kernel.sum((1, 2)) - n) / (n * (n - 1))  # the diagonal is exp(0) = 1
+        return kernel.mean((1, 2))
+
+    return mean_kernel(x, x, True) + mean_kernel(y, y, True) - 2.0 * mean_kernel(x, y, False)
 
 
 @register("bear-lag")
@@ -105,16 +131,24 @@ class BEARLag(SafeQAlgorithm):
         with torch.no_grad():
             behaviour = self.vae.decode(state_k).view(batch_size, k, -1)
         policy_samples, _ = self.actor(state_k).rsample()
-        mmd = mmd_laplacian(policy_samples.view(batch_size, k, -1), behaviour, c.mmd_sigma)
+        mmd2 = mmd_squared_laplacian(
+            policy_samples.view(batch_size, k, -1), behaviour, c.mmd_sigma, c.mmd_estimator == "unbiased"
+        )
+        if c.mmd_estimator == "unbiased":
+            # E[MMD^2] <= eps^2 over the batch: the per-state estimate is unbiased, its square
+            # root (clamped at 0) would not be, and would sit above eps even for pi = beta.
+            violation = mmd2 - c.mmd_epsilon**2
+        else:
+            violation = torch.sqrt(mmd2.clamp(min=0.0) + 1e-6) - c.mmd_epsilon  # as BEAR's code
         actions = policy_samples.view(batch_size, k, -1)[:, 0]
         q_r_pi = self.reward_critic(state, actions).min(0).values
         q_c_pi = self.cost_critic(state, actions)[0]
         alpha = self.log_alpha.exp().detach()
-        actor_loss = (-q_r_pi + lam * q_c_pi + alpha * (mmd - c.mmd_epsilon)).mean()
+        actor_loss = (-q_r_pi + lam * q_c_pi + alpha * violation).mean()
         minimize(self.optimizers["actor"], actor_loss)
 
-        # 4. dual ascent on alpha: grows while the MMD exceeds eps
-        alpha_loss = -(self.log_alpha.exp() * (mmd.detach() - c.mmd_epsilon)).mean()
+        # 4. dual ascent on alpha: grows while the support constraint is violated
+        alpha_loss = -(self.log_alpha.exp() * violation.detach()).mean()
         minimize(self.optimizers["alpha"], alpha_loss)
         with torch.no_grad():
             self.log_alpha.clamp_(*c.log_alpha_range)
@@ -130,7 +164,7 @@ class BEARLag(SafeQAlgorithm):
             "reward_critic_loss": reward_critic_loss.item(),
             "cost_critic_loss": cost_critic_loss.item(),
             "actor_loss": actor_loss.item(),
-            "mmd": mmd.mean().item(),
+            "mmd": math.sqrt(max(0.0, mmd2.mean().item())),
             "alpha": math.exp(self.log_alpha.item()),
             "q_reward": q_r_pi.mean().item(),
             "q_cost": policy_cost,
