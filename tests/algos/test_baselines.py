@@ -166,3 +166,29 @@ def test_cdt_attention_maps_cover_the_window_causally():
     assert maps[0].shape == (3, c.n_heads, length, length)
     np.testing.assert_allclose(maps[0].sum(-1), 1.0, atol=1e-5)
     assert np.allclose(np.triu(maps[0], k=1), 0.0)  # no token attends to a later one
+
+
+def test_bear_acts_with_its_best_scored_actor_sample():
+    # BEAR's evaluation policy: of the actor's samples at fixed noise, the one with the highest
+    # Q_r - lambda Q_c; act_samples = 0 is tanh(mean).
+    torch.manual_seed(2)
+    data = imitation_data(seed=2)
+    algo = make_algorithm("bear-lag", data)
+    rng = np.random.default_rng(2)
+    for step in range(5):
+        algo.update(batch_for("bear-lag", algo, data, rng), step)
+    algo.lagrangian.value = 3.0  # make the cost term count in the score
+    obs = {m: torch.as_tensor(v) for m, v in _obs(data, np.arange(4)).items()}
+    with torch.no_grad():
+        features = algo.encoder(obs)
+        policy = algo.actor(features)
+        chosen = algo.act(obs)
+        candidates = torch.tanh(policy.mean.unsqueeze(1) + policy.std.unsqueeze(1) * algo.act_noise)
+        for row in range(4):
+            c = candidates[row]
+            f = features[row : row + 1].expand(len(c), -1)
+            score = algo.reward_critic(f, c).min(0).values - 3.0 * algo.cost_critic(f, c)[0]
+            assert torch.allclose(chosen[row], c[score.argmax()])
+        assert len({tuple(c.round(decimals=4).tolist()) for c in candidates[0]}) > 1
+        algo.act_noise = algo.act_noise[:0]
+        assert torch.equal(algo.act(obs), policy.mode())

@@ -81,11 +81,12 @@ def test_mmd_is_small_for_same_distribution_and_large_for_different():
 
 
 def test_bears_support_constraint_can_be_met_with_five_samples():
-    # BEAR-Lag compares 5 actor with 5 VAE samples per state against eps = 0.05 (sigma 0.4).
-    # Drawn from one distribution, the unbiased MMD^2 averages under eps^2; the biased estimate's
-    # root stays far above eps, so with it the dual alpha could only grow.
+    # BEAR-Lag compares 5 actor with 5 VAE samples per state (sigma 0.4). Drawn from one
+    # distribution, the unbiased MMD^2 averages under BEAR's eps = 0.05 squared; the biased
+    # estimate's root stays far above it, so with it the dual alpha could only grow.
     torch.manual_seed(0)
-    eps = BEARLagConfig().mmd_epsilon
+    eps = 0.05
+    assert BEARLagConfig().mmd_estimator == "unbiased"
     for std in (0.05, 0.2, 0.5):
         x, y = (torch.randn(2, 4096, 5, 2) * std).tanh()
         assert mmd_squared_laplacian(x, y, 0.4).mean() < eps**2

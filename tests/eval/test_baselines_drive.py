@@ -7,6 +7,11 @@ cautious/normal IDM episodes on the straight road (state + lidar, horizon 150) a
 policy there in MetaDrive on two held-out scenario seeds. Leaving the road, in either episode,
 fails the method by name.
 
+BEAR-Lag's quick preset warm-starts its actor on the behaviour alone for 500 updates (BEAR's
+own warm start), so at 400 updates this test drives that actor; with its critics' terms
+switched on after 200 of the 400 updates it left the road at step 66 of one episode (tau 0.05
+critics fitted to 6 episodes; at the quick scale the same recipe keeps the road, NS 0.98).
+
 CPQ is the one method that leaves it (after 56 and 67 steps here): its actor has no imitation
 term and learns only from critics that treat every out-of-distribution action as unsafe; the
 paper reports CPQ at 0 success in both settings too, and the quick study's CPQ leaves the road

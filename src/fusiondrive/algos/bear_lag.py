@@ -12,10 +12,12 @@ Per update, on a batch of transitions ``(s, a, r, c, s', d)``:
    with ``a_pi`` a reparameterized tanh-Gaussian sample and MMD^2 the unbiased Laplacian-kernel
    estimate between ``k`` actor samples and ``k`` VAE samples at the same state (the support
    constraint; ``mmd_estimator: biased`` restores the per-state ``MMD - eps`` of BEAR's code).
+   For the first ``actor_warmup_steps`` updates only the MMD term (BEAR's warm start).
 4. Dual ``alpha``: gradient ascent on ``alpha`` times the same violation (``log alpha`` clipped).
 5. ``lambda <- PID(mean Q_c(s, a_pi) - threshold)``.
 
-Acting (deterministic): ``tanh(mean)``.
+Acting (deterministic): the best of ``act_samples`` actor samples at fixed noise by
+``min_i Q_r,i - lambda Q_c`` (BEAR's evaluation policy; ``act_samples: 0`` acts with ``tanh(mean)``).
 """
 
 from __future__ import annotations
@@ -44,13 +46,31 @@ class BEARLagConfig(SafeQConfig):
     num_backup_samples: int = 10  # actor samples scored at s' in the critic backup
     num_mmd_samples: int = 5  # actor and VAE samples per state in the MMD
     mmd_sigma: float = 0.4  # Laplacian kernel width, in action units ([-1, 1] box)
-    mmd_epsilon: float = 0.05  # the support constraint MMD <= eps
+    # The support constraint MMD <= eps. BEAR's 0.05 goes with its own kernel width; at sigma 0.4
+    # the unimodal actor got no closer than MMD 0.31-0.36 to the mixed-driver VAE samples even
+    # with alpha at 75 (training logs, quick dataset), so 0.05 only made alpha grow until the
+    # actor loss was pure behaviour matching, and the policy sped like BC on all data.
+    mmd_epsilon: float = 0.35
     # "unbiased": within-set kernel means leave out i == j and the constraint is E[MMD^2] <= eps^2;
     # "biased": the plain means and MMD <= eps per state, a floor of 0.2-0.5 with 5 samples, above
     # eps, so alpha only ever grew (mmd_squared_laplacian, docs/baselines.md).
     mmd_estimator: str = "unbiased"
+    # Acting as BEAR's code does: the best of this many actor samples (at fixed noise, so acting
+    # stays deterministic) by Q_r - lambda Q_c; 0: tanh(mean) of the actor.
+    act_samples: int = 10
+    # BEAR's warm start: for this many updates the actor only matches the behaviour (the MMD
+    # term), before the critics' -Q_r + lambda Q_c join; untrained critics otherwise pull it off
+    # the data's support before alpha has grown (with tau 0.05 on a few episodes it left a
+    # straight road within 400 updates).
+    actor_warmup_steps: int = 0
 
     def __post_init__(self) -> None:
+        if self.actor_warmup_steps < 0:
+            raise UserError(
+                f"bad BEARLagConfig: actor_warmup_steps must be >= 0, got {self.actor_warmup_steps}"
+            )
+        if self.act_samples < 0:
+            raise UserError(f"bad BEARLagConfig: act_samples must be >= 0, got {self.act_samples}")
         if self.mmd_estimator not in MMD_ESTIMATORS:
             raise UserError(
                 f"bad BEARLagConfig: mmd_estimator must be one of {', '.join(MMD_ESTIMATORS)}, "
@@ -95,6 +115,8 @@ class BEARLag(SafeQAlgorithm):
         self.log_alpha = torch.tensor(float(c.init_log_alpha), device=self.device, requires_grad=True)
         self.optimizers["alpha"] = torch.optim.Adam([self.log_alpha], lr=c.alpha_lr)
         self.lagrangian = self.pid_lagrangian()
+        generator = torch.Generator().manual_seed(0)
+        self.act_noise = torch.randn(c.act_samples, spec.action_dim, generator=generator).to(self.device)
 
     def make_actor(self, feature_dim: int, action_dim: int) -> nn.Module:
         return GaussianActor(feature_dim, action_dim, self.config.hidden)
@@ -144,7 +166,8 @@ class BEARLag(SafeQAlgorithm):
         q_r_pi = self.reward_critic(state, actions).min(0).values
         q_c_pi = self.cost_critic(state, actions)[0]
         alpha = self.log_alpha.exp().detach()
-        actor_loss = (-q_r_pi + lam * q_c_pi + alpha * violation).mean()
+        critic_terms = -q_r_pi + lam * q_c_pi if step >= c.actor_warmup_steps else torch.zeros_like(q_r_pi)
+        actor_loss = (critic_terms + alpha * violation).mean()
         minimize(self.optimizers["actor"], actor_loss)
 
         # 4. dual ascent on alpha: grows while the support constraint is violated
@@ -173,7 +196,21 @@ class BEARLag(SafeQAlgorithm):
         }
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.actor(self.encoder(obs)).mode()
+        features = self.encoder(obs)
+        policy = self.actor(features)
+        n = self.act_noise.shape[0]
+        if n == 0:
+            return policy.mode()
+        batch_size = features.shape[0]
+        candidates = torch.tanh(policy.mean.unsqueeze(1) + policy.std.unsqueeze(1) * self.act_noise)
+        candidates = candidates.reshape(batch_size * n, -1)
+        repeated = features.repeat_interleave(n, dim=0)
+        score = (
+            self.reward_critic(repeated, candidates).min(0).values
+            - self.lagrangian.value * self.cost_critic(repeated, candidates)[0]
+        )
+        best = score.view(batch_size, n).argmax(1)
+        return candidates.view(batch_size, n, -1)[torch.arange(batch_size, device=best.device), best]
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "log_alpha": self.log_alpha.detach().clone()}

@@ -1,8 +1,11 @@
 # bear-lag presets (docs/baselines.md). The per-step Q_c threshold follows from kappa, the
 # dataset's horizon and gamma (nets.per_step_cost_threshold).
 quick:
-  # A few CPU minutes on the quick dataset: state + lidar, small critics.
+  # A few CPU minutes on the quick dataset: state + lidar, small critics. tau = 0.05 as for
+  # bcq-lag: with 0.005 lambda was still ~1 at 3,000 updates; with 0.05 it reaches ~15.
   steps: 3000
+  tau: 0.05
+  actor_warmup_steps: 500
   batch_size: 256
   modalities: [state, lidar]
   hidden: [128, 128]
@@ -11,6 +14,7 @@ quick:
   vae_lr: 1.0e-3
 paper:
   steps: 100000
+  actor_warmup_steps: 20000  # BEAR's own warm start
   batch_size: 256
   modalities: [state, lidar, bev]
   hidden: [256, 256]
