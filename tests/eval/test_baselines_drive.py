@@ -10,7 +10,8 @@ fails the method by name.
 BEAR-Lag's quick preset warm-starts its actor on the behaviour alone for 500 updates (BEAR's
 own warm start), so at 400 updates this test drives that actor; with its critics' terms
 switched on after 200 of the 400 updates it left the road at step 66 of one episode (tau 0.05
-critics fitted to 6 episodes; at the quick scale the same recipe keeps the road, NS 0.98).
+critics fitted to 6 episodes; at the quick scale the same recipe drives at success 0.51-0.60
+and cost under kappa over 3 seeds, docs/baselines.md).
 
 CPQ is the one method that leaves it (after 56 and 67 steps here): its actor has no imitation
 term and learns only from critics that treat every out-of-distribution action as unsafe; the
