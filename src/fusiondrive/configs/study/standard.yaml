@@ -18,7 +18,9 @@ train:
     icil: {steps: 12000}
     cdt: {steps: 8000}
     dt: {steps: 8000}
-    fusion: {preset: cpu, steps: 8000}  # FUSION's CPU recipe (cosine decay), 2x its updates
+    # FUSION's CPU recipe at its own 4,000 updates: on 720 episodes its held-out action NLL is
+    # best at 3-5k updates and worse after (docs/fusion.md, "Training length").
+    fusion: {preset: cpu}
     fusion-short: {steps: 8000}
     fusion-no-cewm: {steps: 8000}
     fusion-no-cbl: {steps: 8000}
