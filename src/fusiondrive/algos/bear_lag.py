@@ -63,6 +63,10 @@ class BEARLagConfig(SafeQConfig):
     # the data's support before alpha has grown (with tau 0.05 on a few episodes it left a
     # straight road within 400 updates).
     actor_warmup_steps: int = 0
+    init_log_alpha: float = 0.0
+    log_alpha_range: tuple[float, float] = (-5.0, 10.0)
+    alpha_lr: float = 1e-3
+    double_q_mix: float = 0.75
 
     def __post_init__(self) -> None:
         if self.actor_warmup_steps < 0:
@@ -77,11 +81,6 @@ class BEARLagConfig(SafeQConfig):
                 f"got {self.mmd_estimator!r}"
             )
 
-    init_log_alpha: float = 0.0
-    log_alpha_range: tuple[float, float] = (-5.0, 10.0)
-    alpha_lr: float = 1e-3
-    double_q_mix: float = 0.75
-
 
 def mmd_squared_laplacian(
     x: torch.Tensor, y: torch.Tensor, sigma: float, unbiased: bool = True
@@ -92,7 +91,7 @@ def mmd_squared_laplacian(
     ``unbiased`` leaves each sample's kernel with itself out of the within-set means, so the
     estimate averages to the true MMD^2 (and can be negative for one state). With the plain
     means (``unbiased=False``) and 5 samples per set, two sets drawn from one distribution score
-    an MMD of 0.2-0.5 at sigma 0.4, far above the constraint's eps of 0.05."""
+    an MMD of 0.2-0.5 at sigma 0.4, far above BEAR's own eps of 0.05."""
 
     def mean_kernel(a: torch.Tensor, b: torch.Tensor, same: bool) -> torch.Tensor:
         kernel = torch.exp(-(a.unsqueeze(2) - b.unsqueeze(1)).abs().sum(-1) / (2.0 * sigma))
