@@ -20,7 +20,7 @@ from torch.utils.data import DataLoader
 
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
-from fusiondrive.algos.trainer import StepBatchSampler, build_sampler, open_dataset
+from fusiondrive.algos.trainer import StepBatchSampler, build_sampler, item_weights, open_dataset
 from fusiondrive.models.optim import clip_and_step, scheduled_lr, set_lr
 from fusiondrive.spec import DataSpec, manifest_cost_limit
 
@@ -64,15 +64,12 @@ def main() -> None:
     spec = DataSpec.from_dataset(dataset, tuple(config.modalities), cost_limit=kappa)
     episodes = np.asarray(entry.cls.select_episodes(dataset, config, np.arange(dataset.num_episodes)))
     train_set = build_sampler(dataset, entry.cls, config, episodes)
-    weights = entry.cls.sample_weights(dataset, config, train_set.episodes)
-    item_weights = (
-        None if weights is None else np.repeat(weights, dataset.episode_lengths[train_set.episodes])
-    )
+    weights = item_weights(dataset, entry.cls, config, train_set)
     total = args.warmup + args.updates
     loader = iter(
         DataLoader(
             train_set,
-            batch_sampler=StepBatchSampler(len(train_set), config.batch_size, 0, 0, total, item_weights),
+            batch_sampler=StepBatchSampler(len(train_set), config.batch_size, 0, 0, total, weights),
         )
     )
     algo = entry.cls(config, spec, "cpu")

@@ -120,6 +120,18 @@ def build_sampler(dataset: Any, algo_cls: type[Algorithm], config: AlgoConfig, e
     raise TypeError(f"{type(config).__name__} must subclass SequenceConfig or TransitionConfig")
 
 
+def item_weights(
+    dataset: Any, algo_cls: type[Algorithm], config: AlgoConfig, sampler: Any
+) -> np.ndarray | None:
+    """The sampling weight of each of ``sampler``'s items (None: uniform) from the algorithm's
+    per-episode ``sample_weights``: each item is one step (window end) of the sampler's
+    episodes, in ``sampler.episodes`` order."""
+    episode_weights = algo_cls.sample_weights(dataset, config, sampler.episodes)
+    if episode_weights is None:
+        return None
+    return np.repeat(episode_weights, dataset.episode_lengths[sampler.episodes])
+
+
 def timesteps_per_update(algo_cls: type[Algorithm], config: AlgoConfig) -> int:
     per_item = config.context_length if isinstance(config, SequenceConfig) else 1
     return config.batch_size * per_item
@@ -388,12 +400,8 @@ def _train(
     metrics_path = out_dir / METRICS_FILE
     _truncate_metrics(metrics_path, start)
 
-    episode_weights = entry.cls.sample_weights(dataset, config, train_set.episodes)
-    item_weights = None
-    if episode_weights is not None:
-        # Each item is one step (window end) of the selected episodes, in train_set.episodes order.
-        item_weights = np.repeat(episode_weights, dataset.episode_lengths[train_set.episodes])
-    batch_sampler = StepBatchSampler(len(train_set), config.batch_size, seed, start, end, item_weights)
+    weights = item_weights(dataset, entry.cls, config, train_set)
+    batch_sampler = StepBatchSampler(len(train_set), config.batch_size, seed, start, end, weights)
     loader = DataLoader(
         train_set,
         batch_sampler=batch_sampler,
