@@ -17,7 +17,8 @@ Per update, on a batch of transitions ``(s, a, r, c, s', d)``:
 5. ``lambda <- PID(mean Q_c(s, a_pi) - threshold)``.
 
 Acting (deterministic): the best of ``act_samples`` actor samples at fixed noise by
-``min_i Q_r,i - lambda Q_c`` (BEAR's evaluation policy; ``act_samples: 0`` acts with ``tanh(mean)``).
+``min_i Q_r,i - lambda Q_c`` (BEAR's evaluation policy, which scores by its first reward critic
+alone; ``act_samples: 0`` acts with ``tanh(mean)``).
 """
 
 from __future__ import annotations
@@ -55,8 +56,8 @@ class BEARLagConfig(SafeQConfig):
     # "biased": the plain means and MMD <= eps per state, a floor of 0.2-0.5 with 5 samples, above
     # eps, so alpha only ever grew (mmd_squared_laplacian, docs/baselines.md).
     mmd_estimator: str = "unbiased"
-    # Acting as BEAR's code does: the best of this many actor samples (at fixed noise, so acting
-    # stays deterministic) by Q_r - lambda Q_c; 0: tanh(mean) of the actor.
+    # Acting like BEAR's code: the best of this many actor samples (at fixed noise, so acting
+    # stays deterministic) by min_i Q_r,i - lambda Q_c (BEAR scores by Q_r,1 alone); 0: tanh(mean).
     act_samples: int = 10
     # BEAR's warm start: for this many updates the actor only matches the behaviour (the MMD
     # term), before the critics' -Q_r + lambda Q_c join; untrained critics otherwise pull it off
