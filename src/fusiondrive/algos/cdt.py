@@ -90,6 +90,10 @@ class CDTConfig(TransformerConfig):
     relabel_return_gap: float = 0.1  # R* - F(C*) up to this share of the road's return range
     cost_token: str = "remaining"  # "remaining": C_t; "reversed": cost_offset - C_t (OSRL: 50 - C)
     cost_offset: float = 10.0
+    # OSRL's cat_cost_feat: the cost token's embedding (detached) is concatenated to the state
+    # token's output before the policy head, a path from the budget to the action that attention
+    # cannot ignore.
+    cat_cost_feat: bool = False
 
     def __post_init__(self) -> None:
         checks = [
@@ -306,7 +310,8 @@ class CDTModel(nn.Module):
         self.embed_time = nn.Embedding(self.max_timestep + 1, width)
         self.embed_ln = nn.LayerNorm(width)
         self.transformer = CausalTransformer(width, config.n_layers, config.n_heads, config.dropout)
-        self.policy_head = PolicyHead(width, spec.action_dim)
+        self.cat_cost_feat = config.cat_cost_feat
+        self.policy_head = PolicyHead(2 * width if config.cat_cost_feat else width, spec.action_dim)
         self.cost_head = nn.Linear(width, 1)
 
     def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -316,10 +321,12 @@ class CDTModel(nn.Module):
         return self.encoder(self.normalizer(flat)).view(size, horizon, -1)
 
     def forward(self, rtg, ctg, latent, actions, timesteps, mask, return_attention=False):
-        """Windows ``[B, H]`` -> (state-token outputs, action-token outputs, attention).
+        """Windows ``[B, H]`` -> (policy-head inputs, action-token outputs, attention).
 
-        ``ctg`` is the cost token (after ``cost_tokens``). Without attention maps the last layer
-        computes only the state and action rows, the only outputs read."""
+        ``ctg`` is the cost token (after ``cost_tokens``). The policy-head input is the state
+        token's output, with the cost token's embedding (detached, as in OSRL) appended when
+        ``cat_cost_feat``. Without attention maps the last layer computes only the state and
+        action rows, the only outputs read."""
         size, horizon = mask.shape
         kinds = len(TOKEN_KINDS)
         time = self.embed_time(timesteps.long().clamp(0, self.max_timestep))
@@ -337,12 +344,17 @@ class CDTModel(nn.Module):
                 tokens.reshape(size, horizon * kinds, -1), key_mask, return_attention=True
             )
             hidden = hidden.view(size, horizon, kinds, -1)
-            return hidden[:, :, 2], hidden[:, :, 3], attention
+            return self._policy_input(hidden[:, :, 2], embeds[1]), hidden[:, :, 3], attention
         base = torch.arange(horizon, device=mask.device) * kinds
         rows = torch.stack([base + 2, base + 3], dim=1).flatten()  # state, action of each step
         hidden, _, _ = self.transformer(tokens.reshape(size, horizon * kinds, -1), key_mask, last_rows=rows)
         hidden = hidden.view(size, horizon, 2, -1)
-        return hidden[:, :, 0], hidden[:, :, 1], None
+        return self._policy_input(hidden[:, :, 0], embeds[1]), hidden[:, :, 1], None
+
+    def _policy_input(self, state_out: torch.Tensor, cost_embed: torch.Tensor) -> torch.Tensor:
+        if not self.cat_cost_feat:
+            return state_out
+        return torch.cat([state_out, cost_embed.detach()], dim=-1)
 
 
 @register("cdt")
