@@ -202,3 +202,31 @@ def test_budget_changes_the_first_action():
     policy.reset(1, target_return=20.0, cost_budget=3.0)
     loose = policy.act(obs)
     assert tight[0, 0] < -0.2 and loose[0, 0] > 0.2
+
+
+def test_cat_cost_feat_appends_the_detached_cost_embedding():
+    """OSRL's cat_cost_feat: the policy head reads [state output, cost embedding]; the embedding's
+    copy is detached, so the policy loss reaches the cost embedding only through attention."""
+    torch.manual_seed(0)
+    algo = CDT(CDTConfig(**{**TINY, "dropout": 0.0}, cat_cost_feat=True), _spec())
+    model = algo.model
+    width = model.embed["ctg"].out_features
+    assert model.policy_head.gaussian.linear.in_features == 2 * width
+    size, horizon = 2, algo.config.context_length
+    mask = torch.ones(size, horizon, dtype=torch.bool)
+    ctg = torch.tensor([[0.0] * horizon, [3.0] * horizon])
+    latent = model.encode({"state": torch.randn(size, horizon, 4)})
+    features, _, _ = model(
+        torch.zeros(size, horizon),
+        ctg,
+        latent,
+        torch.zeros(size, horizon, 2),
+        torch.arange(horizon).repeat(size, 1),
+        mask,
+    )
+    assert features.shape == (size, horizon, 2 * width)
+    expected = model.embed["ctg"](ctg.unsqueeze(-1))
+    torch.testing.assert_close(features[..., width:], expected)
+    features[..., width:].sum().backward()
+    grad = model.embed["ctg"].weight.grad
+    assert grad is None or not grad.any()
