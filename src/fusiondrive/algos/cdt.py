@@ -90,10 +90,11 @@ class CDTConfig(TransformerConfig):
     relabel_return_gap: float = 0.1  # R* - F(C*) up to this share of the road's return range
     cost_token: str = "remaining"  # "remaining": C_t; "reversed": cost_offset - C_t (OSRL: 50 - C)
     cost_offset: float = 10.0
-    # OSRL's cat_cost_feat: the cost token's embedding (detached) is concatenated to the state
-    # token's output before the policy head, a path from the budget to the action that attention
-    # cannot ignore.
-    cat_cost_feat: bool = False
+    # OSRL's cat_cost_feat (an option there, on here): the cost token's embedding (detached) is
+    # concatenated to the state token's output before the policy head, a path from the budget to
+    # the action that attention cannot ignore. Without it the budget did not bind on validation
+    # seeds (docs/baselines.md, "cdt").
+    cat_cost_feat: bool = True
 
     def __post_init__(self) -> None:
         checks = [

@@ -1,10 +1,11 @@
 # CDT presets (docs/baselines.md). Same encoder/transformer sizes as configs/train/fusion.yaml
 # so the comparison with FUSION is between equal models.
 quick:
-  # A few CPU minutes: state + lidar, small transformer.
+  # A few CPU minutes: state + lidar, small transformer, FUSION's quick optimizer settings. At
+  # lr 3e-4 / batch 32 CDT was starved: it sped at every budget (docs/baselines.md, "cdt").
   steps: 2000
-  batch_size: 32
-  lr: 3.0e-4
+  batch_size: 64
+  lr: 1.0e-3
   warmup_steps: 200
   modalities: [state, lidar]
   context_length: 10
