@@ -13,11 +13,11 @@ switched on after 200 of the 400 updates it left the road at step 66 of one epis
 critics fitted to 6 episodes; at the quick scale the same recipe drives at success 0.51-0.60
 and cost under kappa over 3 seeds, docs/baselines.md).
 
-CPQ is the one method that leaves it (after 56 and 67 steps here): its actor has no imitation
-term and learns only from critics that treat every out-of-distribution action as unsafe; the
-paper reports CPQ at 0 success in both settings too, and the quick study's CPQ leaves the road
-in most episodes (docs/baselines.md). It is marked as an expected failure, strictly: if CPQ ever
-keeps the road, the mark must go.
+CPQ used to leave it (after 56 and 67 steps here; a strict expected failure until the fix):
+its cost critic sat above the per-step threshold on every state, masking the whole reward
+side, so its actor only descended a flat Q_c. With a VAE that keeps its KL (the OOD detector)
+and the min over the twin target cost critics it keeps the road here, and drives in part of the
+quick study's episodes (docs/baselines.md, "cpq").
 """
 
 from __future__ import annotations
@@ -56,20 +56,7 @@ def straight_road_data(tmp_path_factory):
     return out
 
 
-EXPECTED_TO_LEAVE = {
-    "cpq": "CPQ's critic-only actor drifts off the road (the paper's CPQ also has 0 success)",
-}
-
-
-@pytest.mark.parametrize(
-    "method",
-    [
-        pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=EXPECTED_TO_LEAVE[m]))
-        if m in EXPECTED_TO_LEAVE
-        else m
-        for m in list_algorithms()
-    ],
-)
+@pytest.mark.parametrize("method", list_algorithms())
 def test_a_briefly_trained_policy_keeps_a_straight_road(method, straight_road_data, tmp_path):
     from fusiondrive.algos.presets import build_config
     from fusiondrive.algos.registry import get_algorithm

@@ -7,8 +7,9 @@ threshold. Per update, on a batch ``(s, a, r, c, s', d)``:
 1. Behaviour VAE: reconstruction + ``w_kl`` KL. An action is OOD at ``s`` when its latent KL
    ``KL(q(z|s,a) || N(0, I))`` exceeds ``ood_kl_factor`` times the batch's mean KL of the
    dataset's own actions (a scale-free cut: data actions sit near 1x).
-2. Cost critic: ``(Q_c(s, a) - y_c)^2`` with ``y_c = c + gamma (1 - d) max_j Q_c,j'(s', a')``,
-   ``a' ~ pi(s')``, plus ``w_ood * relu(ood_cost - Q_c(s, a_pi))^2`` on OOD policy actions:
+2. Cost critic: ``(Q_c(s, a) - y_c)^2`` with ``y_c = c + gamma (1 - d) min_j Q_c,j'(s', a')``
+   (``cost_target_reduce``; ``max`` is the pessimistic variant), ``a' ~ pi(s')``, plus
+   ``w_ood * relu(ood_cost - Q_c(s, a_pi))^2`` on OOD policy actions:
    they are pushed up to at least ``ood_cost = ood_cost_factor * threshold`` (bounded so the
    push cannot diverge).
 3. Reward critic: ``y_r = r + gamma (1 - d) min_i Q_r,i'(s', a') * 1[Q_c'(s', a') <= threshold]``.
@@ -32,17 +33,35 @@ from torch import nn
 from fusiondrive.algos.registry import register
 from fusiondrive.algos.safe_q import SafeQAlgorithm, SafeQConfig
 from fusiondrive.data.batch import TransitionBatch
+from fusiondrive.errors import UserError
 from fusiondrive.models.nets import GaussianActor
 from fusiondrive.models.optim import minimize
 from fusiondrive.spec import DataSpec
 
+COST_TARGET_REDUCES = ("min", "max")
+
 
 @dataclass
 class CPQConfig(SafeQConfig):
+    # The VAE is CPQ's OOD detector. At SafeQConfig's 0.5 its KL collapsed (4e-6 on data actions
+    # and 7e-6 at steer -1 after 3,000 updates), so the "2x the data's KL" cut flagged policy
+    # samples almost at random; at 0.01 a far action's KL is ~40x the data's.
+    vae_kl_weight: float = 0.01
     ood_kl_factor: float = 2.0  # OOD when the action's VAE KL exceeds this times the data's mean KL
     ood_weight: float = 1.0  # weight of the OOD push-up term in the cost critic loss
     ood_cost_factor: float = 2.0  # OOD actions are pushed up to this times the Q_c threshold
     entropy_weight: float = 0.01  # w_ent: keeps the actor from collapsing before the critics settle
+    # How the twin target cost critics are combined in y_c. "max" (pessimistic) compounds with the
+    # OOD push-up through the backup: Q_c settled above the per-step threshold on nearly every
+    # state, masking the whole reward backup (docs/baselines.md, "cpq").
+    cost_target_reduce: str = "min"
+
+    def __post_init__(self) -> None:
+        if self.cost_target_reduce not in COST_TARGET_REDUCES:
+            raise UserError(
+                f"bad CPQConfig: cost_target_reduce must be one of {COST_TARGET_REDUCES}, "
+                f"got {self.cost_target_reduce!r}"
+            )
 
 
 @register("cpq")
@@ -59,6 +78,12 @@ class CPQ(SafeQAlgorithm):
     def make_actor(self, feature_dim: int, action_dim: int) -> nn.Module:
         return GaussianActor(feature_dim, action_dim, self.config.hidden)
 
+    def target_cost_value(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``Q_c'(s', a')`` of the backup: the twin target cost critics reduced by
+        ``cost_target_reduce``."""
+        values = self.cost_critic_target(features, actions)
+        return values.min(0).values if self.config.cost_target_reduce == "min" else values.max(0).values
+
     def update(self, batch: TransitionBatch, step: int) -> dict[str, float]:
         c = self.config
         features, next_features = self.encode(batch)
@@ -74,7 +99,7 @@ class CPQ(SafeQAlgorithm):
         # 2.-3. critics with the masked reward backup
         with torch.no_grad():
             next_actions, _ = self.actor(next_features).rsample()
-            next_q_c = self.cost_critic_target(next_features, next_actions).max(0).values
+            next_q_c = self.target_cost_value(next_features, next_actions)
             safe_next = (next_q_c <= self.threshold).float()
             next_q_r = self.reward_critic_target(next_features, next_actions).min(0).values
             not_done = 1.0 - batch.dones
