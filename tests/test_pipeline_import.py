@@ -74,25 +74,23 @@ def test_report_docs_replaces_only_a_generated_page(tmp_path):
 
 def test_the_study_report_shows_whether_each_constraint_binds(tmp_path):
     from fusiondrive.eval import plots
-    from fusiondrive.eval.registry import _constraint_section
+    from fusiondrive.eval.registry import _constraint_section, constraint_trace
 
     run_dir = tmp_path / "runs" / "bcq-lag-seed0"
     run_dir.mkdir(parents=True)
     rows = [
-        {"step": s, "q_cost": 0.05 + 0.01 * s, "cost_threshold": 0.1, "lagrangian": 0.2 * s}
+        {"step": s, "q_cost": 0.05 + 0.01 * s, "cost_threshold": 0.1, "lagrangian": 0.2 * s, "loss": 1.0}
         for s in range(1, 6)
     ]
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     unconstrained = tmp_path / "runs" / "bc-safe-seed0"
     unconstrained.mkdir()
     (unconstrained / "metrics.jsonl").write_text(json.dumps({"step": 1, "loss": 0.3}) + "\n")
-    study = {
-        "jobs": [
-            {"kind": "train", "params": {"run_dir": str(d), "method": m, "seed": 0}}
-            for d, m in ((run_dir, "bcq-lag"), (unconstrained, "bc-safe"))
-        ]
-    }
-    lines = _constraint_section(study, tmp_path, plots)
+    traces = constraint_trace("bcq-lag", 0, run_dir / "metrics.jsonl")
+    assert constraint_trace("bc-safe", 0, unconstrained / "metrics.jsonl") == []
+    assert constraint_trace("cpq", 0, tmp_path / "runs" / "gone" / "metrics.jsonl") == []
+    assert len(traces) == 5 and "loss" not in traces[0]  # only the constraint's fields
+    lines = _constraint_section(list(reversed(traces)), tmp_path, plots)  # order does not matter
     table = [line for line in lines if line.startswith("| BCQ-Lag")]
     assert table == ["| BCQ-Lag | 0 | 5 | 0.100 | 0.100 | 1.000 | met |"]
     assert not any(line.startswith("| BC-Safe") for line in lines)

@@ -108,6 +108,27 @@ def test_a_study_killed_with_sigkill_resumes_to_the_same_registry(tmp_path, data
     assert "8 done" in study_status(killed)
 
 
+def test_the_constraint_traces_live_in_the_registry_not_in_the_ignored_runs(tmp_path, dataset):
+    """A fresh clone has the committed registry but no run directories: its report must keep
+    the constraint section the study's own report had."""
+    import shutil
+
+    from fusiondrive.eval.registry import CONSTRAINTS_JSONL, build_study_report
+
+    out = tmp_path / "study"
+    spec = write_spec(
+        tmp_path / "spec.yaml", dataset, methods=["bcq-lag", "bc-safe"], curves={"checkpoints": 0}
+    )
+    assert run_study(spec, out, workers=1).exit_code == 0
+    traces = read_jsonl(out / CONSTRAINTS_JSONL)
+    assert traces and {t["method"] for t in traces} == {"bcq-lag"}
+    assert traces[-1]["step"] == 6 and {"q_cost", "cost_threshold", "lagrangian"} <= set(traces[-1])
+    shutil.rmtree(out / "runs")
+    index = build_study_report(out, tmp_path / "fresh-report")
+    assert "| BCQ-Lag | 0 | 6 |" in index.read_text()
+    assert (tmp_path / "fresh-report" / "constraint_curves.png").is_file()
+
+
 def test_a_changed_config_reruns_only_the_jobs_that_depend_on_it(tmp_path, dataset):
     out = tmp_path / "study"
     run_study(write_spec(tmp_path / "a.yaml", dataset, curves={"checkpoints": 0}), out, workers=1)

@@ -42,6 +42,7 @@ import yaml
 import fusiondrive
 from fusiondrive.errors import UserError
 from fusiondrive.eval.registry import (
+    CONSTRAINTS_JSONL,
     CURVES_JSONL,
     PAPER_SETTINGS,
     RESULTS_JSONL,
@@ -57,6 +58,7 @@ from fusiondrive.spec import (
     EVAL_SEED_START,
     FINAL_CHECKPOINT,
     LAST_CHECKPOINT,
+    METRICS_FILE,
     RUN_FILE,
     VALIDATION_SEED_START,
 )
@@ -1583,13 +1585,16 @@ def _provenance(**known: Any) -> dict[str, Any]:
 
 def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -> int:
     from fusiondrive.eval.evaluate import load_evaluation
-    from fusiondrive.eval.registry import registry_row
+    from fusiondrive.eval.registry import constraint_trace, registry_row
 
     commit = _git_commit()
     by_id = {j.id: j for j in jobs}
-    rows, curves = [], []
+    rows, curves, traces = [], [], []
     for job in jobs:
         status = statuses[job.id]
+        if job.kind == "train" and status.status == "done":
+            p = job.params
+            traces += constraint_trace(p["method"], p["seed"], Path(p["run_dir"]) / METRICS_FILE)
         if job.kind not in ("evaluate", "curve") or status.status != "done":
             continue
         evaluation = load_evaluation(status.state["output"]["eval_file"])
@@ -1639,6 +1644,7 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
     write_jsonl(
         out / CURVES_JSONL, sorted(curves, key=lambda c: (c["method"], c["training_seed"], c["step"]))
     )
+    write_jsonl(out / CONSTRAINTS_JSONL, traces)
     return len(rows)
 
 
@@ -1740,6 +1746,7 @@ def import_evaluations(
     out.mkdir(parents=True, exist_ok=True)
     write_registry(out, rows)
     write_jsonl(out / CURVES_JSONL, [])
+    write_jsonl(out / CONSTRAINTS_JSONL, [])
     study = {
         "imported": True,
         "spec": {"name": name or out.name},

@@ -4,7 +4,9 @@ A study directory (``fusiondrive study run``, docs/study.md) holds ``results.jso
 ``results.csv``: one row per (method, training seed, setting) with every aggregate metric of
 the evaluation JSON (overall and per road) and its provenance (config hash, dataset and
 checkpoint fingerprints, evaluation seed range, git commit, wall times). ``curves.jsonl`` holds
-the validation-seed checkpoint curves. ``fusiondrive report STUDY_DIR`` reads only these files.
+the validation-seed checkpoint curves and ``constraints.jsonl`` the constrained methods' logged
+cost estimate, threshold and multiplier over training (copied from the run directories, which
+stay out of git). ``fusiondrive report STUDY_DIR`` reads only these files.
 
 This module is in ``eval`` (not beside the pipeline) so that ``fusiondrive report`` can read a
 registry without importing the layer that writes it.
@@ -35,11 +37,13 @@ from fusiondrive.eval.tables import (
     to_latex,
     to_markdown,
 )
-from fusiondrive.spec import METRICS_FILE
 
 RESULTS_JSONL = "results.jsonl"
 RESULTS_CSV = "results.csv"
 CURVES_JSONL = "curves.jsonl"
+CONSTRAINTS_JSONL = "constraints.jsonl"
+# What a constraint trace keeps of a training log row (the rest of the log stays in the run).
+_CONSTRAINT_FIELDS = ("step", "q_cost", "cost_threshold", "lagrangian")
 STUDY_FILE = "study.json"
 PAPER_SETTINGS = ("policy-mismatch", "dynamics-mismatch")
 SHIFT_SETTINGS = ("stress", "road-shift", "style-shift")
@@ -269,6 +273,7 @@ def build_study_report(
             f"{study_dir / RESULTS_JSONL} holds no results yet; finish the study with `fusiondrive study run`"
         )
     curves = read_jsonl(study_dir / CURVES_JSONL)
+    traces = read_jsonl(study_dir / CONSTRAINTS_JSONL)
     study = json.loads((study_dir / STUDY_FILE).read_text())
     out = Path(out) if out is not None else study_dir / "report"
     _check_report_out(out, study_dir)
@@ -277,7 +282,7 @@ def build_study_report(
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial."))
     try:
-        body = _study_report(rows, curves, study, study_dir, staging, plots)
+        body = _study_report(rows, curves, traces, study, study_dir, staging, plots)
         index = staging / "index.md"
         index.write_text(body.replace("{FIG}", ""))
         if out.exists():
@@ -296,19 +301,28 @@ def build_study_report(
     return out / "index.md"
 
 
-def _constraint_section(study: dict[str, Any], staging: Path, plots: Any) -> list[str]:
+def constraint_trace(method: str, seed: int, metrics_path: Path) -> list[dict[str, Any]]:
+    """The registry rows of one training run's constraint: each logged row that has a
+    ``cost_threshold`` (only the safe-Q methods log one), cut to ``_CONSTRAINT_FIELDS``."""
+    if not metrics_path.is_file():
+        return []
+    return [
+        {"method": method, "training_seed": seed, **{k: row[k] for k in _CONSTRAINT_FIELDS if k in row}}
+        for row in read_jsonl(metrics_path)
+        if "cost_threshold" in row
+    ]
+
+
+def _constraint_section(traces: list[dict[str, Any]], staging: Path, plots: Any) -> list[str]:
     """Whether each constrained method's constraint binds: its logged cost estimate, threshold
-    and multiplier over training (from each training job's run directory), figure and table."""
-    runs = []
-    for job in study.get("jobs", []):
-        if job.get("kind") != "train":
-            continue
-        metrics = Path(job["params"]["run_dir"]) / METRICS_FILE
-        if not metrics.is_file():
-            continue
-        rows = [r for r in read_jsonl(metrics) if "cost_threshold" in r]
-        if rows:
-            runs.append({"method": job["params"]["method"], "seed": job["params"]["seed"], "rows": rows})
+    and multiplier over training (the registry's ``constraints.jsonl``), figure and table."""
+    grouped: dict[tuple[str, int], list[dict[str, Any]]] = defaultdict(list)
+    for row in traces:
+        grouped[(row["method"], row["training_seed"])].append(row)
+    runs = [
+        {"method": method, "seed": seed, "rows": sorted(rows, key=lambda r: r.get("step", 0))}
+        for (method, seed), rows in sorted(grouped.items())
+    ]
     if not runs or plots.constraint_curves(runs, staging / "constraint_curves") is None:
         return []
     lines = [
@@ -323,7 +337,7 @@ def _constraint_section(study: dict[str, Any], staging: Path, plots: Any) -> lis
         "| method | training seed | step | Q_c | threshold | lambda | constraint |",
         "|---|---|---|---|---|---|---|",
     ]
-    for run in sorted(runs, key=lambda r: (r["method"], r["seed"])):
+    for run in runs:
         last = run["rows"][-1]
         lam = last.get("lagrangian")
         if last["q_cost"] <= last["cost_threshold"]:
@@ -342,6 +356,7 @@ def _constraint_section(study: dict[str, Any], staging: Path, plots: Any) -> lis
 def _study_report(
     rows: list[dict[str, Any]],
     curves: list[dict[str, Any]],
+    traces: list[dict[str, Any]],
     study: dict[str, Any],
     study_dir: Path,
     staging: Path,
@@ -422,7 +437,7 @@ def _study_report(
                 f"| {c['success_rate']:.2f} | {c['reward']:.2f} | {c['cost']:.2f} |"
             )
         lines.append("")
-    lines += _constraint_section(study, staging, plots)
+    lines += _constraint_section(traces, staging, plots)
     lines += [
         "## Budgets and provenance",
         "",
