@@ -147,6 +147,44 @@ def test_a_changed_config_reruns_only_the_jobs_that_depend_on_it(tmp_path, datas
     assert comparable([rows_after["bc-safe"]]) == comparable([rows_before["bc-safe"]])
 
 
+def test_a_fresh_clone_reruns_one_changed_method_and_keeps_the_others_rows(tmp_path, dataset):
+    """What a clone has of a committed study is its registry; ``methods`` re-runs one method
+    without redoing the rest, whose rows stay as they were."""
+    import shutil
+
+    from fusiondrive.errors import UserError
+    from fusiondrive.eval.registry import CURVES_JSONL, STUDY_FILE
+
+    curves = {"methods": ["bc-safe", "gsa"], "checkpoints": 1}
+    spec_a = write_spec(tmp_path / "a.yaml", dataset, curves=curves)
+    run_study(spec_a, tmp_path / "whole", workers=1)
+    clone = tmp_path / "clone"
+    clone.mkdir()
+    for name in (RESULTS_JSONL, "results.csv", CURVES_JSONL, STUDY_FILE):
+        shutil.copy(tmp_path / "whole" / name, clone / name)
+    before = {r["method"]: r for r in read_jsonl(clone / RESULTS_JSONL)}
+
+    train = {"preset": "quick", "steps": 6, "overrides": {"batch_size": 8}, "methods": {"gsa": {"steps": 8}}}
+    spec_b = write_spec(tmp_path / "b.yaml", dataset, curves=curves, train=train)
+    with pytest.raises(UserError, match="--methods: bcq is not a method of study tiny"):
+        run_study(spec_b, clone, workers=1, methods=["bcq"])
+    result = run_study(spec_b, clone, workers=1, methods=["gsa"])
+    assert result.exit_code == 0
+    ran = set(states(clone))
+    gsa_jobs = {"train.gsa-seed0", "evaluate.gsa-seed0.policy-mismatch", "curve.gsa-seed0.step8"}
+    assert ran == {"dataset.main", *gsa_jobs}
+    after = read_jsonl(clone / RESULTS_JSONL)
+    whole = read_jsonl(tmp_path / "whole" / RESULTS_JSONL)
+    assert [r["method"] for r in after] == [r["method"] for r in whole]  # the plan's order
+    after = {r["method"]: r for r in after}
+    assert after["gsa"]["steps"] == 8 and after["gsa"]["config_hash"] != before["gsa"]["config_hash"]
+    for method in ("bc-safe", "expert:normal"):
+        assert after[method] == before[method]  # kept as they were, timings and paths included
+    curves = read_jsonl(clone / CURVES_JSONL)
+    assert {(c["method"], c["step"]) for c in curves} == {("bc-safe", 6), ("gsa", 8)}
+    assert "--methods gsa" in json.loads((clone / STUDY_FILE).read_text())["commands"][-1]
+
+
 def test_a_calibrated_method_is_evaluated_at_the_budget_its_validation_seeds_chose(tmp_path, dataset):
     from fusiondrive.eval.calibrate import RULE
 

@@ -1331,6 +1331,25 @@ def estimate_wall_seconds(
     return total
 
 
+def jobs_of_methods(plan: list[Job], methods: list[str], study: str) -> list[Job]:
+    """The plan's jobs of ``methods`` and every job they depend on, in plan order."""
+    known = list(dict.fromkeys(j.params["method"] for j in plan if "method" in j.params))
+    unknown = [m for m in methods if m not in known]
+    if unknown:
+        raise UserError(
+            f"--methods: {unknown[0]} is not a method of study {study}; its methods: {', '.join(known)}"
+        )
+    by_id = {j.id: j for j in plan}
+    wanted = {j.id for j in plan if j.params.get("method") in methods}
+    pending = list(wanted)
+    while pending:
+        for dep in by_id[pending.pop()].deps:
+            if dep not in wanted:
+                wanted.add(dep)
+                pending.append(dep)
+    return [j for j in plan if j.id in wanted]
+
+
 def print_plan(spec: StudySpec, jobs: list[Job], out: Path, workers: int) -> None:
     statuses = job_statuses(out, jobs) if out.exists() else None
     print(f"study {spec.name} ({spec.source}) -> {out}")
@@ -1376,11 +1395,15 @@ def run_study(
     dry_run: bool = False,
     report: bool = True,
     train_gpus: float | None = None,
+    methods: list[str] | None = None,
 ) -> StudyResult | None:
     """Run (or finish) a study; returns None for ``dry_run``. Bad specs fail before any job runs.
 
     ``train_gpus``: the GPUs each training job asks Ray for (it then trains on ``cuda``); None
-    asks for one when the Ray cluster has any GPU, and for none on the local backend."""
+    asks for one when the Ray cluster has any GPU, and for none on the local backend.
+    ``methods``: run only these methods' jobs (and the data they need); the registry keeps every
+    other method's rows as they are. This is how a committed study is updated for one changed
+    method on a clone that has its registry but none of its job states or run directories."""
     from fusiondrive.executor import ExecutorConfig
 
     spec = load_spec(spec_arg)
@@ -1395,14 +1418,17 @@ def run_study(
     ExecutorConfig(
         backend=backend, workers=workers, address=address, gpus_per_worker=train_gpus or 0.0
     ).validate()
-    jobs = make_plan(spec, out)
+    plan = make_plan(spec, out)
+    jobs = plan if methods is None else jobs_of_methods(plan, methods, spec.name)
     if dry_run:
         print_plan(spec, jobs, out, workers)
         return None
     started = time.perf_counter()
     with _study_lock(out):
-        command = f"fusiondrive study run {spec.source} --out {out} --workers {workers}" + (
-            f" --backend ray --address {address}" if backend == "ray" else ""
+        command = (
+            f"fusiondrive study run {spec.source} --out {out} --workers {workers}"
+            + (f" --backend ray --address {address}" if backend == "ray" else "")
+            + (f" --methods {','.join(methods)}" if methods is not None else "")
         )
         previous = _read_study(out)
         commands = list(dict.fromkeys([*(previous or {}).get("commands", []), command]))
@@ -1410,7 +1436,7 @@ def run_study(
             "schema": "fusiondrive.study",
             "schema_version": 1,
             "spec": spec.to_dict(),
-            "jobs": [j.to_dict() for j in jobs],
+            "jobs": [j.to_dict() for j in plan],
             "commands": commands,
             "updated": _now(),
         }
@@ -1430,7 +1456,7 @@ def run_study(
             stage_worker = {**worker, "device": "cuda"} if gpus > 0 else worker
             _run_stage(stage, jobs, out, workers, backend, address, stage_worker, gpus)
         statuses = job_statuses(out, jobs)
-        rows = _write_results(out, jobs, statuses)
+        rows = _write_results(out, jobs, statuses, plan, methods)
         failed = [i for i, s in statuses.items() if s.status == "failed"]
         blocked = [i for i, s in statuses.items() if s.status == "blocked"]
         done = sum(1 for s in statuses.values() if s.status == "done")
@@ -1583,9 +1609,17 @@ def _provenance(**known: Any) -> dict[str, Any]:
     return {key: known.get(key) for key in PROVENANCE_KEYS}
 
 
-def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -> int:
+def _write_results(
+    out: Path,
+    jobs: list[Job],
+    statuses: dict[str, JobStatus],
+    plan: list[Job],
+    methods: list[str] | None = None,
+) -> int:
+    """The registry from the finished jobs; with ``methods`` (``run_study(methods=...)``) only
+    those methods' rows, curves and traces are rebuilt and the other methods' are kept."""
     from fusiondrive.eval.evaluate import load_evaluation
-    from fusiondrive.eval.registry import constraint_trace, registry_row
+    from fusiondrive.eval.registry import constraint_trace, read_jsonl, registry_row
 
     commit = _git_commit()
     by_id = {j.id: j for j in jobs}
@@ -1640,11 +1674,17 @@ def _write_results(out: Path, jobs: list[Job], statuses: dict[str, JobStatus]) -
         else:
             provenance["data_variant"] = dep_job.id.split(".", 1)[1]
         rows.append(registry_row(evaluation, job.params["setting"], provenance))
+    if methods is not None:
+        kept = [r for r in read_jsonl(out / RESULTS_JSONL) if r["method"] not in methods]
+        order = {j.id: i for i, j in enumerate(plan)}
+        rows = sorted(kept + rows, key=lambda r: order.get(r.get("job"), len(order)))
+        curves += [c for c in read_jsonl(out / CURVES_JSONL) if c["method"] not in methods]
+        traces = [t for t in read_jsonl(out / CONSTRAINTS_JSONL) if t["method"] not in methods] + traces
     write_registry(out, rows)
     write_jsonl(
         out / CURVES_JSONL, sorted(curves, key=lambda c: (c["method"], c["training_seed"], c["step"]))
     )
-    write_jsonl(out / CONSTRAINTS_JSONL, traces)
+    write_jsonl(out / CONSTRAINTS_JSONL, sorted(traces, key=lambda t: (t["method"], t["training_seed"])))
     return len(rows)
 
 
@@ -2019,8 +2059,17 @@ def register(app: Any) -> None:
                 help="GPUs per training job on Ray (it trains on cuda); default: 1 if the cluster has a GPU."
             ),
         ] = None,
+        methods: Annotated[
+            str | None,
+            typer.Option(
+                help="Comma-separated: run only these methods' jobs; the registry keeps the others' rows."
+            ),
+        ] = None,
     ) -> None:
         """Run (or resume) a study: collect -> train every (method, seed) -> evaluate -> report."""
+        chosen = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
+        if chosen is not None and not chosen:
+            raise UserError("--methods is empty; name at least one of the study's methods")
         result = run_study(
             spec,
             out,
@@ -2031,6 +2080,7 @@ def register(app: Any) -> None:
             device=device,
             dry_run=dry_run,
             train_gpus=train_gpus,
+            methods=chosen,
         )
         if result is not None and result.exit_code:
             raise typer.Exit(result.exit_code)
