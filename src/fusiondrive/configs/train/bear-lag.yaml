@@ -3,7 +3,9 @@
 quick:
   # A few CPU minutes on the quick dataset: state + lidar, small critics. tau = 0.05 as for
   # bcq-lag: with 0.005 lambda was still ~1 at 3,000 updates; with 0.05 it reaches ~15.
-  steps: 3000
+  # 10,000 updates (~7 min on one core): validation success 0.67 at 3,000, 0.78 at 10,000
+  # (docs/baselines.md, "Budgets").
+  steps: 10000
   tau: 0.05
   actor_warmup_steps: 500
   batch_size: 256
