@@ -39,6 +39,43 @@ def test_imported_evaluations_fill_the_registry_and_the_tables(tmp_path):
         import_evaluations([str(tmp_path / "missing.json")], tmp_path / "new")
 
 
+def test_a_study_directory_contributes_its_rows_as_they_are(tmp_path):
+    """Hand-run evaluations beside a finished study's rows, in one registry (e.g. a preset
+    trained outside the study against the study's baselines)."""
+    from fusiondrive.eval.registry import STUDY_FILE
+
+    evals = tmp_path / "evals"
+    for setting in ("policy-mismatch", "dynamics-mismatch"):
+        run(tmp_path, setting=setting, out=evals / f"{setting}.json")
+    study = tmp_path / "study"
+    import_evaluations([str(evals)], study)
+    rows = read_jsonl(study / RESULTS_JSONL)
+    for row in rows:  # as if a study had measured another method with these rows
+        row["method"] = "baseline"
+    (study / RESULTS_JSONL).write_text("".join(json.dumps(r) + "\n" for r in rows))
+    combined = tmp_path / "combined"
+    assert import_evaluations([str(evals), str(study)], combined) == 4
+    merged = read_jsonl(combined / RESULTS_JSONL)
+    assert sorted(r["method"] for r in merged) == ["baseline", "baseline", "fake-algo", "fake-algo"]
+    kept = [r for r in merged if r["method"] == "baseline"]
+    assert kept == rows  # provenance included, untouched
+    commands = json.loads((combined / STUDY_FILE).read_text())["commands"]
+    assert any(c.endswith(f"--out {study}") for c in commands)  # the study's own commands come along
+    assert commands[-1].endswith(f"--out {combined}")
+    # The same (method, seed, setting) twice is refused; --methods selects the study's rows.
+    duplicate = f"two rows for baseline seed 3 policy-mismatch: study {study} and study"
+    with pytest.raises(UserError, match=duplicate):
+        import_evaluations([str(evals), str(tmp_path / "study"), str(combined)], tmp_path / "dup")
+    assert not (tmp_path / "dup").exists()
+    assert import_evaluations([str(evals), str(combined)], tmp_path / "picked", methods=["baseline"]) == 4
+    with pytest.raises(UserError, match="no study among the inputs has rows of gsa"):
+        import_evaluations([str(evals), str(combined)], tmp_path / "none", methods=["gsa"])
+    with pytest.raises(UserError, match="--methods selects rows of study directories"):
+        import_evaluations([str(evals)], tmp_path / "none", methods=["baseline"])
+    with pytest.raises(UserError, match="is --out itself"):
+        import_evaluations([str(combined)], combined)
+
+
 def test_method_from_run_names_rows_after_their_run_directory(tmp_path):
     from fusiondrive.eval.evaluate import load_evaluation
 

@@ -1719,21 +1719,27 @@ def _run_commands(run_dir: Path, info: Any, record: dict[str, Any]) -> list[str]
 
 
 def import_evaluations(
-    inputs: list[str], out: str | Path, name: str | None = None, method_from_run: bool = False
+    inputs: list[str],
+    out: str | Path,
+    name: str | None = None,
+    method_from_run: bool = False,
+    methods: list[str] | None = None,
 ) -> int:
     """A registry from evaluations run by hand (``fusiondrive evaluate``), for ``report DIR``.
 
-    ``inputs`` are evaluation JSON files or directories holding them. Each becomes one registry
-    row with the evaluation's own provenance (its command, the run's preset, steps and config
-    from ``run.json``). ``out`` must be new or a previous import: nothing else is overwritten.
-    With ``method_from_run`` a run's rows are named after its directory instead of its
-    algorithm (variants of one algorithm trained with different ``--set``, e.g. a ladder);
-    runs named ``NAME-s<training seed>`` pool as the seeds of ``NAME``.
-    Returns the number of rows.
+    ``inputs`` are evaluation JSON files, directories holding them, or study directories. Each
+    evaluation becomes one registry row with its own provenance (its command, the run's preset,
+    steps and config from ``run.json``). A study directory contributes its registry's rows as
+    they are (provenance included) and its commands; ``methods`` keeps only those methods' rows
+    of the study directories. Two rows for one (method, training seed, setting) are refused.
+    ``out`` must be new or a previous import: nothing else is overwritten. With
+    ``method_from_run`` a run's rows are named after its directory instead of its algorithm
+    (variants of one algorithm trained with different ``--set``, e.g. a ladder); runs named
+    ``NAME-s<training seed>`` pool as the seeds of ``NAME``. Returns the number of rows.
     """
     from fusiondrive.algos import runs
     from fusiondrive.eval.evaluate import load_evaluation
-    from fusiondrive.eval.registry import registry_row
+    from fusiondrive.eval.registry import is_study_dir, read_jsonl, registry_row
 
     out = Path(out)
     marker = out / STUDY_FILE
@@ -1742,18 +1748,41 @@ def import_evaluations(
         if previous.get("imported") is not True:
             raise UserError(f"--out {out} exists and is not an imported registry; choose a new directory")
     files: list[Path] = []
+    studies: list[Path] = []
     for item in inputs:
         path = Path(item)
-        if path.is_dir():
+        if is_study_dir(path):
+            if path.resolve() == out.resolve():
+                raise UserError(f"{path} is --out itself; import from another study directory")
+            if not (path / RESULTS_JSONL).is_file():
+                raise UserError(f"study {path} has no {RESULTS_JSONL} yet; finish it with `study run`")
+            studies.append(path)
+        elif path.is_dir():
             files.extend(sorted(p for p in path.glob("*.json") if not p.name.startswith(".")))
         elif path.is_file():
             files.append(path)
         else:
-            raise UserError(f"{path} does not exist; pass evaluation JSON files or directories of them")
-    if not files:
+            raise UserError(
+                f"{path} does not exist; pass evaluation JSON files, directories of them or study directories"
+            )
+    if methods is not None and not studies:
+        raise UserError("--methods selects rows of study directories, and no input is one")
+    if not files and not studies:
         raise UserError("no evaluation JSON files among the inputs")
     commit = _git_commit()
     rows, commands = [], []
+    registries = {study_dir: read_jsonl(study_dir / RESULTS_JSONL) for study_dir in studies}
+    if methods is not None:
+        present = {r["method"] for study_rows in registries.values() for r in study_rows}
+        missing = [m for m in methods if m not in present]
+        if missing:
+            raise UserError(f"--methods: no study among the inputs has rows of {missing[0]}")
+    sources: list[str] = []  # where each row came from, for the duplicate check
+    for study_dir, study_rows in registries.items():
+        picked = [r for r in study_rows if methods is None or r["method"] in methods]
+        rows.extend(picked)
+        sources.extend(f"study {study_dir}" for _ in picked)
+        commands.extend(json.loads((study_dir / STUDY_FILE).read_text()).get("commands", []))
     for path in files:
         evaluation = load_evaluation(path)
         config = evaluation["config"]
@@ -1783,6 +1812,16 @@ def import_evaluations(
             label = label[: -len(suffix)] if label.endswith(suffix) and len(label) > len(suffix) else label
             row["algorithm"], row["method"] = row["method"], label
         rows.append(row)
+        sources.append(str(path))
+    seen: dict[tuple[Any, Any, Any], str] = {}
+    for row, source in zip(rows, sources, strict=True):
+        key = (row["method"], row.get("training_seed"), row["setting"])
+        if key in seen:
+            raise UserError(
+                f"two rows for {key[0]} seed {key[1]} {key[2]}: {seen[key]} and {source}; "
+                "leave one out (--methods selects a study's rows)"
+            )
+        seen[key] = source
     out.mkdir(parents=True, exist_ok=True)
     write_registry(out, rows)
     write_jsonl(out / CURVES_JSONL, [])
@@ -1793,7 +1832,8 @@ def import_evaluations(
         "commands": [
             *dict.fromkeys(commands),
             f"fusiondrive study import {' '.join(inputs)} --out {out}"
-            + (" --method-from-run" if method_from_run else ""),
+            + (" --method-from-run" if method_from_run else "")
+            + (f" --methods {','.join(methods)}" if methods is not None else ""),
         ],
     }
     from fusiondrive.fsio import write_json_atomic
@@ -2087,7 +2127,10 @@ def register(app: Any) -> None:
 
     @study_app.command("import")
     def study_import_command(
-        inputs: Annotated[list[str], typer.Argument(help="Evaluation JSON files or directories of them.")],
+        inputs: Annotated[
+            list[str],
+            typer.Argument(help="Evaluation JSON files, directories of them, or study directories."),
+        ],
         out: Annotated[Path, typer.Option(help="Registry directory to write (new, or a previous import).")],
         name: Annotated[
             str | None, typer.Option(help="Name shown in the report (default: --out's name).")
@@ -2095,9 +2138,16 @@ def register(app: Any) -> None:
         method_from_run: Annotated[
             bool, typer.Option(help="Name each run's rows after its directory, not its algorithm.")
         ] = False,
+        methods: Annotated[
+            str | None,
+            typer.Option(help="Comma-separated: keep only these methods' rows of the study directories."),
+        ] = None,
     ) -> None:
         """A results registry from evaluations run by hand; then `fusiondrive report DIR`."""
-        count = import_evaluations(inputs, out, name, method_from_run)
+        chosen = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
+        if chosen is not None and not chosen:
+            raise UserError("--methods is empty; name at least one method")
+        count = import_evaluations(inputs, out, name, method_from_run, chosen)
         print(f"imported {count} evaluations into {out}; build the tables with `fusiondrive report {out}`")
 
     @study_app.command("status")
