@@ -1301,6 +1301,16 @@ def _study_lock(out: Path):
         yield
 
 
+def _methods_option(value: str | None, hint: str) -> list[str] | None:
+    """``--methods a,b`` of `study run` and `study import`: the names, or None when not given."""
+    if value is None:
+        return None
+    names = [m.strip() for m in value.split(",") if m.strip()]
+    if not names:
+        raise UserError(f"--methods is empty; {hint}")
+    return names
+
+
 def _format_seconds(seconds: float) -> str:
     seconds = int(round(seconds))
     if seconds >= 3600:
@@ -2107,9 +2117,7 @@ def register(app: Any) -> None:
         ] = None,
     ) -> None:
         """Run (or resume) a study: collect -> train every (method, seed) -> evaluate -> report."""
-        chosen = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
-        if chosen is not None and not chosen:
-            raise UserError("--methods is empty; name at least one of the study's methods")
+        chosen = _methods_option(methods, "name at least one of the study's methods")
         result = run_study(
             spec,
             out,
@@ -2144,9 +2152,7 @@ def register(app: Any) -> None:
         ] = None,
     ) -> None:
         """A results registry from evaluations run by hand; then `fusiondrive report DIR`."""
-        chosen = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
-        if chosen is not None and not chosen:
-            raise UserError("--methods is empty; name at least one method")
+        chosen = _methods_option(methods, "name at least one method")
         count = import_evaluations(inputs, out, name, method_from_run, chosen)
         print(f"imported {count} evaluations into {out}; build the tables with `fusiondrive report {out}`")
 
