@@ -230,3 +230,35 @@ def test_cat_cost_feat_appends_the_detached_cost_embedding():
     features[..., width:].sum().backward()
     grad = model.embed["ctg"].weight.grad
     assert grad is None or not grad.any()
+
+
+def test_cosine_lr_decay_reaches_a_tenth_of_lr_at_the_last_update():
+    """The `cpu` preset's schedule (FUSION's): after warmup the optimizer's lr follows the cosine
+    down to lr / 10 at `steps`; with `lr_decay: none` it stays at lr."""
+    torch.manual_seed(0)
+    spec = _spec()
+    steps = 6
+    mask = torch.ones(4, TINY["context_length"], dtype=torch.bool)
+    batch = window_batch(mask, {"state": torch.randn(4, TINY["context_length"], 4)})
+    lrs = {}
+    for decay in ("cosine", "none"):
+        algo = CDT(CDTConfig(**{**TINY, "steps": steps, "warmup_steps": 2, "lr_decay": decay}), spec)
+        lrs[decay] = [algo.update(batch, step)["lr"] for step in range(steps + 1)]
+    assert lrs["cosine"][2] == pytest.approx(TINY["lr"])
+    assert lrs["cosine"][-1] == pytest.approx(TINY["lr"] / 10)
+    after_warmup = lrs["cosine"][2:]
+    assert all(a > b for a, b in zip(after_warmup, after_warmup[1:], strict=False))
+    assert lrs["none"][2:] == [pytest.approx(TINY["lr"])] * (steps - 1)
+    with pytest.raises(UserError, match="lr_decay"):
+        CDTConfig(**TINY, lr_decay="linear")
+
+
+def test_cpu_preset_is_the_quick_model_with_the_cosine_schedule():
+    from fusiondrive.algos.presets import build_config
+    from fusiondrive.algos.registry import get_algorithm
+
+    entry = get_algorithm("cdt")
+    quick, cpu = build_config(entry, "quick"), build_config(entry, "cpu")
+    assert quick.lr_decay == "none" and cpu.lr_decay == "cosine" and cpu.steps == 2 * quick.steps
+    differing = {k for k in vars(quick) if getattr(quick, k) != getattr(cpu, k)}
+    assert differing == {"steps", "lr_decay", "warmup_steps"}

@@ -66,9 +66,14 @@ class TransformerConfig(SequenceConfig):
     weight_decay: float = 1e-4
     warmup_steps: int = 1000
     grad_clip: float = 0.25
+    lr_decay: str = "none"  # "cosine": down to lr/10 at the last step (models.optim.scheduled_lr)
     # online policy: the initial tokens
     target_return: float | None = None  # R_0 in reward units; None: the method's choice from the data
     cost_budget: float | None = None  # C_0 in cost units; None: the cost limit kappa
+
+
+# The lr schedules after warmup (models.optim.scheduled_lr).
+LR_DECAYS = ("none", "cosine")
 
 
 def context_history(context_length: int) -> deque:

@@ -50,14 +50,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import Algorithm, TransformerConfig, context_history
+from fusiondrive.algos.base import LR_DECAYS, Algorithm, TransformerConfig, context_history
 from fusiondrive.algos.registry import register
 from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.errors import UserError
 from fusiondrive.models.encoders import LIDAR_ENCODERS, EncoderConfig, StateEncoder
 from fusiondrive.models.heads import PolicyHead
 from fusiondrive.models.normalize import ObsNormalizer
-from fusiondrive.models.optim import adamw, clip_and_step, minimize, set_lr, warmup_lr
+from fusiondrive.models.optim import adamw, clip_and_step, minimize, scheduled_lr, set_lr
 from fusiondrive.models.transformer import CausalTransformer
 from fusiondrive.policy import BudgetConditionedPolicy
 from fusiondrive.spec import DataSpec
@@ -105,6 +105,7 @@ class CDTConfig(TransformerConfig):
             (self.c_max is None or self.c_max > 0, f"c_max must be positive or null, got {self.c_max}"),
             (self.relabel_targets >= 1, "relabel_targets must be >= 1"),
             (self.relabel_return_gap >= 0, "relabel_return_gap must be >= 0"),
+            (self.lr_decay in LR_DECAYS, f"lr_decay must be one of {LR_DECAYS}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -484,7 +485,7 @@ class CDT(Algorithm):
     def update(self, batch: SequenceBatch, step: int) -> dict[str, float]:
         c = self.config
         self.model.train()
-        lr = warmup_lr(c.lr, step, c.warmup_steps)
+        lr = scheduled_lr(c.lr, step, c.warmup_steps, c.steps, c.lr_decay)
         set_lr(self.optimizer, lr)
         losses = self.losses(batch, augment=True)
         losses["total"].backward()

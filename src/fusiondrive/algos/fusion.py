@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import Algorithm, TransformerConfig, context_history
+from fusiondrive.algos.base import LR_DECAYS, Algorithm, TransformerConfig, context_history
 from fusiondrive.algos.registry import register
 from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.errors import UserError
@@ -47,7 +47,6 @@ TOKEN_UPDATES = ("auto", "fusion", "dt")
 ACTION_LOSSES = ("nll", "mse")
 BISIM_SCALES = ("per_dim", "sum")
 COST_TOKENS = ("ctg", "budget")
-LR_DECAYS = ("none", "cosine")
 TOKEN_TRANSFORMS = ("linear", "log1p")
 EPISODE_WEIGHTINGS = ("uniform", "cost")
 # The paper's text, switch by switch: `fusion-paper` registers these on top of any preset.
@@ -89,7 +88,6 @@ class FusionConfig(TransformerConfig):
     bisim_scale: str = "per_dim"
     # optimization
     encoder_lr: float | None = None  # None: same as lr
-    lr_decay: str = "none"  # "cosine": down to lr/10 at the last step (models.optim.scheduled_lr)
     # online policy (Algorithm 2); R0 = target_return, or from the data when None (below)
     token_update: str = "auto"  # "fusion": max/min with critics; "dt": plain decrement; auto: fusion iff CEWM
     # -- departures from the paper's text (docs/fusion.md, "Recipe"); PAPER_SWITCHES undoes them --

@@ -16,6 +16,23 @@ quick:
   feature_dim: 32
   latent_dim: 32
   encoder_hidden: 64
+cpu:
+  # FUSION's `cpu` recipe applied to CDT (the quick model, 2x the updates, cosine lr decay), so
+  # that the two sequence models meet at equal training budgets (docs/baselines.md, "cdt").
+  steps: 4000
+  batch_size: 64
+  lr: 1.0e-3
+  warmup_steps: 300
+  lr_decay: cosine
+  modalities: [state, lidar]
+  context_length: 10
+  embed_dim: 64
+  n_layers: 2
+  n_heads: 2
+  dropout: 0.1
+  feature_dim: 32
+  latent_dim: 32
+  encoder_hidden: 64
 paper:
   steps: 100000
   batch_size: 64
