@@ -113,6 +113,33 @@ def register(app: typer.Typer) -> None:
 
         calibrate(run, parse_values(budgets, "--budgets"), episodes, start_seed, setting, workers=workers)
 
+    @app.command("compare")
+    def compare_command(
+        method: Annotated[
+            str,
+            typer.Option(
+                help="Method A's evaluation files: comma-separated files, quoted globs or directories."
+            ),
+        ],
+        against: Annotated[str, typer.Option(help="Method B's evaluation files, the same way.")],
+        labels: Annotated[
+            str | None,
+            typer.Option(help="Names of A and B in the table, comma-separated (default: their methods)."),
+        ] = None,
+    ) -> None:
+        """Paired comparison of two methods on their shared scenario seeds: success, cost and
+        reward gaps with standard errors (docs/evaluation.md, "Paired comparison")."""
+        from fusiondrive.errors import UserError
+        from fusiondrive.eval.compare import compare, format_comparisons
+
+        names = None
+        if labels is not None:
+            parts = [part.strip() for part in labels.split(",")]
+            if len(parts) != 2 or not all(parts):
+                raise UserError(f"--labels takes two comma-separated names (A,B), got {labels!r}")
+            names = (parts[0], parts[1])
+        print(format_comparisons(compare(method, against, names)))
+
     @app.command("report")
     def report_command(
         inputs: Annotated[

@@ -1,0 +1,206 @@
+"""Paired comparison of two methods on the same scenario seeds (``fusiondrive compare``).
+
+Tables of means over training seeds cannot say whether a gap of 0.01-0.03 in success is real:
+with 60 episodes a success rate has a standard error of about 0.05. Every method of a study is
+evaluated on the same scenario seeds, so episodes can be paired by seed: for each scenario seed
+``s``, ``d_s = a_s - b_s`` where ``a_s`` is method A's outcome on ``s`` averaged over its training
+seeds (its evaluation files) and ``b_s`` the same for B. The mean of ``d_s`` is the gap and its
+standard error ``std(d) / sqrt(n)`` is over scenarios, for these trained models: the scenarios
+two methods share cancel out of it, which makes it much tighter than comparing two unpaired
+means. The spread over training seeds is reported beside it (one mean per evaluation run).
+"""
+
+from __future__ import annotations
+
+import glob
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fusiondrive.errors import UserError
+from fusiondrive.eval.evaluate import load_evaluation
+
+METRICS = ("success", "cost", "reward")
+Z_95 = 1.959964  # two-sided 95% normal quantile
+
+
+@dataclass(frozen=True)
+class Side:
+    """One method's episodes of one setting: ``runs[training_seed][scenario_seed] = episode``."""
+
+    method: str
+    setting: str
+    runs: dict[Any, dict[int, dict[str, Any]]]
+    env_config: Any
+    density_factor: Any
+
+
+@dataclass(frozen=True)
+class MetricGap:
+    metric: str
+    mean_a: float
+    mean_b: float
+    gap: float  # mean over scenarios of a_s - b_s
+    standard_error: float
+    per_run_a: list[float]  # one mean per training seed of A
+    per_run_b: list[float]
+
+    @property
+    def ci95(self) -> tuple[float, float]:
+        return self.gap - Z_95 * self.standard_error, self.gap + Z_95 * self.standard_error
+
+
+@dataclass(frozen=True)
+class Comparison:
+    method_a: str
+    method_b: str
+    setting: str
+    scenarios: int
+    seed_range: tuple[int, int]
+    gaps: list[MetricGap]
+
+
+def expand_paths(spec: str, option: str) -> list[Path]:
+    """A comma-separated list of evaluation files, glob patterns or directories (their *.json)."""
+    paths: list[Path] = []
+    for item in (part.strip() for part in spec.split(",")):
+        if not item:
+            continue
+        if any(ch in item for ch in "*?["):
+            matched = sorted(Path(p) for p in glob.glob(item))
+            if not matched:
+                raise UserError(f"{option}: the pattern {item!r} matches no file")
+            paths.extend(matched)
+        elif Path(item).is_dir():
+            found = sorted(Path(item).glob("*.json"))
+            if not found:
+                raise UserError(f"{option}: the directory {item!r} holds no evaluation JSON")
+            paths.extend(found)
+        elif Path(item).is_file():
+            paths.append(Path(item))
+        else:
+            raise UserError(f"{option}: {item!r} is not a file, a directory or a matching pattern")
+    if not paths:
+        raise UserError(f"{option} names no evaluation file")
+    return list(dict.fromkeys(paths))
+
+
+def load_sides(paths: list[Path], option: str, label: str | None = None) -> dict[str, Side]:
+    """One method's evaluation files, grouped by setting; episodes of one training seed may be
+    split over several files (seed ranges), but a scenario seed may appear once per run."""
+    evaluations = [load_evaluation(p) for p in paths]
+    methods = sorted({str(e["config"].get("method")) for e in evaluations})
+    if len(methods) != 1:
+        raise UserError(f"{option} mixes methods {methods}; give one method's evaluation files")
+    sides: dict[str, Side] = {}
+    sources: dict[tuple[str, Any, int], str] = {}
+    for evaluation in evaluations:
+        config = evaluation["config"]
+        setting = str(config["setting"])
+        side = sides.setdefault(
+            setting,
+            Side(label or methods[0], setting, {}, config.get("env_config"), config.get("density_factor")),
+        )
+        if config.get("env_config") != side.env_config or config.get("density_factor") != side.density_factor:
+            raise UserError(
+                f"{option}: {evaluation['path']} was evaluated with another env config than the other "
+                f"{setting} files; compare evaluations of one env config"
+            )
+        run = side.runs.setdefault(config.get("training_seed"), {})
+        for episode in evaluation["episodes"]:
+            key = (setting, config.get("training_seed"), int(episode["seed"]))
+            if key in sources:
+                raise UserError(
+                    f"{option}: scenario seed {key[2]} of training seed {key[1]} ({setting}) is in both "
+                    f"{sources[key]} and {evaluation['path']}; give each episode once"
+                )
+            sources[key] = evaluation["path"]
+            run[int(episode["seed"])] = episode
+    return sides
+
+
+def _values(side: Side, seeds: list[int], metric: str) -> np.ndarray:
+    """[training seeds, scenarios] of one metric (success as 0/1)."""
+    return np.array([[float(run[s][metric]) for s in seeds] for run in side.runs.values()], np.float64)
+
+
+def compare_sides(a: Side, b: Side) -> Comparison:
+    if a.env_config != b.env_config or a.density_factor != b.density_factor:
+        raise UserError(
+            f"{a.method} and {b.method} were evaluated with different env configs in {a.setting}; "
+            "a paired comparison needs one env config and one cost"
+        )
+    seed_sets = {
+        f"{side.method} training seed {k}": set(run) for side in (a, b) for k, run in side.runs.items()
+    }
+    common = set.intersection(*seed_sets.values())
+    for name, seeds in seed_sets.items():
+        extra = sorted(seeds - common)
+        if extra:
+            raise UserError(
+                f"{name} ({a.setting}) has scenario seeds the others lack ({extra[0]}..., "
+                f"{len(extra)} in all); evaluate every run on the same seeds"
+            )
+    seeds = sorted(common)
+    if len(seeds) < 2:
+        raise UserError(f"{a.setting}: at least 2 shared scenario seeds are needed, got {len(seeds)}")
+    gaps = []
+    for metric in METRICS:
+        values_a, values_b = _values(a, seeds, metric), _values(b, seeds, metric)
+        diff = values_a.mean(0) - values_b.mean(0)
+        gaps.append(
+            MetricGap(
+                metric=metric,
+                mean_a=float(values_a.mean()),
+                mean_b=float(values_b.mean()),
+                gap=float(diff.mean()),
+                standard_error=float(diff.std(ddof=1) / math.sqrt(len(seeds))),
+                per_run_a=[float(v) for v in values_a.mean(1)],
+                per_run_b=[float(v) for v in values_b.mean(1)],
+            )
+        )
+    return Comparison(a.method, b.method, a.setting, len(seeds), (seeds[0], seeds[-1]), gaps)
+
+
+def compare(method_spec: str, against_spec: str, labels: tuple[str, str] | None = None) -> list[Comparison]:
+    """Every setting both sides were evaluated in, in the paper's order; ``labels`` name A and B
+    (default: their methods, e.g. when both are `fusion` runs of two presets)."""
+    sides_a = load_sides(expand_paths(method_spec, "--method"), "--method", labels[0] if labels else None)
+    sides_b = load_sides(expand_paths(against_spec, "--against"), "--against", labels[1] if labels else None)
+    shared = [s for s in sides_a if s in sides_b]
+    if not shared:
+        raise UserError(
+            f"no setting in common: --method has {sorted(sides_a)}, --against has {sorted(sides_b)}"
+        )
+    return [
+        compare_sides(sides_a[s], sides_b[s])
+        for s in sorted(shared, key=lambda s: (s != "policy-mismatch", s))
+    ]
+
+
+def _runs(values: list[float]) -> str:
+    return " / ".join(f"{v:.2f}" for v in values)
+
+
+def format_comparisons(comparisons: list[Comparison]) -> str:
+    """Markdown: one row per setting and metric."""
+    first = comparisons[0]
+    lines = [
+        f"A = {first.method_a}, B = {first.method_b}; gap = mean over scenario seeds of "
+        "(A's outcome averaged over its runs) - (B's); SE over scenarios, for these trained models.",
+        "",
+        "| setting | scenarios | metric | A | B | gap A - B | SE | 95% CI | A per run | B per run |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in comparisons:
+        for g in c.gaps:
+            low, high = g.ci95
+            lines.append(
+                f"| {c.setting} | {c.scenarios} ({c.seed_range[0]}..{c.seed_range[1]}) | {g.metric} | "
+                f"{g.mean_a:.3f} | {g.mean_b:.3f} | {g.gap:+.3f} | {g.standard_error:.3f} | "
+                f"[{low:+.3f}, {high:+.3f}] | {_runs(g.per_run_a)} | {_runs(g.per_run_b)} |"
+            )
+    return "\n".join(lines)

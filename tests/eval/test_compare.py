@@ -1,0 +1,114 @@
+"""fusiondrive compare: episodes paired by scenario seed, gaps with standard errors, bad input refused."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from fusiondrive.cli import main
+from fusiondrive.errors import UserError
+from fusiondrive.eval.compare import compare
+from fusiondrive.eval.evaluate import SCHEMA_NAME
+
+ENV = {"traffic_density": 0.1, "horizon": 100}
+
+
+def _write(path, method, seed, setting, seeds, success, cost=None, env=ENV):
+    episodes = [
+        {"seed": s, "success": bool(ok), "cost": float(c), "reward": 10.0 * ok}
+        for s, ok, c in zip(seeds, success, cost if cost is not None else [0.0] * len(seeds), strict=True)
+    ]
+    config = {
+        "method": method,
+        "training_seed": seed,
+        "setting": setting,
+        "env_config": env,
+        "density_factor": 1.0,
+    }
+    path.write_text(json.dumps({"schema": SCHEMA_NAME, "config": config, "episodes": episodes}))
+    return path
+
+
+def test_gap_is_the_mean_paired_difference_with_its_standard_error(tmp_path):
+    rng = np.random.default_rng(0)
+    seeds = list(range(1_000_000, 1_000_040))
+    a = rng.random((2, 40)) < 0.8  # two training seeds of A
+    b = rng.random(40) < 0.6  # one expert
+    cost_b = rng.random(40)
+    # A's seed 1 comes in two files (two seed ranges), which must merge into one run.
+    _write(tmp_path / "a0.json", "fusion", 0, "policy-mismatch", seeds, a[0])
+    _write(tmp_path / "a1-first.json", "fusion", 1, "policy-mismatch", seeds[:25], a[1][:25])
+    _write(tmp_path / "a1-rest.json", "fusion", 1, "policy-mismatch", seeds[25:], a[1][25:])
+    _write(tmp_path / "b.json", "expert:cautious", None, "policy-mismatch", seeds, b, cost_b)
+    (result,) = compare(f"{tmp_path}/a*.json", str(tmp_path / "b.json"))
+    success = result.gaps[0]
+    diff = a.mean(0) - b
+    assert result.scenarios == 40 and result.seed_range == (seeds[0], seeds[-1])
+    assert success.gap == pytest.approx(diff.mean())
+    assert success.standard_error == pytest.approx(diff.std(ddof=1) / math.sqrt(40))
+    assert success.per_run_a == pytest.approx(list(a.mean(1)))
+    assert success.mean_b == pytest.approx(b.mean())
+    low, high = success.ci95
+    assert low < success.gap < high
+    cost = result.gaps[1]
+    assert cost.gap == pytest.approx(-cost_b.mean())
+
+
+def test_settings_are_compared_separately_and_labels_name_the_sides(tmp_path, capsys):
+    seeds = [1_000_000, 1_000_001, 1_000_002]
+    for setting in ("policy-mismatch", "dynamics-mismatch"):
+        _write(tmp_path / f"a-{setting}.json", "fusion", 0, setting, seeds, [1, 1, 0])
+        _write(tmp_path / f"b-{setting}.json", "fusion", 0, setting, seeds, [0, 1, 0])
+    argv = [
+        "compare",
+        "--method",
+        f"{tmp_path}/a-*.json",
+        "--against",
+        f"{tmp_path}/b-*.json",
+        "--labels",
+        "cpu,quick",
+    ]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "A = cpu, B = quick" in out
+    rows = [line for line in out.splitlines() if "| success |" in line]
+    assert [r.split("|")[1].strip() for r in rows] == ["policy-mismatch", "dynamics-mismatch"]
+    assert all("+0.333" in r for r in rows)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (
+            lambda d: _write(d / "b.json", "bc-safe", 0, "policy-mismatch", [1, 2], [1, 0]),
+            "scenario seeds the others lack",
+        ),
+        (lambda d: _write(d / "a2.json", "fusion", 0, "policy-mismatch", [3], [1]), "in both"),
+        (lambda d: _write(d / "a2.json", "dt", 1, "policy-mismatch", [1, 2, 3], [1, 1, 1]), "mixes methods"),
+        (
+            lambda d: _write(
+                d / "b.json", "bc-safe", 0, "policy-mismatch", [1, 2, 3], [1, 0, 1], env={"x": 1}
+            ),
+            "different env configs",
+        ),
+        (
+            lambda d: _write(d / "b.json", "bc-safe", 0, "dynamics-mismatch", [1, 2, 3], [1, 0, 1]),
+            "no setting in common",
+        ),
+    ],
+)
+def test_bad_pairs_are_refused(tmp_path, make, message):
+    _write(tmp_path / "a.json", "fusion", 0, "policy-mismatch", [1, 2, 3], [1, 0, 1])
+    _write(tmp_path / "b.json", "bc-safe", 0, "policy-mismatch", [1, 2, 3], [0, 0, 1])
+    make(tmp_path)
+    with pytest.raises(UserError, match=message):
+        compare(f"{tmp_path}/a*.json", str(tmp_path / "b.json"))
+
+
+def test_cli_bad_input_is_one_line(tmp_path, capsys):
+    assert main(["compare", "--method", f"{tmp_path}/none-*.json", "--against", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "matches no file" in err and "\n" not in err
