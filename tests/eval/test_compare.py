@@ -11,7 +11,7 @@ import pytest
 from fusiondrive.cli import main
 from fusiondrive.errors import UserError
 from fusiondrive.eval.compare import compare
-from fusiondrive.eval.evaluate import SCHEMA_NAME
+from fusiondrive.eval.evaluate import SCHEMA_NAME, SCHEMA_VERSION
 
 ENV = {"traffic_density": 0.1, "horizon": 100}
 
@@ -28,7 +28,11 @@ def _write(path, method, seed, setting, seeds, success, cost=None, env=ENV):
         "env_config": env,
         "density_factor": 1.0,
     }
-    path.write_text(json.dumps({"schema": SCHEMA_NAME, "config": config, "episodes": episodes}))
+    path.write_text(
+        json.dumps(
+            {"schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION, "config": config, "episodes": episodes}
+        )
+    )
     return path
 
 
@@ -112,3 +116,14 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys):
     assert main(["compare", "--method", f"{tmp_path}/none-*.json", "--against", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "matches no file" in err and "\n" not in err
+
+
+def test_a_directory_is_searched_like_report_inputs(tmp_path):
+    """Nested evaluation files are found; other JSON beside them (a sweep summary) is skipped."""
+    seeds = [1, 2, 3]
+    (tmp_path / "a" / "seed0").mkdir(parents=True)
+    _write(tmp_path / "a" / "seed0" / "pm.json", "fusion", 0, "policy-mismatch", seeds, [1, 1, 1])
+    (tmp_path / "a" / "sweep.json").write_text(json.dumps({"points": []}))
+    _write(tmp_path / "b.json", "bc-safe", 0, "policy-mismatch", seeds, [1, 0, 0])
+    (result,) = compare(str(tmp_path / "a"), str(tmp_path / "b.json"))
+    assert result.gaps[0].gap == pytest.approx(2 / 3)

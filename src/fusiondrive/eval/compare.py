@@ -15,13 +15,13 @@ from __future__ import annotations
 import glob
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from fusiondrive.errors import UserError
-from fusiondrive.eval.evaluate import load_evaluation
+from fusiondrive.eval.registry import STUDY_SETTINGS
+from fusiondrive.eval.report import collect_inputs
 
 METRICS = ("success", "cost", "reward")
 Z_95 = 1.959964  # two-sided 95% normal quantile
@@ -63,35 +63,29 @@ class Comparison:
     gaps: list[MetricGap]
 
 
-def expand_paths(spec: str, option: str) -> list[Path]:
-    """A comma-separated list of evaluation files, glob patterns or directories (their *.json)."""
-    paths: list[Path] = []
+def load_evaluations(spec: str, option: str) -> list[dict[str, Any]]:
+    """The evaluations named by a comma-separated list of evaluation files, quoted glob patterns
+    or directories (searched the way `fusiondrive report` searches its inputs)."""
+    items: list[str] = []
     for item in (part.strip() for part in spec.split(",")):
         if not item:
             continue
         if any(ch in item for ch in "*?["):
-            matched = sorted(Path(p) for p in glob.glob(item))
+            matched = sorted(glob.glob(item))
             if not matched:
                 raise UserError(f"{option}: the pattern {item!r} matches no file")
-            paths.extend(matched)
-        elif Path(item).is_dir():
-            found = sorted(Path(item).glob("*.json"))
-            if not found:
-                raise UserError(f"{option}: the directory {item!r} holds no evaluation JSON")
-            paths.extend(found)
-        elif Path(item).is_file():
-            paths.append(Path(item))
+            items.extend(matched)
         else:
-            raise UserError(f"{option}: {item!r} is not a file, a directory or a matching pattern")
-    if not paths:
+            items.append(item)
+    evaluations, _ = collect_inputs(items, command=f"compare {option}")
+    if not evaluations:
         raise UserError(f"{option} names no evaluation file")
-    return list(dict.fromkeys(paths))
+    return evaluations
 
 
-def load_sides(paths: list[Path], option: str, label: str | None = None) -> dict[str, Side]:
-    """One method's evaluation files, grouped by setting; episodes of one training seed may be
-    split over several files (seed ranges), but a scenario seed may appear once per run."""
-    evaluations = [load_evaluation(p) for p in paths]
+def load_sides(evaluations: list[dict[str, Any]], option: str, label: str | None = None) -> dict[str, Side]:
+    """One method's evaluations, grouped by setting; episodes of one training seed may be split
+    over several files (seed ranges), but a scenario seed may appear once per run."""
     methods = sorted({str(e["config"].get("method")) for e in evaluations})
     if len(methods) != 1:
         raise UserError(f"{option} mixes methods {methods}; give one method's evaluation files")
@@ -168,16 +162,19 @@ def compare_sides(a: Side, b: Side) -> Comparison:
 def compare(method_spec: str, against_spec: str, labels: tuple[str, str] | None = None) -> list[Comparison]:
     """Every setting both sides were evaluated in, in the paper's order; ``labels`` name A and B
     (default: their methods, e.g. when both are `fusion` runs of two presets)."""
-    sides_a = load_sides(expand_paths(method_spec, "--method"), "--method", labels[0] if labels else None)
-    sides_b = load_sides(expand_paths(against_spec, "--against"), "--against", labels[1] if labels else None)
+    sides_a = load_sides(load_evaluations(method_spec, "--method"), "--method", labels[0] if labels else None)
+    sides_b = load_sides(
+        load_evaluations(against_spec, "--against"), "--against", labels[1] if labels else None
+    )
     shared = [s for s in sides_a if s in sides_b]
     if not shared:
         raise UserError(
             f"no setting in common: --method has {sorted(sides_a)}, --against has {sorted(sides_b)}"
         )
+    order = {s: i for i, s in enumerate(STUDY_SETTINGS)}
     return [
         compare_sides(sides_a[s], sides_b[s])
-        for s in sorted(shared, key=lambda s: (s != "policy-mismatch", s))
+        for s in sorted(shared, key=lambda s: (order.get(s, len(order)), s))
     ]
 
 

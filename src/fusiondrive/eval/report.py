@@ -45,16 +45,19 @@ ATTENTION_ORDER = ("fusion", "fusion-no-cewm", "fusion-no-cbl", "fusion-short", 
 CASE_STUDY_ORDER = ("fusion", "fusion-no-cewm", "fusion-no-cbl", "fusion-short")
 
 
-def collect_inputs(inputs: list[str]) -> tuple[list[dict[str, Any]], list[Path]]:
-    """Evaluation dicts and run directories named by ``inputs`` (deduplicated)."""
+def collect_inputs(inputs: list[str], command: str = "report") -> tuple[list[dict[str, Any]], list[Path]]:
+    """Evaluation dicts and run directories named by ``inputs`` (deduplicated); ``command`` names
+    the caller in the error messages."""
     if not inputs:
-        raise UserError("report needs at least one evaluation JSON, run directory, or directory holding them")
+        raise UserError(
+            f"{command} needs at least one evaluation JSON, run directory, or directory holding them"
+        )
     eval_paths: dict[Path, None] = {}
     run_dirs: dict[Path, None] = {}
     for raw in inputs:
         path = Path(raw)
         if not path.exists():
-            raise UserError(f"report input {raw!r} does not exist")
+            raise UserError(f"{command} input {raw!r} does not exist")
         if path.is_file():
             eval_paths[path.resolve()] = None
             continue
@@ -74,7 +77,7 @@ def collect_inputs(inputs: list[str]) -> tuple[list[dict[str, Any]], list[Path]]
     if len(versions) > 1:
         by_version = {v: [e["path"] for e in evaluations if e["schema_version"] == v][:2] for v in versions}
         raise UserError(
-            f"report inputs mix evaluation schema versions {sorted(versions)} ({by_version}); "
+            f"{command} inputs mix evaluation schema versions {sorted(versions)} ({by_version}); "
             "re-run the older evaluations with this fusiondrive version"
         )
     if not evaluations and not run_dirs:
