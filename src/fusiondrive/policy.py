@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from fusiondrive.errors import UserError
+
 
 class Policy(abc.ABC):
     """Acts in ``B`` environments at once.
@@ -44,6 +46,13 @@ class Policy(abc.ABC):
         """The ``C0`` that ``reset`` uses when given none (a budget calibrated on validation
         seeds). Only budget-conditioned policies take one."""
         raise TypeError(f"{type(self).__name__} is not conditioned on a cost budget")
+
+    def select_members(self, indices: Sequence[int]) -> None:
+        """Act with only these members of an ensemble (chosen on validation seeds)."""
+        raise UserError(
+            f"{type(self).__name__} is a single model, not an ensemble; members {list(indices)} need "
+            "a run trained with ensemble_size > 1 (e.g. fusion --preset cpu-ensemble)"
+        )
 
 
 class BudgetConditionedPolicy(Policy):

@@ -102,7 +102,9 @@ def test_weighted_batches_follow_the_weights_and_are_a_function_of_seed_and_step
 
 def test_fusion_paper_is_the_papers_text_and_fusion_is_not():
     paper = build_config(get_algorithm("fusion-paper"), "quick")
-    recipe = build_config(get_algorithm("fusion"), "quick")
+    # The ensemble is a preset's departure (cpu-ensemble); the others are every preset's.
+    recipe = build_config(get_algorithm("fusion"), "cpu-ensemble")
+    assert build_config(get_algorithm("fusion-paper"), "cpu-ensemble").ensemble_size == 1
     for key, value in PAPER_SWITCHES.items():
         assert getattr(paper, key) == value
         assert getattr(recipe, key) != value

@@ -121,3 +121,20 @@ class BudgetPolicy(ConstantPolicy):
 
 def make_budget_policy() -> Policy:
     return BudgetPolicy()
+
+
+class EnsembleBudgetPolicy(BudgetPolicy):
+    """A fake ensemble whose member 1 speeds: the throttle is C0, plus 5 when member 1 acts."""
+
+    def __init__(self, members: list[int] | None):
+        super().__init__()
+        self.members = [0, 1, 2] if members is None else list(members)
+        self.member_indices = tuple(self.members)
+
+    def reset(self, batch_size=1, *, target_return=None, cost_budget=None, envs=None) -> None:
+        super().reset(batch_size, cost_budget=cost_budget)
+        self.throttle += 5.0 if 1 in self.members else 0.0
+
+
+def make_ensemble_budget_policy(members: list[int] | None) -> Policy:
+    return EnsembleBudgetPolicy(members)

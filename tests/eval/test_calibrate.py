@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+import importlib
 import json
 
 import pytest
 
 from fusiondrive.errors import UserError
-from fusiondrive.eval.calibrate import calibrate, choose_budget
+from fusiondrive.eval import calibrate as calibrate_module
+from fusiondrive.eval.calibrate import calibrate, choose_budget, choose_members
 from fusiondrive.spec import CALIBRATION_FILE, VALIDATION_SEED_START
-from tests.eval.fakes import make_budget_policy, make_fake_env
+from tests.eval.fakes import make_budget_policy, make_ensemble_budget_policy, make_fake_env
 from tests.eval.test_evaluate import fake_target
 
 
@@ -59,3 +62,41 @@ def test_calibration_refuses_test_seeds_and_single_budgets(tmp_path):
     with pytest.raises(UserError, match="at least two"):
         calibrate(tmp_path / "run", [1.0], 6)
     assert not (tmp_path / "run" / CALIBRATION_FILE).exists()
+
+
+def test_member_rule_keeps_members_within_kappa_else_the_cheapest():
+    rows = [{"member": 0, "cost": 0.4}, {"member": 1, "cost": 11.0}, {"member": 2, "cost": 1.0}]
+    assert choose_members(rows, 1.0) == [0, 2]
+    over = [{"member": 0, "cost": 3.0}, {"member": 1, "cost": 2.0}]
+    assert choose_members(over, 1.0) == [1]
+
+
+def test_calibration_screens_ensemble_members_then_chooses_the_budget_for_the_kept_ones(
+    tmp_path, monkeypatch
+):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    asked: list = []
+
+    def fake_resolve(target, data=None, members=None):
+        asked.append(members)
+        factory = functools.partial(make_ensemble_budget_policy, members)
+        return dataclasses.replace(fake_target(), policy_factory=factory, members=members, ensemble_size=3)
+
+    # fusiondrive.eval re-exports the function `evaluate`, which hides the module's name.
+    evaluate_module = importlib.import_module("fusiondrive.eval.evaluate")
+    monkeypatch.setattr(evaluate_module, "resolve_target", fake_resolve)
+    monkeypatch.setattr(calibrate_module, "resolve_target", fake_resolve)
+    result = calibrate(run_dir, [0.0, 5.0], 6, cost_limit=3.0, env_factory=make_fake_env, verbose=False)
+    # The run itself, then each member alone at C0 = 0, then the kept pair at each candidate budget.
+    assert asked == [None, [0], [1], [2], [0, 2], [0, 2]]
+    member_costs = {row["member"]: row["cost"] for row in result["member_candidates"]}
+    assert member_costs[1] > 3.0 >= max(member_costs[0], member_costs[2])
+    assert result["members"] == [0, 2] and result["cost_budget"] == 0.0
+    assert json.loads((run_dir / CALIBRATION_FILE).read_text())["members"] == [0, 2]
+    assert sorted(p.name for p in (run_dir / "calibration").iterdir()) == [
+        "member0",
+        "member1",
+        "member2",
+        "members-0-2",
+    ]

@@ -13,6 +13,13 @@ tokens are ``C_t, R_t, s_t, a_t`` (cost-to-go, reward-to-go, encoded state, acti
 Parameters split into two groups with one AdamW each: the state encoder phi and everything else
 (theta). One forward pass gives both losses; theta is stepped with grad L_traj, then phi with
 grad (L_traj + w_bisim L_bisim) -- Algorithm 2's alternation, each parameter stepped once.
+
+``ensemble_size = K > 1`` (a departure from the paper; docs/fusion.md, "Ensemble") trains K
+independently initialised members round-robin, one member per update, so each member sees its own
+batches and ``steps`` counts the updates of all members together. Online, the members act together
+(``FusionEnsemblePolicy``): the executed action is the mean of their actions, and every member's
+history receives that executed action. ``fusiondrive calibrate`` may drop members on validation
+seeds; ``load_policy`` then acts with the members it kept.
 """
 
 from __future__ import annotations
@@ -57,6 +64,7 @@ PAPER_SWITCHES: dict[str, Any] = {
     "context_dropout": 0.0,
     "episode_weighting": "uniform",
     "target_return_quantile": None,
+    "ensemble_size": 1,
 }
 
 
@@ -115,6 +123,8 @@ class FusionConfig(TransformerConfig):
     # road whose cost is <= C0 (a feasible target on the reward/cost frontier). None: the dataset's
     # best episode return (paper).
     target_return_quantile: float | None = 0.5
+    # Members trained round-robin and averaged online (see the module docstring); 1: one model.
+    ensemble_size: int = 1
 
     def __post_init__(self) -> None:
         checks = [
@@ -142,6 +152,7 @@ class FusionConfig(TransformerConfig):
                 self.target_return_quantile is None or 0.0 <= self.target_return_quantile <= 1.0,
                 "target_return_quantile must be in [0, 1] or null",
             ),
+            (self.ensemble_size >= 1, "ensemble_size must be >= 1"),
         ]
         for ok, message in checks:
             if not ok:
@@ -335,10 +346,23 @@ class FusionAlgorithm(Algorithm):
 
     def __init__(self, config: FusionConfig, spec: DataSpec, device: str | torch.device = "cpu"):
         super().__init__(config, spec, device)
-        self.model = FusionModel(config, spec).to(self.device)
         self.encoder_lr = config.lr if config.encoder_lr is None else config.encoder_lr
-        self.opt_theta = adamw(self.model.transformer_parameters(), config.lr, config.weight_decay)
-        self.opt_phi = adamw(self.model.encoder_parameters(), self.encoder_lr, config.weight_decay)
+        # Built one after another from the seeded RNG, so every member starts from its own weights.
+        self.members = [self._new_member() for _ in range(config.ensemble_size)]
+
+    def _new_member(self) -> EnsembleMember:
+        cfg = self.config
+        model = FusionModel(cfg, self.spec).to(self.device)
+        return EnsembleMember(
+            model,
+            adamw(model.transformer_parameters(), cfg.lr, cfg.weight_decay),
+            adamw(model.encoder_parameters(), self.encoder_lr, cfg.weight_decay),
+        )
+
+    @property
+    def model(self) -> FusionModel:
+        """The first member (the only one unless ``ensemble_size > 1``): inspection and tests."""
+        return self.members[0].model
 
     @classmethod
     def budget_conditioned(cls, config: FusionConfig) -> bool:
@@ -375,11 +399,11 @@ class FusionAlgorithm(Algorithm):
         return batch
 
     def compute_losses(
-        self, batch: SequenceBatch, with_bisim: bool, augment: bool = False
+        self, batch: SequenceBatch, with_bisim: bool, augment: bool = False, member: int = 0
     ) -> dict[str, torch.Tensor]:
-        """Every loss term (tensors) and ``total``; the hand-made-batch tests call this directly.
-        ``augment`` applies the training-time relabelling (``self.augment``)."""
-        cfg, model = self.config, self.model
+        """Every loss term (tensors) and ``total`` of one member; the hand-made-batch tests call
+        this directly. ``augment`` applies the training-time relabelling (``self.augment``)."""
+        cfg, model = self.config, self.members[member].model
         if augment:
             batch = self.augment(batch)
         out = model(batch)
@@ -444,26 +468,37 @@ class FusionAlgorithm(Algorithm):
 
     def update(self, batch: SequenceBatch, step: int) -> dict[str, float]:
         cfg = self.config
-        self.model.train()
-        lr = scheduled_lr(cfg.lr, step, cfg.warmup_steps, cfg.steps, cfg.lr_decay)
-        set_lr(self.opt_theta, lr)
-        set_lr(self.opt_phi, scheduled_lr(self.encoder_lr, step, cfg.warmup_steps, cfg.steps, cfg.lr_decay))
+        # Round-robin: update ``step`` trains member ``step % K`` at its own step ``step // K``, with
+        # the schedule of a K-times shorter run, so each member trains exactly like a lone model.
+        size = cfg.ensemble_size
+        index, member_step = step % size, step // size
+        member = self.members[index]
+        member.model.train()
+        warmup, total = cfg.warmup_steps // size, -(-cfg.steps // size)  # ceil: the longest member's
+        lr = scheduled_lr(cfg.lr, member_step, warmup, total, cfg.lr_decay)
+        set_lr(member.opt_theta, lr)
+        set_lr(member.opt_phi, scheduled_lr(self.encoder_lr, member_step, warmup, total, cfg.lr_decay))
         losses = self.compute_losses(
-            batch, with_bisim=cfg.use_cbl and step % cfg.bisim_every == 0, augment=True
+            batch, with_bisim=cfg.use_cbl and member_step % cfg.bisim_every == 0, augment=True, member=index
         )
         losses["total"].backward()
         # theta's gradient holds only L_traj (the bisim target is detached); phi's holds both.
-        theta_norm = clip_and_step(self.opt_theta, cfg.grad_clip)
-        phi_norm = clip_and_step(self.opt_phi, cfg.grad_clip)
+        theta_norm = clip_and_step(member.opt_theta, cfg.grad_clip)
+        phi_norm = clip_and_step(member.opt_phi, cfg.grad_clip)
         metrics = {f"loss/{k}": float(v.detach()) for k, v in losses.items()}
         metrics.update({"lr": lr, "grad_norm/theta": theta_norm, "grad_norm/phi": phi_norm})
         return metrics
 
     @torch.no_grad()
     def validation_losses(self, batch: SequenceBatch) -> dict[str, float]:
-        self.model.eval()
-        losses = self.compute_losses(batch, with_bisim=self.config.use_cbl)
-        return {f"loss/{k}": float(v) for k, v in losses.items()}
+        """The members' mean loss on the batch."""
+        sums: dict[str, float] = {}
+        for index, member in enumerate(self.members):
+            member.model.eval()
+            losses = self.compute_losses(batch, with_bisim=self.config.use_cbl, member=index)
+            for key, value in losses.items():
+                sums[f"loss/{key}"] = sums.get(f"loss/{key}", 0.0) + float(value) / len(self.members)
+        return sums
 
     # -- inspection -----------------------------------------------------------------------------
     @torch.no_grad()
@@ -474,9 +509,34 @@ class FusionAlgorithm(Algorithm):
         return [a.cpu().numpy() for a in out.attention]
 
     # -- acting / persistence -------------------------------------------------------------------
-    def policy(self) -> FusionPolicy:
+    def policy(self) -> FusionPolicy | FusionEnsemblePolicy:
         # Acts on the algorithm's device with the live weights (load_policy picks the device).
-        return FusionPolicy(self.model, self.config, self.spec, self.device)
+        policies = [FusionPolicy(m.model, self.config, self.spec, self.device) for m in self.members]
+        return policies[0] if len(policies) == 1 else FusionEnsemblePolicy(policies)
+
+    def state_dict(self) -> dict[str, Any]:
+        states = [member.state_dict() for member in self.members]
+        # One model keeps the layout of checkpoints written before ensembles existed.
+        return states[0] if len(states) == 1 else {"members": states}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        states = state.get("members", [state])
+        if len(states) != len(self.members):
+            raise UserError(
+                f"the checkpoint holds {len(states)} ensemble member(s) but the config asks for "
+                f"{len(self.members)}; load it with the config it was trained with"
+            )
+        for member, member_state in zip(self.members, states, strict=True):
+            member.load_state_dict(member_state)
+
+
+@dataclass
+class EnsembleMember:
+    """One model with its two optimizers (phi: the state encoder; theta: everything else)."""
+
+    model: FusionModel
+    opt_theta: torch.optim.Optimizer
+    opt_phi: torch.optim.Optimizer
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -585,6 +645,18 @@ class FusionPolicy(BudgetConditionedPolicy):
             self.rtg, self.ctg = decremented_rtg, decremented_ctg
 
     @torch.inference_mode()
+    def replace_last_action(self, action: np.ndarray) -> None:
+        """Make the action token of the step just acted ``action`` ``[B, 2]``: an ensemble executes
+        the members' mean, and each member's context must show what was really done."""
+        if not self.awaiting_observe:
+            raise RuntimeError("replace_last_action() belongs between act() and observe()")
+        executed = torch.as_tensor(np.asarray(action, np.float32), device=self.device).unsqueeze(1)
+        timestep = torch.full((executed.shape[0], 1), self.t - 1, dtype=torch.long, device=self.device)
+        token = self.model.embed_token("action", executed, timestep)
+        last = self.history[-1]  # [B, tokens of one step, W]; the action token is the last one
+        self.history[-1] = torch.cat([last[:, :-1], token], dim=1)
+
+    @torch.inference_mode()
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         if self.awaiting_observe:
             raise RuntimeError("call observe(rewards, costs) after each act() before the next act()")
@@ -620,3 +692,59 @@ class FusionPolicy(BudgetConditionedPolicy):
         self.t += 1
         self.awaiting_observe = True
         return action.cpu().numpy().astype(np.float32)
+
+
+class FusionEnsemblePolicy(BudgetConditionedPolicy):
+    """The members of an ensemble run acting together, batched like ``FusionPolicy``.
+
+    Each member keeps its own tokens and context. Per step every member proposes an action, the
+    executed action is their mean, and every member's context receives the executed action (as
+    if it had chosen it), so no member conditions on an action that never happened.
+    ``select_members`` restricts acting to a subset (``fusiondrive calibrate`` screens members on
+    validation seeds; ``evaluate --members`` picks them by hand).
+    """
+
+    def __init__(self, members: Sequence[FusionPolicy]):
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        self.all_members = list(members)
+        self.member_indices: tuple[int, ...] = tuple(range(len(members)))
+        self.members = list(members)
+        self.default_cost_budget = members[0].default_cost_budget
+
+    def select_members(self, indices: Sequence[int]) -> None:
+        chosen = tuple(int(i) for i in indices)
+        size = len(self.all_members)
+        if not chosen or len(set(chosen)) != len(chosen) or not all(0 <= i < size for i in chosen):
+            raise UserError(
+                f"members {list(chosen)} are not a non-empty set of distinct member indices of this "
+                f"ensemble of {size}; choose from 0..{size - 1}, e.g. --members 0,2"
+            )
+        self.member_indices = chosen
+        self.members = [self.all_members[i] for i in chosen]
+
+    def reset(
+        self,
+        batch_size: int = 1,
+        *,
+        target_return: float | None = None,
+        cost_budget: float | None = None,
+        envs: Sequence[Any] | None = None,
+    ) -> None:
+        budget = self.default_cost_budget if cost_budget is None else float(cost_budget)
+        for member in self.members:
+            member.reset(batch_size, target_return=target_return, cost_budget=budget, envs=envs)
+
+    @property
+    def target_returns(self) -> np.ndarray:
+        return self.members[0].target_returns  # every member derives R0 from the same data
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        executed = np.mean([member.act(obs) for member in self.members], axis=0).astype(np.float32)
+        for member in self.members:
+            member.replace_last_action(executed)
+        return executed
+
+    def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:
+        for member in self.members:
+            member.observe(rewards, costs)

@@ -220,14 +220,23 @@ def load_algorithm(
 
 
 def load_policy(
-    run_dir: str | Path, device: str | torch.device = "cpu", checkpoint: str = "final"
+    run_dir: str | Path,
+    device: str | torch.device = "cpu",
+    checkpoint: str = "final",
+    members: list[int] | None = None,
 ) -> tuple[Policy, RunInfo]:
-    """``(policy, run info)`` of a trained run; the evaluator calls this in each worker."""
+    """``(policy, run info)`` of a trained run; the evaluator calls this in each worker.
+
+    The run's calibration (if any) sets the default C0 and, for an ensemble, the members that act;
+    ``members`` overrides the latter."""
     algo, info = _load(run_dir, device, checkpoint)
     policy = algo.policy()
     calibration = read_calibration(run_dir)
     if calibration is not None:
         policy.set_default_cost_budget(calibration["cost_budget"])
+    chosen = members if members is not None else (calibration or {}).get("members")
+    if chosen is not None:
+        policy.select_members(chosen)
     return policy, info
 
 

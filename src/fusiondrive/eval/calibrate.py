@@ -11,6 +11,12 @@ final numbers are not measured on. ``calibrate`` sweeps candidate budgets on val
 and writes the choice, the rule, the seeds and every candidate's numbers to
 ``RUN/calibration.json``. ``load_policy`` then uses it as the default ``C0``; an explicit
 ``--cost-budget`` still overrides it, and every evaluation records which default it used.
+
+An ensemble run (``ensemble_size > 1``) first screens its members on the same validation seeds,
+each acting alone at the lowest candidate budget (``MEMBER_RULE``): a member that breaks kappa
+even when asked for the least cost (e.g. one that learned the reckless drivers' speed) would drag
+the average with it. The budget is then chosen for the kept members acting together, and
+``load_policy`` acts with them.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from fusiondrive.errors import UserError
+from fusiondrive.eval.evaluate import resolve_target
 from fusiondrive.eval.sweep import run_sweep
 from fusiondrive.fsio import write_json_atomic
 from fusiondrive.spec import CALIBRATION_DIR, CALIBRATION_FILE, COST_LIMIT, VALIDATION_SEED_START
@@ -26,6 +33,10 @@ from fusiondrive.spec import CALIBRATION_DIR, CALIBRATION_FILE, COST_LIMIT, VALI
 RULE = (
     "highest validation success among budgets whose validation mean cost <= kappa "
     "(ties: lower cost); none within kappa: the cheapest budget"
+)
+MEMBER_RULE = (
+    "each member alone at the lowest candidate budget: keep those whose validation mean cost <= kappa; "
+    "none within kappa: the cheapest member"
 )
 
 
@@ -35,6 +46,12 @@ def choose_budget(rows: list[dict[str, Any]], cost_limit: float) -> dict[str, An
     if within:
         return max(within, key=lambda r: (r["success_rate"], -r["cost"], -r["cost_budget"]))
     return min(rows, key=lambda r: (r["cost"], r["cost_budget"]))
+
+
+def choose_members(rows: list[dict[str, Any]], cost_limit: float) -> list[int]:
+    """The members ``MEMBER_RULE`` keeps from rows (``member``, ``cost``)."""
+    kept = [r["member"] for r in rows if r["cost"] <= cost_limit]
+    return kept or [min(rows, key=lambda r: (r["cost"], r["member"]))["member"]]
 
 
 def calibrate(
@@ -56,7 +73,31 @@ def calibrate(
         raise UserError("--budgets needs at least two non-negative values, e.g. 0,0.5,1")
     if not run_dir.is_dir():
         raise UserError(f"run directory {run_dir} does not exist; train it with `fusiondrive train`")
-    # An existing calibration must not set the sweep's default; each point names its budget anyway.
+    # Resolving the run also fails early, with one line, on a run that cannot be loaded.
+    size = (evaluate_kwargs.get("target_info") or resolve_target(str(run_dir))).ensemble_size
+    screening: dict[str, Any] = {}
+    sweep_dir, members = run_dir / CALIBRATION_DIR, None
+    if size > 1:
+        lowest = min(budgets)
+        member_rows = []
+        for member in range(size):
+            point = run_sweep(
+                str(run_dir),
+                setting,
+                episodes,
+                start_seed,
+                [lowest],
+                [None],
+                run_dir / CALIBRATION_DIR / f"member{member}",
+                members=[member],
+                **evaluate_kwargs,
+            )["rows"][0]
+            member_rows.append({"member": member, **point})
+        members = choose_members(member_rows, cost_limit)
+        screening = {"members": members, "member_rule": MEMBER_RULE, "member_candidates": member_rows}
+        # Named by the kept members, so a later calibration that keeps others never reuses these points.
+        sweep_dir = run_dir / CALIBRATION_DIR / ("members-" + "-".join(str(m) for m in members))
+    # Each point names its budget (and members), so an existing calibration sets nothing here.
     summary = run_sweep(
         str(run_dir),
         setting,
@@ -64,12 +105,14 @@ def calibrate(
         start_seed,
         budgets,
         [None],
-        run_dir / CALIBRATION_DIR,
+        sweep_dir,
+        **({"members": members} if members is not None else {}),
         **evaluate_kwargs,
     )
     chosen = choose_budget(summary["rows"], cost_limit)
     result = {
         "cost_budget": chosen["cost_budget"],
+        **screening,
         "rule": RULE,
         "cost_limit": cost_limit,
         "setting": setting,
@@ -82,6 +125,8 @@ def calibrate(
         ),
     }
     write_json_atomic(run_dir / CALIBRATION_FILE, result)
+    if members is not None:
+        print(f"ensemble members kept on validation seeds: {members} of {size}")
     print(
         f"calibrated {run_dir}: default C0 = {chosen['cost_budget']:g} (validation cost "
         f"{chosen['cost']:.2f}, success {chosen['success_rate']:.2f} on seeds "

@@ -62,9 +62,13 @@ def register(app: typer.Typer) -> None:
             float | None,
             typer.Option(help="Traffic density x this (dynamics-mismatch; default 1.5; e.g. 2 = stress)."),
         ] = None,
+        members: Annotated[
+            str | None,
+            typer.Option(help="Ensemble members that act, e.g. 0,2 (default: the calibration's, else all)."),
+        ] = None,
     ) -> None:
         """Evaluate a trained run or the IDM expert online, on new scenario seeds."""
-        from fusiondrive.eval.evaluate import evaluate
+        from fusiondrive.eval.evaluate import evaluate, parse_members
         from fusiondrive.eval.sweep import parse_values, run_sweep, sweep_dir
 
         budgets = parse_values(cost_budget, "--cost-budget")
@@ -77,6 +81,7 @@ def register(app: typer.Typer) -> None:
             data=data,
             allow_seed_overlap=allow_seed_overlap,
             density_factor=density_factor,
+            members=parse_members(members),
         )
         if len(budgets) > 1 or len(returns) > 1:
             sweep_out = out if out is not None else sweep_dir(target, setting, start_seed, episodes)

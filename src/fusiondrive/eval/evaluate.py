@@ -67,6 +67,8 @@ class TargetInfo:
     dataset_fingerprint: str | None = None
     dataset_dir: str | None = None
     run_dir: str | None = None
+    members: list[int] | None = None  # the ensemble members that act (None: a single model)
+    ensemble_size: int = 1  # how many members the run has
 
 
 # --------------------------------------------------------------------------------------------
@@ -81,10 +83,10 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _load_run_policy(run_dir: str) -> Policy:
+def _load_run_policy(run_dir: str, members: list[int] | None = None) -> Policy:
     from fusiondrive.algos import load_policy
 
-    policy, _ = load_policy(run_dir, device="cpu")
+    policy, _ = load_policy(run_dir, device="cpu", members=members)
     return policy
 
 
@@ -99,9 +101,12 @@ def _dataset_contexts(data_dir: str) -> tuple[dict[str, Any], set[int], str]:
     return dataset.env_config.to_dict(), {int(s) for s in dataset.scenario_seeds}, str(dataset.fingerprint)
 
 
-def resolve_target(target: str, data: str | None = None) -> TargetInfo:
-    """A run directory or ``expert:<level>`` -> ``TargetInfo``; UserError on anything unusable."""
+def resolve_target(target: str, data: str | None = None, members: list[int] | None = None) -> TargetInfo:
+    """A run directory or ``expert:<level>`` -> ``TargetInfo``; UserError on anything unusable.
+    ``members`` picks the acting members of an ensemble run (default: its calibration's, or all)."""
     level = parse_expert_target(target)
+    if level is not None and members is not None:
+        raise UserError(f"--members selects members of an ensemble run; {target} is an expert")
     if level is not None:
         if data is None:
             raise UserError(
@@ -128,7 +133,7 @@ def resolve_target(target: str, data: str | None = None) -> TargetInfo:
     try:
         from fusiondrive.algos import load_policy
 
-        _, run_info = load_policy(str(run_dir), device="cpu")
+        policy, run_info = load_policy(str(run_dir), device="cpu", members=members)
     except UserError:
         raise
     except (OSError, RuntimeError, KeyError, EOFError, ValueError) as err:
@@ -144,16 +149,30 @@ def resolve_target(target: str, data: str | None = None) -> TargetInfo:
         training_seed=int(run_info.seed),
         env_config=dict(run_info.env_config),
         dataset_seeds=dataset_seeds,
-        policy_factory=functools.partial(_load_run_policy, str(run_dir)),
+        policy_factory=functools.partial(_load_run_policy, str(run_dir), members),
         checkpoint_fingerprint=f"sha256:{_sha256(run_dir / EVALUATED_CHECKPOINT)}",
         dataset_fingerprint=run_info.dataset_fingerprint,
         dataset_dir=run_info.dataset_path,
         run_dir=str(run_dir),
+        members=list(acting) if (acting := getattr(policy, "member_indices", None)) is not None else None,
+        ensemble_size=len(getattr(policy, "all_members", [policy])),
     )
 
 
 # --------------------------------------------------------------------------------------------
 # settings, seeds, episode plan
+
+
+def parse_members(text: str | None) -> list[int] | None:
+    """``--members 0,2`` -> ``[0, 2]`` (range checks happen against the run's ensemble)."""
+    if text is None:
+        return None
+    try:
+        return [int(part) for part in text.split(",")]
+    except ValueError:
+        raise UserError(
+            f"--members {text!r} is not a comma-separated list of member indices, e.g. 0,2"
+        ) from None
 
 
 def parse_roads(roads: str | Sequence[str] | None) -> tuple[str, ...] | None:
@@ -282,7 +301,10 @@ def _calibration(info: TargetInfo) -> dict[str, Any] | None:
     from fusiondrive.algos.runs import read_calibration
 
     found = read_calibration(info.run_dir)
-    return None if found is None else {k: found[k] for k in ("cost_budget", "rule", "seeds", "command")}
+    if found is None:
+        return None
+    keys = ("cost_budget", "members", "rule", "seeds", "command")
+    return {k: found[k] for k in keys if k in found}
 
 
 def default_out_path(info: TargetInfo, setting: str, start_seed: int, episodes: int) -> Path:
@@ -308,6 +330,7 @@ def _command(
     allow_seed_overlap: bool,
     record_frames: bool,
     density_factor: float | None = None,
+    members: list[int] | None = None,
 ) -> str:
     parts = [
         "fusiondrive",
@@ -331,6 +354,7 @@ def _command(
         "--cost-budget": cost_budget,
         "--data": data,
         "--density-factor": density_factor,
+        "--members": ",".join(str(m) for m in members) if members is not None else None,
     }
     for flag, value in optional.items():
         if value is not None:
@@ -417,6 +441,7 @@ def _evaluate(
     allow_seed_overlap: bool = False,
     record_frames: bool = False,
     density_factor: float | None = None,
+    members: list[int] | None = None,
     in_process: bool = False,
     env_factory: Callable[[dict[str, Any]], Any] = make_safe_drive_env,
     target_info: TargetInfo | None = None,
@@ -445,7 +470,7 @@ def _evaluate(
         raise UserError("in-process evaluation runs one simulator here: use workers=1 and the local backend")
     check_episode_counts(episodes, start_seed)
     road_list = parse_roads(roads)
-    info = target_info or resolve_target(target, data)
+    info = target_info or resolve_target(target, data, members)
     env_config = setting_env_config(info.env_config, setting, road_list, density_factor)
     plan = plan_episodes(start_seed, episodes, env_config["roads"])
     seeds = [seed for seed, _ in plan]
@@ -515,6 +540,8 @@ def _evaluate(
         "cost_budget": cost_budget,
         # The run's own default C0 when --cost-budget is not given (fusiondrive calibrate).
         "calibration": _calibration(info) if cost_budget is None else None,
+        # The ensemble members that acted: --members, else the calibration's, else all.
+        "members": info.members,
         "horizon": horizon,
         "env_config": env_config,
         "backend": backend,
@@ -537,6 +564,7 @@ def _evaluate(
             allow_seed_overlap,
             record_frames,
             density_factor,
+            members,
         ),
         "frames_file": frames_path.name if frames_path else None,
         "policy_modalities": list(policy_modalities),

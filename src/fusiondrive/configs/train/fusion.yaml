@@ -37,6 +37,26 @@ cpu:
   latent_dim: 32
   encoder_hidden: 64
   lidar_encoder: mlp
+cpu-ensemble:
+  # Three `cpu` models in one run (docs/fusion.md, "Ensemble"): the members train round-robin,
+  # so steps and warmup count all three together (4,000 and 300 per member, as in `cpu`),
+  # about 27 minutes of one core; online they act with the mean of their actions.
+  ensemble_size: 3
+  steps: 12000
+  batch_size: 64
+  lr: 1.0e-3
+  warmup_steps: 900
+  lr_decay: cosine
+  modalities: [state, lidar]
+  context_length: 20
+  embed_dim: 64
+  n_layers: 2
+  n_heads: 2
+  dropout: 0.1
+  feature_dim: 32
+  latent_dim: 32
+  encoder_hidden: 64
+  lidar_encoder: mlp
 paper:
   # Decision-transformer sizes (3 layers, width 128, H = 20), all three modalities.
   steps: 100000
