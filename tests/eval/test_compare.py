@@ -16,7 +16,7 @@ from fusiondrive.eval.evaluate import SCHEMA_NAME, SCHEMA_VERSION
 ENV = {"traffic_density": 0.1, "horizon": 100}
 
 
-def _write(path, method, seed, setting, seeds, success, cost=None, env=ENV):
+def _write(path, method, seed, setting, seeds, success, cost=None, env=ENV, members=None):
     episodes = [
         {"seed": s, "success": bool(ok), "cost": float(c), "reward": 10.0 * ok}
         for s, ok, c in zip(seeds, success, cost if cost is not None else [0.0] * len(seeds), strict=True)
@@ -27,6 +27,7 @@ def _write(path, method, seed, setting, seeds, success, cost=None, env=ENV):
         "setting": setting,
         "env_config": env,
         "density_factor": 1.0,
+        "members": members,
     }
     path.write_text(
         json.dumps(
@@ -127,3 +128,17 @@ def test_a_directory_is_searched_like_report_inputs(tmp_path):
     _write(tmp_path / "b.json", "bc-safe", 0, "policy-mismatch", seeds, [1, 0, 0])
     (result,) = compare(str(tmp_path / "a"), str(tmp_path / "b.json"))
     assert result.gaps[0].gap == pytest.approx(2 / 3)
+
+
+def test_members_of_one_ensemble_are_separate_runs(tmp_path):
+    seeds = list(range(2_000_000, 2_000_010))
+    pair = [True] * 8 + [False] * 2
+    _write(tmp_path / "pair.json", "fusion", 0, "policy-mismatch", seeds, pair, members=[0, 1])
+    _write(tmp_path / "m0.json", "fusion", 0, "policy-mismatch", seeds, [True] * 5 + [False] * 5, members=[0])
+    _write(tmp_path / "m1.json", "fusion", 0, "policy-mismatch", seeds, [True] * 7 + [False] * 3, members=[1])
+    (result,) = compare(str(tmp_path / "pair.json"), f"{tmp_path}/m*.json")
+    success = result.gaps[0]
+    assert success.per_run_b == pytest.approx([0.5, 0.7]) and success.gap == pytest.approx(0.8 - 0.6)
+    _write(tmp_path / "m1.json", "fusion", 0, "policy-mismatch", seeds, pair, members=[0])
+    with pytest.raises(UserError, match=r"training seed 0 \(members \[0\]\)"):
+        compare(str(tmp_path / "pair.json"), f"{tmp_path}/m*.json")

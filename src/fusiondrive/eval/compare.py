@@ -29,7 +29,8 @@ Z_95 = 1.959964  # two-sided 95% normal quantile
 
 @dataclass(frozen=True)
 class Side:
-    """One method's episodes of one setting: ``runs[training_seed][scenario_seed] = episode``."""
+    """One method's episodes of one setting: ``runs[run][scenario_seed] = episode``, a run being
+    a training seed and, for an ensemble, the members that acted (``run_key``)."""
 
     method: str
     setting: str
@@ -83,6 +84,18 @@ def load_evaluations(spec: str, option: str) -> list[dict[str, Any]]:
     return evaluations
 
 
+def run_key(config: dict[str, Any]) -> tuple[Any, tuple[int, ...] | None]:
+    """What makes two evaluations two runs: the training seed, and an ensemble's acting members
+    (``evaluate --members``), so members of one ensemble compare as separate runs."""
+    members = config.get("members")
+    return config.get("training_seed"), None if members is None else tuple(int(m) for m in members)
+
+
+def _describe(key: tuple[Any, tuple[int, ...] | None]) -> str:
+    seed, members = key
+    return f"training seed {seed}" + ("" if members is None else f" (members {list(members)})")
+
+
 def load_sides(evaluations: list[dict[str, Any]], option: str, label: str | None = None) -> dict[str, Side]:
     """One method's evaluations, grouped by setting; episodes of one training seed may be split
     over several files (seed ranges), but a scenario seed may appear once per run."""
@@ -90,7 +103,7 @@ def load_sides(evaluations: list[dict[str, Any]], option: str, label: str | None
     if len(methods) != 1:
         raise UserError(f"{option} mixes methods {methods}; give one method's evaluation files")
     sides: dict[str, Side] = {}
-    sources: dict[tuple[str, Any, int], str] = {}
+    sources: dict[tuple[str, Any, int], str] = {}  # (setting, run key, scenario seed) -> file
     for evaluation in evaluations:
         config = evaluation["config"]
         setting = str(config["setting"])
@@ -103,12 +116,12 @@ def load_sides(evaluations: list[dict[str, Any]], option: str, label: str | None
                 f"{option}: {evaluation['path']} was evaluated with another env config than the other "
                 f"{setting} files; compare evaluations of one env config"
             )
-        run = side.runs.setdefault(config.get("training_seed"), {})
+        run = side.runs.setdefault(run_key(config), {})
         for episode in evaluation["episodes"]:
-            key = (setting, config.get("training_seed"), int(episode["seed"]))
+            key = (setting, run_key(config), int(episode["seed"]))
             if key in sources:
                 raise UserError(
-                    f"{option}: scenario seed {key[2]} of training seed {key[1]} ({setting}) is in both "
+                    f"{option}: scenario seed {key[2]} of {_describe(key[1])} ({setting}) is in both "
                     f"{sources[key]} and {evaluation['path']}; give each episode once"
                 )
             sources[key] = evaluation["path"]
