@@ -47,6 +47,10 @@ class Policy(abc.ABC):
         seeds). Only budget-conditioned policies take one."""
         raise TypeError(f"{type(self).__name__} is not conditioned on a cost budget")
 
+    # An ensemble's size and the members that act (None: a single model); ensembles override both.
+    ensemble_size: int = 1
+    member_indices: tuple[int, ...] | None = None
+
     def select_members(self, indices: Sequence[int]) -> None:
         """Act with only these members of an ensemble (chosen on validation seeds)."""
         raise UserError(

@@ -708,20 +708,24 @@ class FusionEnsemblePolicy(BudgetConditionedPolicy):
         if not members:
             raise ValueError("an ensemble needs at least one member")
         self.all_members = list(members)
-        self.member_indices: tuple[int, ...] = tuple(range(len(members)))
-        self.members = list(members)
+        self.ensemble_size = len(members)
+        self.member_indices = tuple(range(len(members)))
         self.default_cost_budget = members[0].default_cost_budget
+
+    @property
+    def members(self) -> list[FusionPolicy]:
+        """The members that act."""
+        return [self.all_members[i] for i in self.member_indices]
 
     def select_members(self, indices: Sequence[int]) -> None:
         chosen = tuple(int(i) for i in indices)
-        size = len(self.all_members)
+        size = self.ensemble_size
         if not chosen or len(set(chosen)) != len(chosen) or not all(0 <= i < size for i in chosen):
             raise UserError(
                 f"members {list(chosen)} are not a non-empty set of distinct member indices of this "
                 f"ensemble of {size}; choose from 0..{size - 1}, e.g. --members 0,2"
             )
         self.member_indices = chosen
-        self.members = [self.all_members[i] for i in chosen]
 
     def reset(
         self,
@@ -740,8 +744,9 @@ class FusionEnsemblePolicy(BudgetConditionedPolicy):
         return self.members[0].target_returns  # every member derives R0 from the same data
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        executed = np.mean([member.act(obs) for member in self.members], axis=0).astype(np.float32)
-        for member in self.members:
+        members = self.members
+        executed = np.mean([member.act(obs) for member in members], axis=0).astype(np.float32)
+        for member in members:
             member.replace_last_action(executed)
         return executed
 

@@ -106,7 +106,7 @@ def calibrate(
         budgets,
         [None],
         sweep_dir,
-        **({"members": members} if members is not None else {}),
+        members=members,
         **evaluate_kwargs,
     )
     chosen = choose_budget(summary["rows"], cost_limit)

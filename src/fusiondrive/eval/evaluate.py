@@ -154,8 +154,8 @@ def resolve_target(target: str, data: str | None = None, members: list[int] | No
         dataset_fingerprint=run_info.dataset_fingerprint,
         dataset_dir=run_info.dataset_path,
         run_dir=str(run_dir),
-        members=list(acting) if (acting := getattr(policy, "member_indices", None)) is not None else None,
-        ensemble_size=len(getattr(policy, "all_members", [policy])),
+        members=None if policy.member_indices is None else list(policy.member_indices),
+        ensemble_size=policy.ensemble_size,
     )
 
 
