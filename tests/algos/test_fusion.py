@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from fusiondrive.algos.fusion import ACTION_LIKELIHOOD_LIMIT, FusionAlgorithm, FusionConfig, FusionPolicy
+from fusiondrive.algos.fusion import (
+    ACTION_LIKELIHOOD_LIMIT,
+    PAPER_SWITCHES,
+    FusionAlgorithm,
+    FusionConfig,
+    FusionPolicy,
+)
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.errors import UserError
@@ -218,6 +224,12 @@ def test_plain_dt_decrement_switch():
     rtg, ctg = run_script(policy, rewards=[2, 4, 1], costs=[0, 0.5, 0.5], target_return=10, cost_budget=1)
     np.testing.assert_allclose(rtg, [10, 8, 4, 3], atol=1e-5)
     np.testing.assert_allclose(ctg, [1, 1, 0.5, 0], atol=1e-5)
+
+
+def test_recipe_decrements_tokens_and_the_paper_keeps_algorithm2():
+    assert not make_algo().policy().use_critics  # the recipe: the plain decrement
+    paper = make_algo(**PAPER_SWITCHES).policy()
+    assert paper.use_critics  # fusion-paper: Algorithm 2's max/min with the critics
 
 
 class _Road:

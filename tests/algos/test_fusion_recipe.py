@@ -10,6 +10,7 @@ from fusiondrive.algos.fusion import PAPER_SWITCHES, FusionAlgorithm, FusionConf
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.algos.trainer import StepBatchSampler
+from fusiondrive.errors import UserError
 from tests.algos.helpers_fusion import TINY, make_batch, tiny_spec
 
 
@@ -76,8 +77,9 @@ def test_direct_conditioning_lets_the_cost_token_move_the_action_at_one_step():
 
 
 class _Episodes:
-    def __init__(self, costs):
+    def __init__(self, costs, success=None):
         self.episode_costs = np.asarray(costs, dtype=np.float64)
+        self.episodes = {"success": np.ones(len(costs), bool) if success is None else np.asarray(success)}
 
 
 def test_cost_weighting_formula_and_floor():
@@ -86,6 +88,18 @@ def test_cost_weighting_formula_and_floor():
     np.testing.assert_allclose(weights, [1.0, 0.75, 0.1, 0.1])
     uniform = FusionConfig(**{**TINY, "episode_weighting": "uniform"})
     assert FusionAlgorithm.sample_weights(_Episodes([0.0, 30.0]), uniform, np.arange(2)) is None
+
+
+def test_failure_factor_scales_only_the_episodes_that_missed_the_goal():
+    episodes = _Episodes([0.0, 1.0, 1.0, 30.0], success=[True, True, False, False])
+    default = FusionAlgorithm.sample_weights(episodes, FusionConfig(**TINY), np.arange(4))
+    np.testing.assert_allclose(default, [1.0, 0.9, 0.9, 0.1])  # factor 1: the cost weight alone
+    config = FusionConfig(**{**TINY, "episode_weight_failure": 0.25})
+    np.testing.assert_allclose(
+        FusionAlgorithm.sample_weights(episodes, config, np.array([2, 1, 3])), [0.225, 0.9, 0.025]
+    )
+    with pytest.raises(UserError, match="episode_weight_failure"):
+        FusionConfig(**{**TINY, "episode_weight_failure": 0.0})
 
 
 def test_weighted_batches_follow_the_weights_and_are_a_function_of_seed_and_step():

@@ -65,6 +65,7 @@ PAPER_SWITCHES: dict[str, Any] = {
     "episode_weighting": "uniform",
     "target_return_quantile": None,
     "ensemble_size": 1,
+    "token_update": "auto",
 }
 
 
@@ -97,7 +98,6 @@ class FusionConfig(TransformerConfig):
     # optimization
     encoder_lr: float | None = None  # None: same as lr
     # online policy (Algorithm 2); R0 = target_return, or from the data when None (below)
-    token_update: str = "auto"  # "fusion": max/min with critics; "dt": plain decrement; auto: fusion iff CEWM
     # -- departures from the paper's text (docs/fusion.md, "Recipe"); PAPER_SWITCHES undoes them --
     # "ctg": the C token is the cost still to come (paper). "budget": the budget still unspent,
     # B - (cost so far), for a budget B drawn per window in [C_episode, C_episode + budget_slack]:
@@ -119,12 +119,21 @@ class FusionConfig(TransformerConfig):
     episode_weighting: str = "cost"
     episode_weight_cost_max: float = 10.0
     episode_weight_floor: float = 0.1
+    # Extra factor on the weight of episodes that did not reach the goal (1: none). A crash or a
+    # departure costs exactly 1, so the cost weight barely separates a careful success from a
+    # careless failure at a roundabout; this says which of the two to reproduce.
+    episode_weight_failure: float = 1.0
     # R0 when target_return is None: this quantile of the returns of the data's episodes on the same
     # road whose cost is <= C0 (a feasible target on the reward/cost frontier). None: the dataset's
     # best episode return (paper).
     target_return_quantile: float | None = 0.5
     # Members trained round-robin and averaged online (see the module docstring); 1: one model.
     ensemble_size: int = 1
+    # How the online policy moves its tokens: "dt" subtracts the reward and cost just received;
+    # "fusion" (Algorithm 2) takes max/min with the critics' predictions; "auto": fusion iff CEWM.
+    # The critics' max with R pushed the return token up mid-episode; the plain decrement drove
+    # at least as well at lower cost on validation seeds (docs/fusion.md, "Recipe").
+    token_update: str = "dt"
 
     def __post_init__(self) -> None:
         checks = [
@@ -148,6 +157,7 @@ class FusionConfig(TransformerConfig):
             ),
             (self.episode_weight_cost_max > 0, "episode_weight_cost_max must be > 0"),
             (0.0 < self.episode_weight_floor <= 1.0, "episode_weight_floor must be in (0, 1]"),
+            (0.0 < self.episode_weight_failure <= 1.0, "episode_weight_failure must be in (0, 1]"),
             (
                 self.target_return_quantile is None or 0.0 <= self.target_return_quantile <= 1.0,
                 "target_return_quantile must be in [0, 1] or null",
@@ -373,7 +383,9 @@ class FusionAlgorithm(Algorithm):
         if config.episode_weighting == "uniform":
             return None
         costs = np.asarray(dataset.episode_costs, dtype=np.float64)[episodes]
-        return np.maximum(config.episode_weight_floor, 1.0 - costs / config.episode_weight_cost_max)
+        weights = np.maximum(config.episode_weight_floor, 1.0 - costs / config.episode_weight_cost_max)
+        reached_goal = np.asarray(dataset.episodes["success"], dtype=bool)[episodes]
+        return np.where(reached_goal, weights, weights * config.episode_weight_failure)
 
     # -- training -------------------------------------------------------------------------------
     def augment(self, batch: SequenceBatch) -> SequenceBatch:
