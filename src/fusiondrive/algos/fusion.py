@@ -568,12 +568,13 @@ class FusionPolicy(BudgetConditionedPolicy):
 
     The context holds the last ``H - 1`` complete steps as already-embedded tokens (each frame is
     encoded once); with the current step the window is ``min(t + 1, H)`` steps
-    (``base.context_history``). To act at step ``t`` the transformer runs the cached steps, reads
-    the critics at the action token of step ``t - 1`` (``R_hat_t``, ``C_hat_t``), sets
-    ``R_t = max(R_hat_t, R_{t-1} - r_{t-1})`` and ``C_t = max(0, min(C_hat_t, C_{t-1} - c_{t-1}))``
-    (or the plain DT decrement), then runs ``C_t, R_t, s_t`` against the cached keys/values and
-    takes ``tanh(mean)`` of the policy at the state token. At ``t = 0`` the window is just
-    ``C_0, R_0, s_0``: no padding, no zero-filled steps.
+    (``base.context_history``). To act at step ``t`` the transformer runs the cached steps and
+    moves the tokens: the plain decrement ``R_t = R_{t-1} - r_{t-1}``, ``C_t = C_{t-1} - c_{t-1}``
+    (``token_update: dt``, the recipe), or Algorithm 2, which reads the critics at the action token
+    of step ``t - 1`` (``R_hat_t``, ``C_hat_t``) and sets ``R_t = max(R_hat_t, R_{t-1} - r_{t-1})``,
+    ``C_t = max(0, min(C_hat_t, C_{t-1} - c_{t-1}))``; then it runs ``C_t, R_t, s_t`` against the
+    cached keys/values and takes ``tanh(mean)`` of the policy at the state token. At ``t = 0``
+    the window is just ``C_0, R_0, s_0``: no padding, no zero-filled steps.
     """
 
     def __init__(
