@@ -97,7 +97,6 @@ class FusionConfig(TransformerConfig):
     bisim_scale: str = "per_dim"
     # optimization
     encoder_lr: float | None = None  # None: same as lr
-    # online policy (Algorithm 2); R0 = target_return, or from the data when None (below)
     # -- departures from the paper's text (docs/fusion.md, "Recipe"); PAPER_SWITCHES undoes them --
     # "ctg": the C token is the cost still to come (paper). "budget": the budget still unspent,
     # B - (cost so far), for a budget B drawn per window in [C_episode, C_episode + budget_slack]:
@@ -131,8 +130,9 @@ class FusionConfig(TransformerConfig):
     ensemble_size: int = 1
     # How the online policy moves its tokens: "dt" subtracts the reward and cost just received;
     # "fusion" (Algorithm 2) takes max/min with the critics' predictions; "auto": fusion iff CEWM.
-    # The critics' max with R pushed the return token up mid-episode; the plain decrement drove
-    # at least as well at lower cost on validation seeds (docs/fusion.md, "Recipe").
+    # At C0 = 0 both hold C at 0; Algorithm 2 also never lets R fall below the reward critic's
+    # estimate. The plain decrement drove at least as well at lower cost on validation seeds
+    # (docs/fusion.md, "Recipe").
     token_update: str = "dt"
 
     def __post_init__(self) -> None:

@@ -116,9 +116,10 @@ def load_sides(evaluations: list[dict[str, Any]], option: str, label: str | None
                 f"{option}: {evaluation['path']} was evaluated with another env config than the other "
                 f"{setting} files; compare evaluations of one env config"
             )
-        run = side.runs.setdefault(run_key(config), {})
+        this_run = run_key(config)
+        run = side.runs.setdefault(this_run, {})
         for episode in evaluation["episodes"]:
-            key = (setting, run_key(config), int(episode["seed"]))
+            key = (setting, this_run, int(episode["seed"]))
             if key in sources:
                 raise UserError(
                     f"{option}: scenario seed {key[2]} of {_describe(key[1])} ({setting}) is in both "
