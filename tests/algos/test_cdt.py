@@ -163,6 +163,31 @@ def test_cost_token_transform():
         CDTConfig(**TINY, cost_token="inverse")
 
 
+def test_log1p_token_transform_is_what_both_token_embeddings_read():
+    """``token_transform: log1p``: the R and C embeddings (and cat_cost_feat's copy) read
+    ``sign(x) log1p(|x|)`` of the tokens; ``linear`` (OSRL's) reads them as they are."""
+    torch.manual_seed(0)
+    algo = CDT(CDTConfig(**{**TINY, "dropout": 0.0}, token_transform="log1p"), _spec())
+    model = algo.model
+    width = model.embed["ctg"].out_features
+    size, horizon = 2, algo.config.context_length
+    mask = torch.ones(size, horizon, dtype=torch.bool)
+    ctg = torch.tensor([[0.0] * horizon, [3.0] * horizon])
+    rtg = torch.tensor([[-0.5] * horizon, [2.0] * horizon])
+    latent = model.encode({"state": torch.randn(size, horizon, 4)})
+    inputs = (latent, torch.zeros(size, horizon, 2), torch.arange(horizon).repeat(size, 1), mask)
+    features, _, _ = model(rtg, ctg, *inputs)
+    logged = model.embed["ctg"](torch.log1p(ctg).unsqueeze(-1))
+    torch.testing.assert_close(features[..., width:], logged)
+    # The same weights read the transformed tokens as a linear model would read pre-transformed ones.
+    model.token_transform = "linear"
+    pre, _, _ = model(torch.sign(rtg) * torch.log1p(rtg.abs()), torch.log1p(ctg), *inputs)
+    torch.testing.assert_close(pre, features)
+    assert not torch.allclose(model(rtg, ctg, *inputs)[0], features)
+    with pytest.raises(UserError, match="token_transform"):
+        CDTConfig(**TINY, token_transform="sqrt")
+
+
 def test_default_return_target_is_on_the_frontier_at_the_budget():
     spec = _spec()
     assert data_target_return(spec, 1.0, "straight") == 30.0

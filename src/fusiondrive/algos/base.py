@@ -75,6 +75,17 @@ class TransformerConfig(SequenceConfig):
 # The lr schedules after warmup (models.optim.scheduled_lr).
 LR_DECAYS = ("none", "cosine")
 
+# What a sequence model's embeddings read of a scaled return/cost token (``token_input``).
+TOKEN_TRANSFORMS = ("linear", "log1p")
+
+
+def token_input(value: torch.Tensor, transform: str) -> torch.Tensor:
+    """``"log1p"``: ``sign(x) log1p(|x|)``. Costs-to-go span 0..100+, and a linear embedding
+    followed by LayerNorm cannot tell 0 from 0.5 once 10 and 100 set its scale."""
+    if transform == "log1p":
+        return torch.sign(value) * torch.log1p(value.abs())
+    return value
+
 
 def context_history(context_length: int) -> deque:
     """The memory of a sequence policy acting online (FUSION's and CDT's count it this way).

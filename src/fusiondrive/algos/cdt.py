@@ -50,7 +50,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import LR_DECAYS, Algorithm, TransformerConfig, context_history
+from fusiondrive.algos.base import (
+    LR_DECAYS,
+    TOKEN_TRANSFORMS,
+    Algorithm,
+    TransformerConfig,
+    context_history,
+    token_input,
+)
 from fusiondrive.algos.registry import register
 from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.errors import UserError
@@ -90,6 +97,8 @@ class CDTConfig(TransformerConfig):
     relabel_return_gap: float = 0.1  # R* - F(C*) up to this share of the road's return range
     cost_token: str = "remaining"  # "remaining": C_t; "reversed": cost_offset - C_t (OSRL: 50 - C)
     cost_offset: float = 10.0
+    # What the R and C embeddings read of their tokens (algos.base.token_input). OSRL's is linear.
+    token_transform: str = "linear"
     # OSRL's cat_cost_feat (an option there, on here): the cost token's embedding (detached) is
     # concatenated to the state token's output before the policy head, a path from the budget to
     # the action that attention cannot ignore. Without it the budget did not bind on validation
@@ -102,6 +111,7 @@ class CDTConfig(TransformerConfig):
             (self.lidar_encoder in LIDAR_ENCODERS, f"lidar_encoder must be one of {LIDAR_ENCODERS}"),
             (0.0 <= self.augment_prob < 1.0, f"augment_prob must be in [0, 1), got {self.augment_prob}"),
             (self.cost_token in COST_TOKENS, f"cost_token must be one of {COST_TOKENS}"),
+            (self.token_transform in TOKEN_TRANSFORMS, f"token_transform must be one of {TOKEN_TRANSFORMS}"),
             (self.c_max is None or self.c_max > 0, f"c_max must be positive or null, got {self.c_max}"),
             (self.relabel_targets >= 1, "relabel_targets must be >= 1"),
             (self.relabel_return_gap >= 0, "relabel_return_gap must be >= 0"),
@@ -313,6 +323,7 @@ class CDTModel(nn.Module):
         self.embed_ln = nn.LayerNorm(width)
         self.transformer = CausalTransformer(width, config.n_layers, config.n_heads, config.dropout)
         self.cat_cost_feat = config.cat_cost_feat
+        self.token_transform = config.token_transform
         self.policy_head = PolicyHead(2 * width if config.cat_cost_feat else width, spec.action_dim)
         self.cost_head = nn.Linear(width, 1)
 
@@ -333,8 +344,8 @@ class CDTModel(nn.Module):
         kinds = len(TOKEN_KINDS)
         time = self.embed_time(timesteps.long().clamp(0, self.max_timestep))
         embeds = [
-            self.embed["rtg"](rtg.unsqueeze(-1)),
-            self.embed["ctg"](ctg.unsqueeze(-1)),
+            self.embed["rtg"](token_input(rtg, self.token_transform).unsqueeze(-1)),
+            self.embed["ctg"](token_input(ctg, self.token_transform).unsqueeze(-1)),
             self.embed["state"](latent),
             self.embed["action"](actions),
         ]

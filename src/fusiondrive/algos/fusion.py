@@ -34,7 +34,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusiondrive.algos.base import LR_DECAYS, Algorithm, TransformerConfig, context_history
+from fusiondrive.algos.base import (
+    LR_DECAYS,
+    TOKEN_TRANSFORMS,
+    Algorithm,
+    TransformerConfig,
+    context_history,
+    token_input,
+)
 from fusiondrive.algos.registry import register
 from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.errors import UserError
@@ -54,7 +61,6 @@ TOKEN_UPDATES = ("auto", "fusion", "dt")
 ACTION_LOSSES = ("nll", "mse")
 BISIM_SCALES = ("per_dim", "sum")
 COST_TOKENS = ("ctg", "budget")
-TOKEN_TRANSFORMS = ("linear", "log1p")
 EPISODE_WEIGHTINGS = ("uniform", "cost")
 # The paper's text, switch by switch: `fusion-paper` registers these on top of any preset.
 PAPER_SWITCHES: dict[str, Any] = {
@@ -231,9 +237,7 @@ class FusionModel(nn.Module):
 
     def token_input(self, value: torch.Tensor) -> torch.Tensor:
         """What the network reads of a scaled return/cost token (Algorithm 2 works on the raw value)."""
-        if self.config.token_transform == "log1p":
-            return torch.sign(value) * torch.log1p(value.abs())
-        return value
+        return token_input(value, self.config.token_transform)
 
     def embed_token(self, kind: str, value: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
         time = self.embed_time(timesteps.long().clamp(0, self.max_timestep))
