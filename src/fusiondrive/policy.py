@@ -47,9 +47,11 @@ class Policy(abc.ABC):
         seeds). Only budget-conditioned policies take one."""
         raise TypeError(f"{type(self).__name__} is not conditioned on a cost budget")
 
-    # An ensemble's size and the members that act (None: a single model); ensembles override both.
+    # An ensemble's size, the members that act and how their actions combine (None: a single
+    # model); ensembles override all three.
     ensemble_size: int = 1
     member_indices: tuple[int, ...] | None = None
+    ensemble_action: str | None = None
 
     def select_members(self, indices: Sequence[int]) -> None:
         """Act with only these members of an ensemble (chosen on validation seeds)."""

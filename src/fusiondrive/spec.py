@@ -22,6 +22,8 @@ from fusiondrive.errors import UserError
 
 VECTOR_MODALITIES = ("state", "lidar")
 IMAGE_MODALITIES = ("bev",)  # uint8 images, read lazily from disk; vectors may be loaded into RAM
+# The env's action, [B, 2] in [-1, 1], component by component; a negative throttle brakes.
+ACTION_COMPONENTS = ("steering", "throttle")
 
 # The paper's episodic cost limit kappa; a dataset manifest may record another as "cost_limit".
 COST_LIMIT = 1.0

@@ -187,6 +187,8 @@ def test_bad_config_is_a_user_error():
         FusionConfig(token_update="sometimes")
     with pytest.raises(UserError, match="needs use_cewm"):
         FusionConfig(use_cewm=False, token_update="fusion")
+    with pytest.raises(UserError, match="ensemble_action"):
+        FusionConfig(ensemble_action="median")
 
 
 # -- Algorithm 2 -----------------------------------------------------------------------------------

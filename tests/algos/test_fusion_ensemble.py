@@ -115,18 +115,31 @@ def test_identical_members_act_exactly_like_one():
     np.testing.assert_allclose(rollout(policy, obs), rollout(lone, obs), atol=1e-6)
 
 
-def test_the_ensemble_executes_the_mean_and_every_member_remembers_it():
-    algo = make_ensemble(2)
+def combined(proposals: list[np.ndarray], rule: str) -> np.ndarray:
+    """What ``ensemble_action: rule`` executes, written out: the mean, or the mean steering with the
+    lowest throttle."""
+    stacked = np.stack(proposals)
+    if rule == "mean":
+        return stacked.mean(axis=0)
+    return np.stack([stacked[:, :, 0].mean(axis=0), stacked[:, :, 1].min(axis=0)], axis=-1)
+
+
+@pytest.mark.parametrize("rule", ["mean", "cautious"])
+def test_the_ensemble_executes_its_combined_action_and_every_member_remembers_it(rule):
+    algo = make_ensemble(2, ensemble_action=rule)
     policy = algo.policy()
+    assert policy.ensemble_action == rule
     obs = observations(2)
     alone = [FusionPolicy(m.model, algo.config, algo.spec) for m in algo.members]
     for member in alone:
         member.reset(2, cost_budget=0.0)
     proposals = [member.act(obs[0]) for member in alone]
-    assert not np.allclose(proposals[0], proposals[1])  # the members disagree
+    assert (np.abs(proposals[0] - proposals[1]) > 1e-5).all()  # the members disagree on both components
     policy.reset(2, cost_budget=0.0)
     executed = policy.act(obs[0])
-    np.testing.assert_allclose(executed, np.mean(proposals, axis=0), atol=1e-6)
+    np.testing.assert_allclose(executed, combined(proposals, rule), atol=1e-6)
+    if rule == "cautious":
+        assert (executed[:, 1] < np.mean(proposals, axis=0)[:, 1]).all()
     zero = torch.zeros(2, 1, dtype=torch.long)
     for member in policy.members:
         expected = member.model.embed_token("action", torch.as_tensor(executed).unsqueeze(1), zero)
@@ -137,7 +150,7 @@ def test_the_ensemble_executes_the_mean_and_every_member_remembers_it():
     for member in alone:
         member.replace_last_action(executed)
         member.observe(np.ones(2), np.zeros(2))
-    np.testing.assert_allclose(second, np.mean([m.act(obs[1]) for m in alone], axis=0), atol=1e-6)
+    np.testing.assert_allclose(second, combined([m.act(obs[1]) for m in alone], rule), atol=1e-6)
     with pytest.raises(RuntimeError, match="between act"):
         alone[0].observe(np.ones(2), np.zeros(2)) or alone[0].replace_last_action(executed)
 
@@ -190,7 +203,9 @@ def test_load_policy_acts_with_the_calibrated_members_unless_told_otherwise(ense
         assert resolve_target(str(run), members=[1]).members == [1]
     finally:
         (run / CALIBRATION_FILE).unlink()
+    assert resolve_target(str(run)).ensemble_action == "cautious"  # the default, recorded by evaluate
     assert resolve_target(str(single)).members is None
+    assert resolve_target(str(single)).ensemble_action is None
     with pytest.raises(UserError, match="single model"):
         resolve_target(str(single), members=[0])
     with pytest.raises(UserError, match="member indices"):

@@ -81,7 +81,8 @@ def test_calibration_screens_ensemble_members_then_chooses_the_budget_for_the_ke
     def fake_resolve(target, data=None, members=None):
         asked.append(members)
         factory = functools.partial(make_ensemble_budget_policy, members)
-        return dataclasses.replace(fake_target(), policy_factory=factory, members=members, ensemble_size=3)
+        changes = dict(members=members, ensemble_size=3, ensemble_action="cautious")
+        return dataclasses.replace(fake_target(), policy_factory=factory, **changes)
 
     # fusiondrive.eval re-exports the function `evaluate`, which hides the module's name.
     evaluate_module = importlib.import_module("fusiondrive.eval.evaluate")
@@ -98,5 +99,5 @@ def test_calibration_screens_ensemble_members_then_chooses_the_budget_for_the_ke
         "member0",
         "member1",
         "member2",
-        "members-0-2",
+        "members-0-2-cautious",
     ]

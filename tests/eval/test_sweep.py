@@ -12,8 +12,8 @@ from tests.eval.fakes import make_budget_policy, make_fake_env
 from tests.eval.test_evaluate import fake_target
 
 
-def sweep(tmp_path, budgets, returns=(None,)):
-    info = dataclasses.replace(fake_target(), policy_factory=make_budget_policy)
+def sweep(tmp_path, budgets, returns=(None,), **target_changes):
+    info = dataclasses.replace(fake_target(), policy_factory=make_budget_policy, **target_changes)
     return run_sweep(
         "fake-run",
         "policy-mismatch",
@@ -53,6 +53,32 @@ def test_an_interrupted_sweep_keeps_its_finished_points(tmp_path):
     summary = sweep(tmp_path, [0.0, 2.0, 5.0])
     assert (tmp_path / "sweep" / "C0_Rdefault.json").stat().st_mtime_ns == first
     assert len(summary["rows"]) == 3
+
+
+@pytest.mark.parametrize(
+    "first, second, field",
+    [
+        ({}, {"checkpoint_fingerprint": "sha256:retrained"}, "checkpoint_fingerprint"),
+        ({"members": [0, 1]}, {"members": [0, 2]}, "members"),
+        (
+            {"members": [0, 1], "ensemble_action": "mean"},
+            {"members": [0, 1], "ensemble_action": "cautious"},
+            "ensemble_action",
+        ),
+    ],
+)
+def test_a_sweep_refuses_to_keep_another_policys_point(tmp_path, first, second, field):
+    sweep(tmp_path, [0.0], **first)
+    kept = (tmp_path / "sweep" / "C0_Rdefault.json").read_bytes()
+    with pytest.raises(UserError, match=f"holds another evaluation \\({field} "):
+        sweep(tmp_path, [0.0, 2.0], **second)
+    assert (tmp_path / "sweep" / "C0_Rdefault.json").read_bytes() == kept  # nothing overwritten
+
+
+def test_one_acting_member_matches_however_the_ensemble_combines(tmp_path):
+    sweep(tmp_path, [0.0], members=[1], ensemble_action="mean")
+    summary = sweep(tmp_path, [0.0, 2.0], members=[1], ensemble_action="cautious")
+    assert len(summary["rows"]) == 2
 
 
 def test_spearman_matches_hand_computed_ranks():

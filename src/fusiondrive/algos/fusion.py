@@ -17,8 +17,9 @@ grad (L_traj + w_bisim L_bisim) -- Algorithm 2's alternation, each parameter ste
 ``ensemble_size = K > 1`` (a departure from the paper; docs/fusion.md, "Ensemble") trains K
 independently initialised members round-robin, one member per update, so each member sees its own
 batches and ``steps`` counts the updates of all members together. Online, the members act together
-(``FusionEnsemblePolicy``): the executed action is the mean of their actions, and every member's
-history receives that executed action. ``fusiondrive calibrate`` may drop members on validation
+(``FusionEnsemblePolicy``): the executed action is their mean steering with their lowest throttle
+(``ensemble_action: cautious``; ``mean`` averages both), and every member's history receives that
+executed action. ``fusiondrive calibrate`` may drop members on validation
 seeds; ``load_policy`` then acts with the members it kept.
 """
 
@@ -52,12 +53,14 @@ from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.models.optim import adamw, clip_and_step, scheduled_lr, set_lr
 from fusiondrive.models.transformer import CausalTransformer, KVCache
 from fusiondrive.policy import BudgetConditionedPolicy
-from fusiondrive.spec import IMAGE_MODALITIES, DataSpec
+from fusiondrive.spec import ACTION_COMPONENTS, IMAGE_MODALITIES, DataSpec
 
 # The tanh-Gaussian density explodes at |a| = 1 (atanh -> inf); expert data hits the limits often
 # (full brake), so the likelihood is taken at actions pulled this far inside.
 ACTION_LIKELIHOOD_LIMIT = 0.999
 TOKEN_UPDATES = ("auto", "fusion", "dt")
+ENSEMBLE_ACTIONS = ("mean", "cautious")
+THROTTLE = ACTION_COMPONENTS.index("throttle")
 ACTION_LOSSES = ("nll", "mse")
 BISIM_SCALES = ("per_dim", "sum")
 COST_TOKENS = ("ctg", "budget")
@@ -132,8 +135,15 @@ class FusionConfig(TransformerConfig):
     # road whose cost is <= C0 (a feasible target on the reward/cost frontier). None: the dataset's
     # best episode return (paper).
     target_return_quantile: float | None = 0.5
-    # Members trained round-robin and averaged online (see the module docstring); 1: one model.
+    # Members trained round-robin and acting together online (see the module docstring); 1: one model.
     ensemble_size: int = 1
+    # How an ensemble's members' proposals become the executed action. "mean": the mean of both
+    # components. "cautious": the mean steering with the lowest throttle any member proposes (the
+    # hardest brake). The members agree where the data is dense and disagree where it is thin
+    # (denser traffic than the data's, a merge it rarely saw); there, driving as slowly as the most
+    # careful member is the pessimistic choice, as offline RL takes the minimum over a critic
+    # ensemble. Measured on validation seeds: docs/fusion.md, "Ensemble".
+    ensemble_action: str = "cautious"
     # How the online policy moves its tokens: "dt" subtracts the reward and cost just received;
     # "fusion" (Algorithm 2) takes max/min with the critics' predictions; "auto": fusion iff CEWM.
     # At C0 = 0 both hold C at 0; Algorithm 2 also never lets R fall below the reward critic's
@@ -169,6 +179,7 @@ class FusionConfig(TransformerConfig):
                 "target_return_quantile must be in [0, 1] or null",
             ),
             (self.ensemble_size >= 1, "ensemble_size must be >= 1"),
+            (self.ensemble_action in ENSEMBLE_ACTIONS, f"ensemble_action must be one of {ENSEMBLE_ACTIONS}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -528,7 +539,9 @@ class FusionAlgorithm(Algorithm):
     def policy(self) -> FusionPolicy | FusionEnsemblePolicy:
         # Acts on the algorithm's device with the live weights (load_policy picks the device).
         policies = [FusionPolicy(m.model, self.config, self.spec, self.device) for m in self.members]
-        return policies[0] if len(policies) == 1 else FusionEnsemblePolicy(policies)
+        if len(policies) == 1:
+            return policies[0]
+        return FusionEnsemblePolicy(policies, self.config.ensemble_action)
 
     def state_dict(self) -> dict[str, Any]:
         states = [member.state_dict() for member in self.members]
@@ -715,15 +728,19 @@ class FusionEnsemblePolicy(BudgetConditionedPolicy):
     """The members of an ensemble run acting together, batched like ``FusionPolicy``.
 
     Each member keeps its own tokens and context. Per step every member proposes an action, the
-    executed action is their mean, and every member's context receives the executed action (as
-    if it had chosen it), so no member conditions on an action that never happened.
+    executed action combines them (``ensemble_action``: ``mean``, or ``cautious``: the mean steering
+    with the members' lowest throttle), and every member's context receives the executed action
+    (as if it had chosen it), so no member conditions on an action that never happened.
     ``select_members`` restricts acting to a subset (``fusiondrive calibrate`` screens members on
     validation seeds; ``evaluate --members`` picks them by hand).
     """
 
-    def __init__(self, members: Sequence[FusionPolicy]):
+    def __init__(self, members: Sequence[FusionPolicy], ensemble_action: str = "cautious"):
         if not members:
             raise ValueError("an ensemble needs at least one member")
+        if ensemble_action not in ENSEMBLE_ACTIONS:
+            raise ValueError(f"ensemble_action must be one of {ENSEMBLE_ACTIONS}, got {ensemble_action!r}")
+        self.ensemble_action = ensemble_action
         self.all_members = list(members)
         self.ensemble_size = len(members)
         self.member_indices = tuple(range(len(members)))
@@ -762,7 +779,11 @@ class FusionEnsemblePolicy(BudgetConditionedPolicy):
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         members = self.members
-        executed = np.mean([member.act(obs) for member in members], axis=0).astype(np.float32)
+        proposals = np.stack([member.act(obs) for member in members])  # [members, B, 2]
+        executed = proposals.mean(axis=0)
+        if self.ensemble_action == "cautious":
+            executed[:, THROTTLE] = proposals[:, :, THROTTLE].min(axis=0)
+        executed = executed.astype(np.float32)
         for member in members:
             member.replace_last_action(executed)
         return executed

@@ -19,6 +19,7 @@ from fusiondrive.envs.assets import assets_available, ensure_offline_assets, req
 from fusiondrive.envs.config import TRAFFIC_STYLES, EnvConfig, TrafficStyle, road_blocks
 from fusiondrive.envs.reward_cost import compute_cost, compute_reward, mps_to_kph
 from fusiondrive.errors import UserError
+from fusiondrive.spec import ACTION_COMPONENTS
 
 LIDAR_BEAMS = 240
 # Ego state (9) + navigation to the next two checkpoints (2 x 5); layout in docs/env.md.
@@ -347,7 +348,7 @@ class SafeDriveEnv(gym.Env):
         env_cls = _metadrive_classes()
         self._md = env_cls(metadrive_config(self.config, use_render=render_mode == "human"))
         self.observation_space = self._md.observation_space
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(len(ACTION_COMPONENTS),), dtype=np.float32)
         self._road: str | None = None
         self._seed: int | None = None
         self._steps = 0

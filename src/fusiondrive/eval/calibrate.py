@@ -74,7 +74,8 @@ def calibrate(
     if not run_dir.is_dir():
         raise UserError(f"run directory {run_dir} does not exist; train it with `fusiondrive train`")
     # Resolving the run also fails early, with one line, on a run that cannot be loaded.
-    size = (evaluate_kwargs.get("target_info") or resolve_target(str(run_dir))).ensemble_size
+    info = evaluate_kwargs.get("target_info") or resolve_target(str(run_dir))
+    size = info.ensemble_size
     screening: dict[str, Any] = {}
     sweep_dir, members = run_dir / CALIBRATION_DIR, None
     if size > 1:
@@ -95,8 +96,11 @@ def calibrate(
             member_rows.append({"member": member, **point})
         members = choose_members(member_rows, cost_limit)
         screening = {"members": members, "member_rule": MEMBER_RULE, "member_candidates": member_rows}
-        # Named by the kept members, so a later calibration that keeps others never reuses these points.
-        sweep_dir = run_dir / CALIBRATION_DIR / ("members-" + "-".join(str(m) for m in members))
+        # Named by the kept members and how they combine, so a later calibration that keeps others
+        # (or a run that combines them otherwise) never reuses these points.
+        kept = "-".join(str(m) for m in members)
+        rule = f"-{info.ensemble_action}" if len(members) > 1 and info.ensemble_action else ""
+        sweep_dir = run_dir / CALIBRATION_DIR / f"members-{kept}{rule}"
     # Each point names its budget (and members), so an existing calibration sets nothing here.
     summary = run_sweep(
         str(run_dir),

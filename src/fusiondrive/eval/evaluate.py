@@ -69,6 +69,7 @@ class TargetInfo:
     run_dir: str | None = None
     members: list[int] | None = None  # the ensemble members that act (None: a single model)
     ensemble_size: int = 1  # how many members the run has
+    ensemble_action: str | None = None  # how the members' actions combine (None: a single model)
 
 
 # --------------------------------------------------------------------------------------------
@@ -156,6 +157,7 @@ def resolve_target(target: str, data: str | None = None, members: list[int] | No
         run_dir=str(run_dir),
         members=None if policy.member_indices is None else list(policy.member_indices),
         ensemble_size=policy.ensemble_size,
+        ensemble_action=policy.ensemble_action,
     )
 
 
@@ -542,6 +544,8 @@ def _evaluate(
         "calibration": _calibration(info) if cost_budget is None else None,
         # The ensemble members that acted: --members, else the calibration's, else all.
         "members": info.members,
+        # How an ensemble combined its members' actions (FusionConfig.ensemble_action; None: one model).
+        "ensemble_action": info.ensemble_action,
         "horizon": horizon,
         "env_config": env_config,
         "backend": backend,

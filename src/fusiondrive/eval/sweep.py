@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from fusiondrive.errors import UserError
-from fusiondrive.eval.evaluate import evaluate, load_evaluation
+from fusiondrive.eval.evaluate import TargetInfo, evaluate, load_evaluation, resolve_target
 from fusiondrive.fsio import write_json_atomic
 
 SWEEP_SCHEMA = "fusiondrive.sweep"
@@ -98,6 +98,28 @@ def _level_references(dataset_dir: str | None) -> list[dict[str, Any]]:
     return rows
 
 
+def _check_same_evaluation(
+    path: Path, config: dict[str, Any], setting: str, start_seed: int, episodes: int, info: TargetInfo
+) -> None:
+    """A kept point must be this sweep's point: same scenarios and the same acting policy (weights,
+    ensemble members, how the members' actions combine), else it is another evaluation's."""
+    expected = {
+        "setting": setting,
+        "start_seed": start_seed,
+        "episodes": episodes,
+        "checkpoint_fingerprint": info.checkpoint_fingerprint,
+        "members": info.members,
+    }
+    if len(info.members or ()) > 1:  # one acting member combines nothing
+        expected["ensemble_action"] = info.ensemble_action
+    for key, value in expected.items():
+        if config.get(key) != value:
+            raise UserError(
+                f"{path} holds another evaluation ({key} {config.get(key)!r}, this sweep's {value!r}); "
+                "choose a new --out for this sweep"
+            )
+
+
 def run_sweep(
     target: str,
     setting: str,
@@ -116,13 +138,15 @@ def run_sweep(
         )
     pairs = [(c, r) for c in cost_budgets for r in target_returns]
     rows = []
+    info: TargetInfo | None = evaluate_kwargs.get("target_info")
     for cost_budget, target_return in pairs:
         name = f"C{_label(cost_budget)}_R{_label(target_return)}.json"
         path = out_dir / name
         if path.is_file():
             result = load_evaluation(path)  # a finished point of an interrupted sweep is kept
-            if result["config"]["seeds"][0] != start_seed or result["config"]["episodes"] != episodes:
-                raise UserError(f"{path} holds another evaluation; choose a new --out for this sweep")
+            if info is None:
+                info = resolve_target(target, evaluate_kwargs.get("data"), evaluate_kwargs.get("members"))
+            _check_same_evaluation(path, result["config"], setting, start_seed, episodes, info)
         else:
             out_dir.mkdir(parents=True, exist_ok=True)
             result = evaluate(
