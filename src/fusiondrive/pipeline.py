@@ -2051,7 +2051,8 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
 
 def demo_verdict(paths: DemoPaths) -> str:
     """One line: FUSION's success and cost against Safe-BC's in both settings, and what to do
-    if FUSION trails (the demo's budget is small; the cpu preset is the one of docs/results_fusion_cpu.md)."""
+    if FUSION trails (the demo's budget is small; the cpu-ensemble preset on 720 episodes is the
+    one that beats Safe-BC and the experts, docs/results_fusion_cpu_ensemble_quick.md)."""
     from fusiondrive.eval.evaluate import load_evaluation
 
     def overall(name: str, setting: str) -> dict[str, Any]:
@@ -2069,8 +2070,9 @@ def demo_verdict(paths: DemoPaths) -> str:
     line = f"FUSION vs {DEMO_BASELINE}: " + "; ".join(parts)
     if trails:
         line += (
-            f" -- FUSION trails {DEMO_BASELINE} on the demo's 180 episodes; it leads only with "
-            "720 (collect --episodes 720, train --preset cpu: docs/results_fusion_cpu.md, docs/fusion.md)"
+            f" -- FUSION trails {DEMO_BASELINE} on the demo's 180 episodes; it leads only with 720 "
+            "(collect --episodes 720, train --preset cpu-ensemble, calibrate: "
+            "docs/results_fusion_cpu_ensemble_quick.md, docs/fusion.md)"
         )
     return line
 
