@@ -735,7 +735,7 @@ class FusionEnsemblePolicy(BudgetConditionedPolicy):
     validation seeds; ``evaluate --members`` picks them by hand).
     """
 
-    def __init__(self, members: Sequence[FusionPolicy], ensemble_action: str = "cautious"):
+    def __init__(self, members: Sequence[FusionPolicy], ensemble_action: str):
         if not members:
             raise ValueError("an ensemble needs at least one member")
         if ensemble_action not in ENSEMBLE_ACTIONS:
