@@ -139,10 +139,10 @@ class FusionConfig(TransformerConfig):
     ensemble_size: int = 1
     # How an ensemble's members' proposals become the executed action. "mean": the mean of both
     # components. "cautious": the mean steering with the lowest throttle any member proposes (the
-    # hardest brake). The members agree where the data is dense and disagree where it is thin
-    # (denser traffic than the data's, a merge it rarely saw); there, driving as slowly as the most
-    # careful member is the pessimistic choice, as offline RL takes the minimum over a critic
-    # ensemble. Measured on validation seeds: docs/fusion.md, "Ensemble".
+    # hardest brake). The premise of ensemble uncertainty: members agree where the data is dense
+    # and disagree where it is thin (e.g. denser traffic than the data's); there, driving as slowly
+    # as the most careful member is the pessimistic choice, as offline RL takes the minimum over a
+    # critic ensemble. Chosen on validation seeds: docs/fusion.md, "Ensemble".
     ensemble_action: str = "cautious"
     # How the online policy moves its tokens: "dt" subtracts the reward and cost just received;
     # "fusion" (Algorithm 2) takes max/min with the critics' predictions; "auto": fusion iff CEWM.
