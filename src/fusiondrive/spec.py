@@ -65,7 +65,7 @@ class DataSpec:
     # Per vector modality (mean, std) from the training data: observation normalization.
     obs_mean: dict[str, np.ndarray] = field(default_factory=dict)
     obs_std: dict[str, np.ndarray] = field(default_factory=dict)
-    action_dim: int = 2
+    action_dim: int = len(ACTION_COMPONENTS)
     horizon: int = 1000  # the env's episode step limit
     max_episode_return: float = 1.0
     max_episode_cost: float = 1.0

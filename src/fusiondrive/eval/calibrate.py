@@ -99,7 +99,7 @@ def calibrate(
         # Named by the kept members and how they combine, so a later calibration that keeps others
         # (or a run that combines them otherwise) never reuses these points.
         kept = "-".join(str(m) for m in members)
-        rule = f"-{info.ensemble_action}" if len(members) > 1 and info.ensemble_action else ""
+        rule = f"-{info.ensemble_action}" if len(members) > 1 else ""
         sweep_dir = run_dir / CALIBRATION_DIR / f"members-{kept}{rule}"
     # Each point names its budget (and members), so an existing calibration sets nothing here.
     summary = run_sweep(
