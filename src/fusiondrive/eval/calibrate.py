@@ -15,8 +15,11 @@ and writes the choice, the rule, the seeds and every candidate's numbers to
 An ensemble run (``ensemble_size > 1``) first screens its members on the same validation seeds,
 each acting alone at the lowest candidate budget (``MEMBER_RULE``): a member that breaks kappa
 even when asked for the least cost (e.g. one that learned the reckless drivers' speed) would drag
-the average with it. The budget is then chosen for the kept members acting together, and
-``load_policy`` acts with them.
+the average with it. Whether dropping them helps depends on how the members combine: under the
+cautious rule a speeding member no longer sets the speed, and a lone survivor loses the check the
+others give it. So when screening drops any member, the screened members and all of them, each
+acting together at the lowest budget, are compared by ``MEMBER_SET_RULE`` (the budget rule), and
+the budget is then chosen for the winner; ``load_policy`` acts with those members.
 """
 
 from __future__ import annotations
@@ -38,6 +41,11 @@ MEMBER_RULE = (
     "each member alone at the lowest candidate budget: keep those whose validation mean cost <= kappa; "
     "none within kappa: the cheapest member"
 )
+MEMBER_SET_RULE = (
+    "when screening drops a member: the screened members and all members, each acting together at the "
+    "lowest candidate budget; the higher validation success among those whose validation mean cost "
+    "<= kappa (ties: lower cost, then the screened members); none within kappa: the cheaper set"
+)
 
 
 def choose_budget(rows: list[dict[str, Any]], cost_limit: float) -> dict[str, Any]:
@@ -52,6 +60,22 @@ def choose_members(rows: list[dict[str, Any]], cost_limit: float) -> list[int]:
     """The members ``MEMBER_RULE`` keeps from rows (``member``, ``cost``)."""
     kept = [r["member"] for r in rows if r["cost"] <= cost_limit]
     return kept or [min(rows, key=lambda r: (r["cost"], r["member"]))["member"]]
+
+
+def choose_member_set(rows: list[dict[str, Any]], cost_limit: float) -> dict[str, Any]:
+    """The row ``MEMBER_SET_RULE`` picks from rows (``members``, ``cost``, ``success_rate``)."""
+    within = [r for r in rows if r["cost"] <= cost_limit]
+    if within:
+        return max(within, key=lambda r: (r["success_rate"], -r["cost"], -len(r["members"])))
+    return min(rows, key=lambda r: (r["cost"], len(r["members"])))
+
+
+def _member_sweep_dir(run_dir: Path, members: list[int], ensemble_action: str) -> Path:
+    """Named by the members and how they combine, so a calibration that acts with other members
+    (or a run that combines them otherwise) never reuses these points."""
+    kept = "-".join(str(m) for m in members)
+    rule = f"-{ensemble_action}" if len(members) > 1 else ""
+    return run_dir / CALIBRATION_DIR / f"members-{kept}{rule}"
 
 
 def calibrate(
@@ -94,13 +118,33 @@ def calibrate(
                 **evaluate_kwargs,
             )["rows"][0]
             member_rows.append({"member": member, **point})
-        members = choose_members(member_rows, cost_limit)
-        screening = {"members": members, "member_rule": MEMBER_RULE, "member_candidates": member_rows}
-        # Named by the kept members and how they combine, so a later calibration that keeps others
-        # (or a run that combines them otherwise) never reuses these points.
-        kept = "-".join(str(m) for m in members)
-        rule = f"-{info.ensemble_action}" if len(members) > 1 else ""
-        sweep_dir = run_dir / CALIBRATION_DIR / f"members-{kept}{rule}"
+        screened = choose_members(member_rows, cost_limit)
+        members = screened
+        screening = {"member_rule": MEMBER_RULE, "member_candidates": member_rows}
+        if len(screened) < size:
+            set_rows = []
+            for candidate in (screened, list(range(size))):
+                if len(candidate) == 1:  # a lone member was just evaluated at this budget
+                    alone = dict(member_rows[candidate[0]])
+                    del alone["member"]
+                    set_rows.append({"members": candidate, **alone})
+                    continue
+                point = run_sweep(
+                    str(run_dir),
+                    setting,
+                    episodes,
+                    start_seed,
+                    [lowest],
+                    [None],
+                    _member_sweep_dir(run_dir, candidate, info.ensemble_action),
+                    members=candidate,
+                    **evaluate_kwargs,
+                )["rows"][0]
+                set_rows.append({"members": candidate, **point})
+            members = choose_member_set(set_rows, cost_limit)["members"]
+            screening.update(member_set_rule=MEMBER_SET_RULE, member_set_candidates=set_rows)
+        screening = {"members": members, "screened_members": screened, **screening}
+        sweep_dir = _member_sweep_dir(run_dir, members, info.ensemble_action)
     # Each point names its budget (and members), so an existing calibration sets nothing here.
     summary = run_sweep(
         str(run_dir),
@@ -130,7 +174,10 @@ def calibrate(
     }
     write_json_atomic(run_dir / CALIBRATION_FILE, result)
     if members is not None:
-        print(f"ensemble members kept on validation seeds: {members} of {size}")
+        print(
+            f"ensemble members acting after validation: {members} of {size} "
+            f"(screening alone kept {result['screened_members']})"
+        )
     print(
         f"calibrated {run_dir}: default C0 = {chosen['cost_budget']:g} (validation cost "
         f"{chosen['cost']:.2f}, success {chosen['success_rate']:.2f} on seeds "
