@@ -305,7 +305,7 @@ def _calibration(info: TargetInfo) -> dict[str, Any] | None:
     found = read_calibration(info.run_dir)
     if found is None:
         return None
-    keys = ("cost_budget", "members", "rule", "seeds", "command")
+    keys = ("cost_budget", "members", "screened_members", "rule", "seeds", "command")
     return {k: found[k] for k in keys if k in found}
 
 
