@@ -14,7 +14,7 @@ from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.algos.trainer import train
 from fusiondrive.errors import UserError
-from fusiondrive.eval.evaluate import resolve_target
+from fusiondrive.eval.evaluate import recorded_calibration, resolve_target
 from fusiondrive.models.optim import scheduled_lr
 from fusiondrive.spec import CALIBRATION_FILE
 from tests.algos.helpers_fusion import TINY, make_batch, tiny_spec, write_learnable_dataset
@@ -194,13 +194,16 @@ def test_load_policy_acts_with_the_calibrated_members_unless_told_otherwise(ense
     run, single = ensemble_run
     policy, _ = load_policy(run)
     assert policy.member_indices == (0, 1, 2)
-    (run / CALIBRATION_FILE).write_text(json.dumps({"cost_budget": 0.5, "members": [0, 2]}))
+    calibration = {"cost_budget": 0.5, "members": [0, 2], "screened_members": [2]}
+    (run / CALIBRATION_FILE).write_text(json.dumps(calibration))
     try:
         policy, _ = load_policy(run)
         assert policy.member_indices == (0, 2) and policy.default_cost_budget == 0.5
         assert load_policy(run, members=[1])[0].member_indices == (1,)
         assert resolve_target(str(run)).members == [0, 2]
         assert resolve_target(str(run), members=[1]).members == [1]
+        # What an evaluation records of the calibration it acted on: whose choice the members are.
+        assert recorded_calibration(resolve_target(str(run))) == calibration
     finally:
         (run / CALIBRATION_FILE).unlink()
     assert resolve_target(str(run)).ensemble_action == "cautious"  # the default, recorded by evaluate

@@ -297,7 +297,8 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def _calibration(info: TargetInfo) -> dict[str, Any] | None:
+def recorded_calibration(info: TargetInfo) -> dict[str, Any] | None:
+    """What an evaluation at the run's default budget records of ``RUN/calibration.json``."""
     if info.kind != "run" or info.run_dir is None:
         return None
     from fusiondrive.algos.runs import read_calibration
@@ -541,7 +542,7 @@ def _evaluate(
         "target_return": target_return,
         "cost_budget": cost_budget,
         # The run's own default C0 when --cost-budget is not given (fusiondrive calibrate).
-        "calibration": _calibration(info) if cost_budget is None else None,
+        "calibration": recorded_calibration(info) if cost_budget is None else None,
         # The ensemble members that acted: --members, else the calibration's, else all.
         "members": info.members,
         # How an ensemble combined its members' actions (FusionConfig.ensemble_action; None: one model).
