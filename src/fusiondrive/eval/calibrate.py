@@ -103,21 +103,25 @@ def calibrate(
     screening: dict[str, Any] = {}
     sweep_dir, members = run_dir / CALIBRATION_DIR, None
     if size > 1:
-        lowest = min(budgets)
-        member_rows = []
-        for member in range(size):
-            point = run_sweep(
+
+        def at_lowest_budget(acting: list[int], out_dir: Path) -> dict[str, Any]:
+            """These members acting together at the lowest candidate budget: one sweep point."""
+            return run_sweep(
                 str(run_dir),
                 setting,
                 episodes,
                 start_seed,
-                [lowest],
+                [min(budgets)],
                 [None],
-                run_dir / CALIBRATION_DIR / f"member{member}",
-                members=[member],
+                out_dir,
+                members=acting,
                 **evaluate_kwargs,
             )["rows"][0]
-            member_rows.append({"member": member, **point})
+
+        member_rows = [
+            {"member": m, **at_lowest_budget([m], run_dir / CALIBRATION_DIR / f"member{m}")}
+            for m in range(size)
+        ]
         screened = choose_members(member_rows, cost_limit)
         members = screened
         screening = {"member_rule": MEMBER_RULE, "member_candidates": member_rows}
@@ -125,21 +129,11 @@ def calibrate(
             set_rows = []
             for candidate in (screened, list(range(size))):
                 if len(candidate) == 1:  # a lone member was just evaluated at this budget
-                    alone = dict(member_rows[candidate[0]])
-                    del alone["member"]
-                    set_rows.append({"members": candidate, **alone})
-                    continue
-                point = run_sweep(
-                    str(run_dir),
-                    setting,
-                    episodes,
-                    start_seed,
-                    [lowest],
-                    [None],
-                    _member_sweep_dir(run_dir, candidate, info.ensemble_action),
-                    members=candidate,
-                    **evaluate_kwargs,
-                )["rows"][0]
+                    point = {k: v for k, v in member_rows[candidate[0]].items() if k != "member"}
+                else:
+                    point = at_lowest_budget(
+                        candidate, _member_sweep_dir(run_dir, candidate, info.ensemble_action)
+                    )
                 set_rows.append({"members": candidate, **point})
             members = choose_member_set(set_rows, cost_limit)["members"]
             screening.update(member_set_rule=MEMBER_SET_RULE, member_set_candidates=set_rows)
