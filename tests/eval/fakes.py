@@ -133,28 +133,26 @@ class EnsembleBudgetPolicy(BudgetPolicy):
 
     def reset(self, batch_size=1, *, target_return=None, cost_budget=None, envs=None) -> None:
         super().reset(batch_size, cost_budget=cost_budget)
-        self.throttle += 5.0 if 1 in self.members else 0.0
+        self.throttle += self.members_offset()
+
+    def members_offset(self) -> float:
+        """The throttle the acting members add to C0."""
+        return 5.0 if 1 in self.members else 0.0
 
 
 def make_ensemble_budget_policy(members: list[int] | None) -> Policy:
     return EnsembleBudgetPolicy(members)
 
 
-class CheckingEnsemblePolicy(BudgetPolicy):
+class CheckingEnsemblePolicy(EnsembleBudgetPolicy):
     """A fake ensemble whose members check each other: alone, members 0 and 2 speed (throttle
     C0 + 5) and member 1 drives near the limit (C0 + 0.5); acting together the slowest member sets
     the throttle (as the cautious rule does) and each further member brakes by one more unit."""
 
     OFFSETS = (5.0, 0.5, 5.0)
 
-    def __init__(self, members: list[int] | None):
-        super().__init__()
-        self.members = [0, 1, 2] if members is None else list(members)
-        self.member_indices = tuple(self.members)
-
-    def reset(self, batch_size=1, *, target_return=None, cost_budget=None, envs=None) -> None:
-        super().reset(batch_size, cost_budget=cost_budget)
-        self.throttle += min(self.OFFSETS[m] for m in self.members) - (len(self.members) - 1)
+    def members_offset(self) -> float:
+        return min(self.OFFSETS[m] for m in self.members) - (len(self.members) - 1)
 
 
 def make_checking_ensemble_policy(members: list[int] | None) -> Policy:
