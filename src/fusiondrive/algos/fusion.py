@@ -46,9 +46,15 @@ from fusiondrive.algos.base import (
 from fusiondrive.algos.registry import register
 from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.errors import UserError
-from fusiondrive.models.distributions import gaussian_nll
+from fusiondrive.models.distributions import ACTION_LIKELIHOODS, action_distribution, gaussian_nll
 from fusiondrive.models.encoders import LIDAR_ENCODERS, EncoderConfig, StateEncoder
-from fusiondrive.models.heads import GaussianHead, PolicyHead, bisimulation_distance, bisimulation_loss
+from fusiondrive.models.heads import (
+    GaussianHead,
+    PolicyHead,
+    bisimulation_distance,
+    bisimulation_loss,
+    joint_forward,
+)
 from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.models.optim import adamw, clip_and_step, scheduled_lr, set_lr
 from fusiondrive.models.transformer import CausalTransformer, KVCache
@@ -87,7 +93,12 @@ class FusionConfig(TransformerConfig):
     use_cost_token: bool = True
     use_cewm: bool = True  # False: behaviour-cloning term only (fusion-no-cewm)
     use_cbl: bool = True  # False: no bisimulation term (fusion-no-cbl)
-    action_loss: str = "nll"  # "nll": tanh-Gaussian NLL; "mse": deterministic DT head
+    action_loss: str = "nll"  # "nll": Gaussian NLL (see action_likelihood); "mse": deterministic DT head
+    # What the NLL measures (models.distributions.ACTION_LIKELIHOODS). "pre-tanh": a tanh-squashed
+    # Gaussian fitted through atanh(a) (the paper's stochastic head), data actions pulled to +-0.999.
+    # "action": a Gaussian over the action itself with mean tanh(.), whose mode is the conditional
+    # mean. Acting takes tanh(mean) either way. Why it matters: docs/research/speeding-mode.md.
+    action_likelihood: str = "pre-tanh"
     # L_traj weights
     w_act: float = 1.0
     w_rtg: float = 1.0
@@ -158,6 +169,10 @@ class FusionConfig(TransformerConfig):
             (self.lidar_encoder in LIDAR_ENCODERS, f"lidar_encoder must be one of {LIDAR_ENCODERS}"),
             (self.token_update in TOKEN_UPDATES, f"token_update must be one of {TOKEN_UPDATES}"),
             (self.action_loss in ACTION_LOSSES, f"action_loss must be one of {ACTION_LOSSES}"),
+            (
+                self.action_likelihood in ACTION_LIKELIHOODS,
+                f"action_likelihood must be one of {ACTION_LIKELIHOODS}",
+            ),
             (self.bisim_every >= 1, "bisim_every must be >= 1"),
             (self.lr_decay in LR_DECAYS, f"lr_decay must be one of {LR_DECAYS}"),
             (self.bisim_scale in BISIM_SCALES, f"bisim_scale must be one of {BISIM_SCALES}"),
@@ -251,15 +266,27 @@ class FusionModel(nn.Module):
         return token_input(value, self.config.token_transform)
 
     def embed_token(self, kind: str, value: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        """One kind's tokens: ``value [B, T, size]`` -> ``[B, T, W]``."""
+        return self.embed_step({kind: value}, timesteps, (kind,)).squeeze(2)
+
+    def embed_step(
+        self, values: dict[str, torch.Tensor], timesteps: torch.Tensor, kinds: Sequence[str] | None = None
+    ) -> torch.Tensor:
+        """The tokens of ``kinds`` (default: all) of each step: ``{kind: [B, T, size]}`` ->
+        ``[B, T, kinds, W]``. The time embedding is looked up once and one LayerNorm call covers
+        every kind (the numbers of one call per kind, with a fraction of the calls)."""
         time = self.embed_time(timesteps.long().clamp(0, self.max_timestep))
-        if kind in self.return_kinds:
-            value = self.token_input(value)
-        return self.embed_ln(self.embed[kind](value) + time)
+        embedded = []
+        for kind in self.token_kinds if kinds is None else kinds:
+            value = self.token_input(values[kind]) if kind in self.return_kinds else values[kind]
+            embedded.append(self.embed[kind](value))
+        return self.embed_ln(torch.stack(embedded, dim=2) + time.unsqueeze(2))
 
     def policy(self, out: ModelOutput, batch: SequenceBatch):
         """``p(a_t | ...)`` at every position of a training-style window (a ``TanhGaussian``)."""
         tokens = {"ctg": batch.ctg.unsqueeze(-1), "rtg": batch.rtg.unsqueeze(-1)}
-        return self.policy_head(self.policy_input(out.state_out, out.latent, tokens))
+        mean, log_std = self.policy_head.gaussian(self.policy_input(out.state_out, out.latent, tokens))
+        return action_distribution(self.config.action_likelihood, mean, log_std)
 
     def policy_input(self, state_out: torch.Tensor, latent: torch.Tensor, tokens: dict[str, torch.Tensor]):
         """The policy head's input: the state-token output, plus (direct conditioning) phi(s_t) and
@@ -319,8 +346,7 @@ class FusionModel(nn.Module):
             "state": latent,
             "action": batch.actions,
         }
-        timesteps = batch.timesteps
-        tokens = torch.stack([self.embed_token(k, values[k], timesteps) for k in self.token_kinds], dim=2)
+        tokens = self.embed_step(values, batch.timesteps)
         kinds = len(self.token_kinds)
         key_mask = mask.repeat_interleave(kinds, dim=1)
         if return_attention:
@@ -439,25 +465,27 @@ class FusionAlgorithm(Algorithm):
         count = weights.sum().clamp_min(1.0)
         policy = model.policy(out, batch)
         actions = batch.actions
-        if cfg.action_loss == "nll":
+        if cfg.action_loss == "nll" and cfg.action_likelihood == "pre-tanh":
             clipped = actions.clamp(-ACTION_LIKELIHOOD_LIMIT, ACTION_LIKELIHOOD_LIMIT)
             act = _masked_mean(-policy.log_prob(clipped), weights, count)
+        elif cfg.action_loss == "nll":
+            act = _masked_mean(-policy.log_prob(actions), weights, count)
         else:
             act = _masked_mean((policy.mode() - actions).pow(2).sum(-1), weights, count)
         losses = {"act": act}
         total = cfg.w_act * act
         next_mean = next_std = None
         if cfg.use_cewm:
-            for key, head, target in (
-                ("rtg", model.rtg_head, batch.next_rtg),
-                ("ctg", model.ctg_head, batch.next_ctg),
+            heads = [model.rtg_head, model.ctg_head, *(model.dynamics_heads[m] for m in model.modalities)]
+            (rtg_mean, rtg_log_std), (ctg_mean, ctg_log_std), *dynamics = joint_forward(heads, out.action_out)
+            for key, mean, log_std, target in (
+                ("rtg", rtg_mean, rtg_log_std, batch.next_rtg),
+                ("ctg", ctg_mean, ctg_log_std, batch.next_ctg),
             ):
-                mean, log_std = head(out.action_out)
                 losses[key] = _masked_mean(gaussian_nll(mean, log_std, target.unsqueeze(-1)), weights, count)
             targets = model.dynamics_targets(batch, out)
             means, stds, dyn_terms = [], [], []
-            for m in model.modalities:
-                mean, log_std = model.dynamics_heads[m](out.action_out)
+            for m, (mean, log_std) in zip(model.modalities, dynamics, strict=True):
                 target = targets[m]
                 # Per-dimension NLL, so the 240 lidar beams do not drown the other components.
                 nll = gaussian_nll(mean, log_std, target) / target.shape[-1]
@@ -711,7 +739,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         # [B, 1 step, features] like one step of a training window.
         values = {"ctg": self.ctg.unsqueeze(1), "rtg": self.rtg.unsqueeze(1), "state": latent.unsqueeze(1)}
         kinds = model.token_kinds[:-1]
-        current = torch.cat([model.embed_token(k, values[k], timestep) for k in kinds], dim=1)
+        current = model.embed_step(values, timestep, kinds).flatten(1, 2)
         hidden, _ = model.transformer.infer(current, past=cache, keep_last=1)
         head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
         action = model.policy_head.mode(head_input)

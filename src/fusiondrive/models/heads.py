@@ -2,6 +2,7 @@
 
 - ``GaussianHead``: diagonal Gaussian (mean, soft-clamped log-std), used for the reward and
   cost critics and for each factorized dynamics component.
+- ``joint_forward``: several ``GaussianHead``s on one input in one matrix product.
 - ``PolicyHead``: tanh-squashed Gaussian over actions.
 - ``wasserstein2_diag``: closed-form W2 between diagonal Gaussians.
 - ``bisimulation_loss``: ``(||z1 - sg(z2)||_1 - d)^2`` for permutation pairs.
@@ -10,6 +11,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -41,6 +43,19 @@ class GaussianHead(nn.Module):
     def mean(self, x: torch.Tensor) -> torch.Tensor:
         """Just the mean (online inference), without computing the log-std half."""
         return nn.functional.linear(x, self.linear.weight[: self.dim], self.linear.bias[: self.dim])
+
+
+def joint_forward(heads: Sequence[GaussianHead], x: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Every head's ``(mean, log_std)`` on the same input through one matrix product: the same numbers
+    as calling each head, with one large product in place of several small ones (and their backward)."""
+    weight = torch.cat([head.linear.weight for head in heads])
+    bias = torch.cat([head.linear.bias for head in heads])
+    outputs = nn.functional.linear(x, weight, bias).split([2 * head.dim for head in heads], dim=-1)
+    pairs = []
+    for output in outputs:
+        mean, log_std = output.chunk(2, dim=-1)
+        pairs.append((mean, clamp_log_std(log_std)))
+    return pairs
 
 
 class PolicyHead(nn.Module):

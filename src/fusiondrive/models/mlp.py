@@ -6,6 +6,8 @@ from collections.abc import Sequence
 
 from torch import nn
 
+from fusiondrive.models.dropout import Dropout
+
 
 def mlp(
     in_dim: int,
@@ -26,7 +28,7 @@ def mlp(
             layers.append(nn.LayerNorm(size))
         layers.append(activation())
         if dropout > 0:
-            layers.append(nn.Dropout(dropout))
+            layers.append(Dropout(dropout))
         width = size
     layers.append(nn.Linear(width, out_dim))
     if output_activation is not None:

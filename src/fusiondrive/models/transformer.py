@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fusiondrive.models.dropout import Dropout, dropout
+
 KVCache = list[tuple[torch.Tensor, torch.Tensor]]
 
 
@@ -35,7 +37,7 @@ class CausalSelfAttention(nn.Module):
         self.heads, self.head_dim, self.dropout = heads, width // heads, dropout
         self.qkv = nn.Linear(width, 3 * width)
         self.proj = nn.Linear(width, width)
-        self.resid_drop = nn.Dropout(dropout)
+        self.resid_drop = Dropout(dropout)
 
     def forward(
         self,
@@ -55,17 +57,20 @@ class CausalSelfAttention(nn.Module):
         if past is not None:
             k = torch.cat([past[0], k], dim=2)
             v = torch.cat([past[1], v], dim=2)
-        dropout = self.dropout if self.training else 0.0
         weights = None
-        if return_attention:
-            scores = q @ k.transpose(-2, -1) / math.sqrt(self.head_dim)
-            scores = scores.masked_fill(~mask, float("-inf")) if mask is not None else scores
-            weights = scores.softmax(-1)
-            out = F.dropout(weights, dropout, self.training) @ v
+        if return_attention or (self.training and self.dropout > 0):
+            # Explicit attention: CPU's fused kernels take no dropout, and their fallback costs more
+            # ops than this (mask conversions, NaN guards) for the same weights.
+            if mask is None:
+                mask = causal_mask(length, k.shape[2], x.device)
+            scores = (q * (1.0 / math.sqrt(self.head_dim))) @ k.transpose(-2, -1)
+            weights = scores.masked_fill(~mask, float("-inf")).softmax(-1)
+            out = dropout(weights, self.dropout, self.training) @ v
+            weights = weights if return_attention else None
         elif mask is None:
-            out = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout, is_causal=True)
+            out = F.scaled_dot_product_attention(q, k, v, is_causal=True)
         else:
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         out = out.transpose(1, 2).reshape(batch, length, width)
         return self.resid_drop(self.proj(out)), weights, (k, v)
 
@@ -84,7 +89,7 @@ class Block(nn.Module):
             nn.Linear(width, 4 * width),
             nn.GELU(approximate="tanh"),
             nn.Linear(4 * width, width),
-            nn.Dropout(dropout),
+            Dropout(dropout),
         )
 
     def forward(self, x, mask, past, return_attention, rows=None):
@@ -100,7 +105,7 @@ class CausalTransformer(nn.Module):
 
     def __init__(self, width: int, layers: int, heads: int, dropout: float):
         super().__init__()
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout)
         self.blocks = nn.ModuleList(Block(width, heads, dropout) for _ in range(layers))
         self.ln_f = nn.LayerNorm(width)
 
