@@ -37,10 +37,41 @@ def clamp_log_std(log_std: torch.Tensor) -> torch.Tensor:
     return LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1.0)
 
 
+class _GaussianLogProb(torch.autograd.Function):
+    """``sum_d(-z^2 / 2 - log_std - log(2 pi) / 2)``, ``z = (value - mean) exp(-log_std)``, with its
+    gradients written out (d/dmean = z exp(-log_std) = -d/dvalue, d/dlog_std = z^2 - 1): a third
+    of the ops autograd records for the same formula, on the largest tensors of a FUSION update
+    (the 240-beam lidar dynamics)."""
+
+    @staticmethod
+    def forward(ctx, mean: torch.Tensor, log_std: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+        inv_std = torch.exp(-log_std)
+        z = (value - mean) * inv_std
+        z_squared = z * z
+        ctx.save_for_backward(z, inv_std, z_squared)
+        ctx.shapes = (mean.shape, log_std.shape, value.shape)
+        return (z_squared * -0.5 - log_std).sum(-1) - 0.5 * _LOG_2PI * z.shape[-1]
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        z, inv_std, z_squared = ctx.saved_tensors
+        mean_shape, log_std_shape, value_shape = ctx.shapes
+        grad = grad.unsqueeze(-1)
+        grad_mean = grad_log_std = grad_value = None
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[2]:
+            toward_value = grad * z * inv_std  # d/dmean
+            if ctx.needs_input_grad[0]:
+                grad_mean = toward_value.sum_to_size(mean_shape)
+            if ctx.needs_input_grad[2]:
+                grad_value = (-toward_value).sum_to_size(value_shape)
+        if ctx.needs_input_grad[1]:
+            grad_log_std = (grad * (z_squared - 1.0)).sum_to_size(log_std_shape)
+        return grad_mean, grad_log_std, grad_value
+
+
 def gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
-    """Log density of a diagonal Gaussian, summed over the last dimension."""
-    z = (value - mean) * torch.exp(-log_std)
-    return (-0.5 * z.pow(2) - log_std - 0.5 * _LOG_2PI).sum(-1)
+    """Log density of a diagonal Gaussian, summed over the last dimension (inputs broadcast)."""
+    return _GaussianLogProb.apply(mean, log_std, value)
 
 
 def gaussian_nll(mean: torch.Tensor, log_std: torch.Tensor, value: torch.Tensor) -> torch.Tensor:

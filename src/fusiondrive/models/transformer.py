@@ -29,6 +29,18 @@ def causal_mask(query_len: int, key_len: int, device: torch.device) -> torch.Ten
     return torch.arange(key_len, device=device)[None, :] <= rows
 
 
+@functools.lru_cache(maxsize=64)
+def causal_bias(query_len: int, key_len: int, device: torch.device) -> torch.Tensor:
+    """``causal_mask`` as an additive float mask (0 where attended, -inf where hidden)."""
+    return additive(causal_mask(query_len, key_len, device))
+
+
+def additive(mask: torch.Tensor) -> torch.Tensor:
+    """A bool attention mask (True = attend) as the float mask added to the scores: adding it and
+    filling the hidden scores with -inf give the same softmax, and the addition is the cheaper op."""
+    return torch.where(mask, 0.0, float("-inf"))
+
+
 class CausalSelfAttention(nn.Module):
     def __init__(self, width: int, heads: int, dropout: float):
         super().__init__()
@@ -42,18 +54,20 @@ class CausalSelfAttention(nn.Module):
     def forward(
         self,
         x: torch.Tensor,
-        mask: torch.Tensor | None,
+        bias: torch.Tensor | None,
         past: tuple[torch.Tensor, torch.Tensor] | None,
         return_attention: bool,
         rows: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor]]:
+        """``bias``: the additive attention mask (``additive``), ``[B or 1, 1, L, past + L]``; None
+        means plain causal attention."""
         batch, length, width = x.shape
         q, k, v = self.qkv(x).view(batch, length, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
         if rows is not None:
             # Only these query rows are wanted, against every key (and the matching mask rows).
-            if mask is None:
-                mask = causal_mask(length, past_length(past) + length, x.device)
-            q, mask, length = q[:, :, rows], mask[..., rows, :], len(rows)
+            if bias is None:
+                bias = causal_bias(length, past_length(past) + length, x.device)
+            q, bias, length = q[:, :, rows], bias[..., rows, :], len(rows)
         if past is not None:
             k = torch.cat([past[0], k], dim=2)
             v = torch.cat([past[1], v], dim=2)
@@ -61,16 +75,16 @@ class CausalSelfAttention(nn.Module):
         if return_attention or (self.training and self.dropout > 0):
             # Explicit attention: CPU's fused kernels take no dropout, and their fallback costs more
             # ops than this (mask conversions, NaN guards) for the same weights.
-            if mask is None:
-                mask = causal_mask(length, k.shape[2], x.device)
+            if bias is None:
+                bias = causal_bias(length, k.shape[2], x.device)
             scores = (q * (1.0 / math.sqrt(self.head_dim))) @ k.transpose(-2, -1)
-            weights = scores.masked_fill(~mask, float("-inf")).softmax(-1)
+            weights = scores.add_(bias).softmax(-1)
             out = dropout(weights, self.dropout, self.training) @ v
             weights = weights if return_attention else None
-        elif mask is None:
+        elif bias is None:
             out = F.scaled_dot_product_attention(q, k, v, is_causal=True)
         else:
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
         out = out.transpose(1, 2).reshape(batch, length, width)
         return self.resid_drop(self.proj(out)), weights, (k, v)
 
@@ -92,8 +106,8 @@ class Block(nn.Module):
             Dropout(dropout),
         )
 
-    def forward(self, x, mask, past, return_attention, rows=None):
-        attended, weights, cache = self.attn(self.ln1(x), mask, past, return_attention, rows)
+    def forward(self, x, bias, past, return_attention, rows=None):
+        attended, weights, cache = self.attn(self.ln1(x), bias, past, return_attention, rows)
         if rows is not None:
             x = x[:, rows]
         x = x + attended
@@ -133,13 +147,14 @@ class CausalTransformer(nn.Module):
                     raise ValueError("key_mask with a cache is not supported (online contexts are unpadded)")
                 mask = mask & key_mask[:, None, None, :]
                 mask = mask | torch.eye(length, dtype=torch.bool, device=tokens.device)
+        bias = None if mask is None else additive(mask)  # once for every layer
         x = self.drop(tokens)
         attention: list[torch.Tensor] = []
         cache: KVCache = []
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             rows = last_rows if i == last else None
-            x, weights, kv = block(x, mask, past[i] if past else None, return_attention, rows)
+            x, weights, kv = block(x, bias, past[i] if past else None, return_attention, rows)
             cache.append(kv)
             if weights is not None:
                 attention.append(weights)
@@ -173,7 +188,7 @@ class CausalTransformer(nn.Module):
                 out = F.scaled_dot_product_attention(q, k, v, is_causal=True)
             else:
                 out = F.scaled_dot_product_attention(
-                    q, k, v, attn_mask=causal_mask(rows, k.shape[2], x.device)
+                    q, k, v, attn_mask=causal_bias(rows, k.shape[2], x.device)
                 )
             x = x + F.linear(
                 out.transpose(1, 2).reshape(batch, rows, width), attn.proj.weight, attn.proj.bias
