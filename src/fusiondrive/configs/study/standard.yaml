@@ -19,7 +19,7 @@ train:
     cdt: {steps: 8000}
     dt: {steps: 8000}
     # FUSION's CPU recipe at its own 4,000 updates: on 720 episodes its held-out action NLL is
-    # best at 3-5k updates and worse after (docs/fusion.md, "Training length").
+    # best at 3-5k updates and worse after (docs/research/performance.md, "Training length").
     fusion: {preset: cpu}
     fusion-short: {steps: 8000}
     fusion-no-cewm: {steps: 8000}

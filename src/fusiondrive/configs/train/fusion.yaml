@@ -20,8 +20,8 @@ quick:
   lidar_encoder: mlp  # ~0.3 ms cheaper per action than the 1-D conv at batch 1 on CPU
 cpu:
   # The CPU preset of docs/results_fusion_cpu.md: the quick model trained 2x longer with a
-  # cosine lr decay, well under the hour of one core it may take (docs/fusion.md has the
-  # measured times).
+  # cosine lr decay, well under the hour of one core it may take (the measured times are in
+  # docs/research/against-the-teachers.md).
   steps: 4000
   batch_size: 64
   lr: 1.0e-3
