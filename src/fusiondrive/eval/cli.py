@@ -166,6 +166,13 @@ def register(app: typer.Typer) -> None:
                 help="With a study directory: also write this docs-ready markdown (e.g. docs/results.md)."
             ),
         ] = None,
+        readme: Annotated[
+            Path | None,
+            typer.Option(
+                help="With a study directory: also rewrite the headline table between this file's "
+                "headline markers (e.g. README.md); nothing outside them changes."
+            ),
+        ] = None,
     ) -> None:
         """Tables I and II, radar, attention maps, learning curves and case study from evaluations.
 
@@ -176,13 +183,21 @@ def register(app: typer.Typer) -> None:
         from fusiondrive.eval.registry import build_study_report, is_study_dir
 
         if len(inputs) == 1 and is_study_dir(inputs[0]):
+            headline = None
+            if readme is not None:
+                from fusiondrive.eval.headline import render_readme_headline, write_readme_headline
+
+                headline = render_readme_headline(inputs[0], readme)  # refusals before any work
             print(f"report: {build_study_report(inputs[0], out, docs=docs)}")
+            if headline is not None:
+                print(f"headline: {write_readme_headline(readme, headline)}")
             return
-        if docs is not None:
+        if docs is not None or readme is not None:
             from fusiondrive.errors import UserError
 
+            flag = "--docs" if docs is not None else "--readme"
             raise UserError(
-                "--docs needs a single study directory as input (fusiondrive study run --out DIR)"
+                f"{flag} needs a single study directory as input (fusiondrive study run --out DIR)"
             )
         from fusiondrive.eval.report import build_report
 
