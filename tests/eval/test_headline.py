@@ -21,6 +21,8 @@ from fusiondrive.eval.headline import (
 from fusiondrive.eval.metrics import SAFETY_METRICS
 from fusiondrive.eval.registry import PAPER_SETTINGS, RESULTS_JSONL, STUDY_FILE, write_jsonl
 
+REPO = Path(__file__).resolve().parents[2]
+
 # (method, preset, per-seed success, per-seed cost); the same numbers in both settings, except
 # that "gsa" succeeds most of all and costs more than kappa, and "icil" is the weakest safe one.
 FAKE = [
@@ -162,3 +164,12 @@ def test_report_readme_needs_a_study_directory(tmp_path, capsys):
     assert main(["report", str(tmp_path), "--readme", str(readme)]) == 2
     assert "--readme needs a single study directory" in capsys.readouterr().err
 
+
+def test_the_committed_readme_table_is_what_its_registry_gives():
+    readme = REPO / "README.md"
+    study = readme_headline_source(readme)
+    assert (study / RESULTS_JSONL).is_file(), f"the README's headline names {study}, which has no registry"
+    assert readme.read_text() == render_readme_headline(study, readme), (
+        "README.md's headline table differs from its registry; regenerate it with "
+        f"`fusiondrive report {study.relative_to(REPO)} --readme README.md`"
+    )
