@@ -261,6 +261,50 @@ def test_default_targets_are_documented_values():
     np.testing.assert_allclose(paper.target_returns, tiny_spec().max_episode_return)
 
 
+def test_budget_frontier_asks_for_the_smallest_budget_that_buys_the_best_data_return():
+    algo = make_algo(budget_frontier=True)
+    algo.spec.episode_outcomes = {
+        # Return falls with cost (as with the IDM drivers): no budget above 0 buys more.
+        "straight": [[0.0, 170.0], [0.1, 168.0], [1.0, 150.0], [5.0, 130.0]],
+        # Return rises with cost up to 2, then no more.
+        "curve": [[0.0, 100.0], [1.0, 150.0], [2.0, 200.0], [6.0, 120.0]],
+    }
+    policy = algo.policy()
+    policy.reset(2, cost_budget=5.0, envs=[_Road("straight"), _Road("curve")])
+    np.testing.assert_allclose(policy.cost_budgets, [0.0, 2.0])
+    np.testing.assert_allclose(policy.ctg[:, 0].numpy(), np.array([0.0, 2.0]) * algo.config.cost_scale)
+    # R0 is the data target return at the frontier's budget, not at the requested one.
+    assert policy.target_returns[0] == pytest.approx(170.0)
+    assert policy.target_returns[1] == pytest.approx(np.quantile([100.0, 150.0, 200.0], 0.5))
+    policy.reset(1, cost_budget=1.5, envs=[_Road("curve")])
+    assert policy.cost_budgets[0] == pytest.approx(1.0)  # 1.5 buys no more than 1 does
+    # Off (the default): the C token starts at the requested budget.
+    plain = make_algo().policy()
+    plain.reset(1, cost_budget=5.0, envs=[_Road("straight")])
+    assert plain.cost_budgets[0] == 5.0
+
+
+def test_action_likelihood_switch_fits_the_action_or_its_pre_tanh_value():
+    batch = make_batch(tiny_spec(("state", "lidar")), size=4, horizon=4, pad=(2,))
+    batch.actions[..., 1] = 1.0  # a saturated throttle, as the IDM drivers' full acceleration
+    losses = {}
+    for likelihood in ("pre-tanh", "action"):
+        algo = make_algo(action_likelihood=likelihood, use_cewm=False, use_cbl=False)
+        algo.model.eval()
+        out = algo.model(batch)
+        policy = algo.model.policy(out, batch)
+        losses[likelihood] = algo.compute_losses(batch, with_bisim=False)["act"]
+        value = batch.actions.clamp(-ACTION_LIKELIHOOD_LIMIT, ACTION_LIKELIHOOD_LIMIT)
+        if likelihood == "action":
+            value = batch.actions
+        expected = -policy.log_prob(value)
+        assert losses[likelihood].item() == pytest.approx(expected[batch.mask].mean().item(), rel=1e-5)
+    # Same weights (same seed), different measure of the error: the pre-tanh one sits at atanh(0.999).
+    assert losses["pre-tanh"].item() != pytest.approx(losses["action"].item())
+    with pytest.raises(UserError, match="action_likelihood"):
+        make_algo(action_likelihood="logit")
+
+
 def _window_batch(policy, obs_list, actions, start, end):
     """The training-style batch of steps start..end-1 with the tokens the policy used."""
     cfg = policy.config

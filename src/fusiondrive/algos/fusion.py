@@ -66,6 +66,9 @@ from fusiondrive.spec import ACTION_COMPONENTS, IMAGE_MODALITIES, DataSpec
 ACTION_LIKELIHOOD_LIMIT = 0.999
 TOKEN_UPDATES = ("auto", "fusion", "dt")
 ENSEMBLE_ACTIONS = ("mean", "cautious")
+PRECISIONS = ("fp32", "bf16")
+# A budget's data target return counts as the frontier's best when within this share of it.
+FRONTIER_RETURN_TOLERANCE = 0.01
 THROTTLE = ACTION_COMPONENTS.index("throttle")
 ACTION_LOSSES = ("nll", "mse")
 BISIM_SCALES = ("per_dim", "sum")
@@ -117,6 +120,11 @@ class FusionConfig(TransformerConfig):
     bisim_scale: str = "per_dim"
     # optimization
     encoder_lr: float | None = None  # None: same as lr
+    # "bf16": in training, the encoders and transformer run under bfloat16 autocast (matrix products
+    # in bf16 on AMX or tensor cores; weights, optimizer state, heads and losses stay fp32); acting
+    # and validation stay fp32. The
+    # measured speed-up and what it does to quality: docs/research/performance.md.
+    train_precision: str = "fp32"
     # -- departures from the paper's text (docs/fusion.md, "Recipe"); PAPER_SWITCHES undoes them --
     # "ctg": the C token is the cost still to come (paper). "budget": the budget still unspent,
     # B - (cost so far), for a budget B drawn per window in [C_episode, C_episode + budget_slack]:
@@ -146,6 +154,10 @@ class FusionConfig(TransformerConfig):
     # road whose cost is <= C0 (a feasible target on the reward/cost frontier). None: the dataset's
     # best episode return (paper).
     target_return_quantile: float | None = 0.5
+    # Online: ask the policy for the smallest budget at which the data's target return (see
+    # target_return_quantile) stops rising, never for more (FusionPolicy.frontier_budget). False:
+    # the C token starts at the requested C0 itself.
+    budget_frontier: bool = False
     # Members trained round-robin and acting together online (see the module docstring); 1: one model.
     ensemble_size: int = 1
     # How an ensemble's members' proposals become the executed action. "mean": the mean of both
@@ -194,6 +206,7 @@ class FusionConfig(TransformerConfig):
                 "target_return_quantile must be in [0, 1] or null",
             ),
             (self.ensemble_size >= 1, "ensemble_size must be >= 1"),
+            (self.train_precision in PRECISIONS, f"train_precision must be one of {PRECISIONS}"),
             (self.ensemble_action in ENSEMBLE_ACTIONS, f"ensemble_action must be one of {ENSEMBLE_ACTIONS}"),
         ]
         for ok, message in checks:
@@ -334,6 +347,22 @@ class FusionModel(nn.Module):
         return torch.cat([features[:, 1:], self.encoder.encoders[m](last).unsqueeze(1)], dim=1)
 
     def forward(self, batch: SequenceBatch, return_attention: bool = False) -> ModelOutput:
+        """Encoders and transformer; in training with ``train_precision: bf16`` they run under bf16
+        autocast and their outputs return as fp32, so the heads and losses stay fp32."""
+        half = self.training and self.config.train_precision == "bf16"
+        with torch.autocast(batch.mask.device.type, dtype=torch.bfloat16, enabled=half):
+            out = self._forward(batch, return_attention)
+        if not half:
+            return out
+        return ModelOutput(
+            out.state_out.float(),
+            out.action_out.float(),
+            out.latent.float(),
+            {m: f.float() for m, f in out.features.items()},
+            out.attention,
+        )
+
+    def _forward(self, batch: SequenceBatch, return_attention: bool) -> ModelOutput:
         mask = batch.mask
         size, horizon = mask.shape
         obs = {m: batch.obs[m].flatten(0, 1) for m in self.modalities}
@@ -533,9 +562,8 @@ class FusionAlgorithm(Algorithm):
         lr = scheduled_lr(cfg.lr, member_step, warmup, total, cfg.lr_decay)
         set_lr(member.opt_theta, lr)
         set_lr(member.opt_phi, scheduled_lr(self.encoder_lr, member_step, warmup, total, cfg.lr_decay))
-        losses = self.compute_losses(
-            batch, with_bisim=cfg.use_cbl and member_step % cfg.bisim_every == 0, augment=True, member=index
-        )
+        with_bisim = cfg.use_cbl and member_step % cfg.bisim_every == 0
+        losses = self.compute_losses(batch, with_bisim=with_bisim, augment=True, member=index)
         losses["total"].backward()
         # theta's gradient holds only L_traj (the bisim target is detached); phi's holds both.
         theta_norm = clip_and_step(member.opt_theta, cfg.grad_clip)
@@ -648,19 +676,25 @@ class FusionPolicy(BudgetConditionedPolicy):
     ) -> None:
         self.batch_size = batch_size
         c0 = self.default_cost_budget if cost_budget is None else float(cost_budget)
+        roads = [getattr(env, "road", None) for env in envs] if envs is not None else [None] * batch_size
+        budgets = np.full(batch_size, c0)
+        if self.config.budget_frontier and target_return is None and self.fixed_target_return is None:
+            budgets = np.array([self.frontier_budget(c0, road) for road in roads])
         if target_return is not None:
             r0 = np.full(batch_size, float(target_return))
         elif self.fixed_target_return is not None:
             r0 = np.full(batch_size, self.fixed_target_return)
         else:
-            roads = [getattr(env, "road", None) for env in envs] if envs is not None else [None] * batch_size
-            r0 = np.array([self.data_target_return(c0, road) for road in roads])
+            r0 = np.array([self.data_target_return(b, road) for b, road in zip(budgets, roads, strict=True)])
         self.target_returns = r0
+        self.cost_budgets = budgets  # what the C token starts at (the frontier's, when that is on)
         # Tokens are kept in the scaled units the model was trained on.
         self.rtg = torch.as_tensor(
             r0 * self.config.reward_scale, dtype=torch.float32, device=self.device
         ).view(-1, 1)
-        self.ctg = torch.full((batch_size, 1), c0 * self.config.cost_scale, device=self.device)
+        self.ctg = torch.as_tensor(
+            budgets * self.config.cost_scale, dtype=torch.float32, device=self.device
+        ).view(-1, 1)
         self.history: deque[torch.Tensor] = context_history(self.config.context_length)
         self.t = 0
         self.awaiting_observe = False
@@ -670,16 +704,33 @@ class FusionPolicy(BudgetConditionedPolicy):
         self.rtg_trace: list[np.ndarray] = []
         self.ctg_trace: list[np.ndarray] = []
 
+    def _outcomes(self, road: str | None) -> tuple[np.ndarray, np.ndarray]:
+        """(costs, returns) of the data's episodes on ``road`` (all roads if unknown or absent)."""
+        outcomes = self.spec.episode_outcomes
+        rows = outcomes.get(road) if road is not None else None
+        table = np.asarray(rows if rows else [r for rs in outcomes.values() for r in rs], dtype=np.float64)
+        return table[:, 0], table[:, 1]
+
+    def frontier_budget(self, cost_budget: float, road: str | None) -> float:
+        """The smallest budget ``b <= cost_budget`` whose data target return (``data_target_return``)
+        is within ``FRONTIER_RETURN_TOLERANCE`` of the best one any budget up to ``cost_budget``
+        reaches. Spending more than ``b`` buys no return in the data, so the policy is asked for
+        ``b``: a budget above the data's reward/cost frontier asks for nothing worse."""
+        if not self.spec.episode_outcomes:
+            return cost_budget
+        costs, _ = self._outcomes(road)
+        candidates = np.unique(np.append(costs[costs <= cost_budget], cost_budget))
+        targets = np.array([self.data_target_return(b, road) for b in candidates])
+        reach = targets.max() - FRONTIER_RETURN_TOLERANCE * abs(targets.max())
+        return float(candidates[np.argmax(targets >= reach)])
+
     def data_target_return(self, cost_budget: float, road: str | None) -> float:
         """R0 from the data: the configured quantile of the returns of episodes on ``road`` (all
         roads if unknown) whose cost is within ``cost_budget``; if none is, the cheapest tenth."""
         quantile = self.config.target_return_quantile
-        outcomes = self.spec.episode_outcomes
-        if quantile is None or not outcomes:
+        if quantile is None or not self.spec.episode_outcomes:
             return float(self.spec.max_episode_return)
-        rows = outcomes.get(road) if road is not None else None
-        table = np.asarray(rows if rows else [r for rs in outcomes.values() for r in rs], dtype=np.float64)
-        costs, returns = table[:, 0], table[:, 1]
+        costs, returns = self._outcomes(road)
         feasible = returns[costs <= cost_budget]
         if len(feasible) == 0:
             feasible = returns[costs <= np.quantile(costs, 0.1)]
