@@ -110,6 +110,8 @@ class ToyData:
                 "driver_seeds": e,
                 "roads": "straight",
                 "levels": "normal",
+                "sources": "idm",
+                "drivers": "normal",
                 "target_speed_kph": 30.0,
                 "acc_factor": 1.0,
                 "deacc_factor": -5.0,

@@ -35,6 +35,9 @@ def collect_command(
         str | None, typer.Option("--roads", help="comma-separated roads, e.g. straight,roundabout")
     ] = None,
     density: Annotated[float | None, typer.Option("--density", help="traffic density in (0, 1]")] = None,
+    traffic_style: Annotated[
+        str | None, typer.Option("--traffic-style", help="surrounding traffic: calm, normal or aggressive")
+    ] = None,
     workers: Annotated[
         int | None, typer.Option("--workers", help="simulator processes (default: the preset's)")
     ] = None,
@@ -60,6 +63,7 @@ def collect_command(
         episodes=episodes,
         roads=_split(roads),
         density=density,
+        traffic_style=traffic_style,
         seed=seed,
         bev=bev,
         levels=_split(levels, "--levels"),
@@ -72,6 +76,7 @@ def collect_command(
         ("--episodes", episodes),
         ("--roads", roads),
         ("--density", density),
+        ("--traffic-style", traffic_style),
         ("--seed", seed),
         ("--levels", levels),
     ):

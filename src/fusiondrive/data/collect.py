@@ -27,6 +27,7 @@ import yaml
 
 from fusiondrive import locks
 from fusiondrive.data import schema
+from fusiondrive.data.recorder import EpisodeRecorder
 from fusiondrive.data.storage import (
     EpisodeRecord,
     file_sha256,
@@ -136,6 +137,7 @@ def build_spec(
     episodes: int | None = None,
     roads: list[str] | None = None,
     density: float | None = None,
+    traffic_style: str | None = None,
     seed: int | None = None,
     bev: bool | None = None,
     levels: list[str] | None = None,
@@ -160,6 +162,8 @@ def build_spec(
             raise UserError("--roads is empty; give comma-separated road names, e.g. --roads straight,curve")
     if density is not None:
         env["traffic_density"] = density
+    if traffic_style is not None:
+        env["traffic_style"] = traffic_style
     use_bev = base.bev if bev is None else bev
     env["modalities"] = ["state", "lidar", "bev"] if use_bev else ["state", "lidar"]
     env_config = EnvConfig.from_dict(env)  # validates roads, density, horizon, ...
@@ -207,46 +211,22 @@ def drive_episode(env: Any, plan: EpisodePlan) -> EpisodeRecord:
     driver = IDMDriver(DriverSpec.from_dict(plan.driver), plan.driver_seed)
     obs, _ = env.reset(seed=plan.scenario_seed, options={"road": plan.road})
     driver.reset(env)
-    modalities = list(obs)
-    observations: dict[str, list[np.ndarray]] = {m: [] for m in modalities}
-    columns: dict[str, list[Any]] = {name: [] for name in schema.STEP_FIELDS}
-    overspeed_steps = 0
+    recorder = EpisodeRecorder(obs)
     while True:
         action = driver.act(env)
-        for m in modalities:
-            observations[m].append(obs[m])
-        obs, reward, terminated, truncated, info = env.step(action)
-        columns["actions"].append(info.get("action", action))
-        columns["rewards"].append(reward)
-        for name in ("costs", "cost_collision", "cost_out_of_road", "cost_overspeed", "speed_kph"):
-            columns[name].append(info["cost" if name == "costs" else name])
-        columns["terminals"].append(terminated)
-        columns["timeouts"].append(truncated)
-        overspeed_steps += int(info["overspeed"])
-        if terminated or truncated:
+        if recorder.step(action, *env.step(action)):
             break
-    steps = {
-        name: np.asarray(values, dtype=schema.STEP_FIELDS[name].dtype) for name, values in columns.items()
-    }
-    episode_info = {
-        "index": plan.index,
-        "seeds": plan.scenario_seed,
-        "driver_seeds": plan.driver_seed,
-        "roads": plan.road,
-        "levels": plan.driver["level"],
-        **{name: plan.driver[name] for name in schema.DRIVER_PARAM_FIELDS},
-        "success": bool(info["success"]),
-        "arrival": bool(info["arrival"]),
-        "collision": bool(info["collision"]),
-        "out_of_road": bool(info["out_of_road"]),
-        "overspeed_steps": overspeed_steps,
-        "route_completion": float(info["route_completion"]),
-    }
-    return EpisodeRecord(
-        observations={m: np.stack(rows) for m, rows in observations.items()},
-        final_observation={m: np.asarray(obs[m]) for m in modalities},
-        steps=steps,
-        info=episode_info,
+    return recorder.finish(
+        {
+            "index": plan.index,
+            "seeds": plan.scenario_seed,
+            "driver_seeds": plan.driver_seed,
+            "roads": plan.road,
+            "levels": plan.driver["level"],
+            "sources": schema.SOURCE_IDM,
+            "drivers": plan.driver["level"],
+            **{name: plan.driver[name] for name in schema.DRIVER_PARAM_FIELDS},
+        }
     )
 
 
@@ -276,12 +256,13 @@ def _run_unit(env: Any, task: UnitTask) -> dict[str, Any]:
 # parent side
 
 
-def _prepare_directory(out: Path, spec: CollectionSpec) -> dict[str, Any] | None:
-    """Check ``out`` can hold this collection; return the manifest if it is already complete."""
+def claim_directory(out: Path, dataset_id: str, spec_record: dict[str, Any]) -> None:
+    """Make ``out`` this dataset's directory, or check it already is (same ``dataset_id`` in its
+    collection.json); refuse a file, a directory of something else, or another dataset's.
+    ``spec_record`` is what collection.json keeps besides the id (``collect`` and ``drive`` share this)."""
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file; give a directory path for the dataset")
     spec_path = out / schema.COLLECTION_SPEC_NAME
-    dataset_id = spec.dataset_id()
     if out.is_dir() and any(out.iterdir()):
         if not spec_path.is_file():
             raise UserError(
@@ -293,30 +274,37 @@ def _prepare_directory(out: Path, spec: CollectionSpec) -> dict[str, Any] | None
             raise UserError(f"{spec_path} is damaged ({err}); choose a new directory") from err
         if existing.get("dataset_id") != dataset_id:
             other = existing.get("spec", {})
+            what = "human driving, " if other.get("source") == schema.SOURCE_HUMAN else ""
+            count = f"{other.get('episodes')} episodes, " if "episodes" in other else ""
             raise UserError(
-                f"--out {out} holds a different dataset (preset {other.get('preset')!r}, "
-                f"{other.get('episodes')} episodes, seed {other.get('seed')}); "
+                f"--out {out} holds a different dataset ({what}preset {other.get('preset')!r}, "
+                f"{count}seed {other.get('seed')}); "
                 "re-run with the same arguments to resume it, or choose a new directory"
             )
-        if (out / schema.MANIFEST_NAME).is_file():
-            manifest = read_manifest(out)
-            if manifest.get("dataset_id") == dataset_id:
-                damaged = _damaged_shards(out, manifest)
-                if not damaged:
-                    return manifest
-                # Repair: drop what no longer matches the manifest, then re-collect those units.
-                log.warning(
-                    "re-collecting %d missing or damaged shards: %s", len(damaged), ", ".join(damaged)
-                )
-                for name in damaged:
-                    (out / name).unlink(missing_ok=True)
-                (out / schema.MANIFEST_NAME).unlink()
+        return
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(spec_path, {"dataset_id": dataset_id, "spec": dataclasses.asdict(spec)})
+    write_json_atomic(spec_path, {"dataset_id": dataset_id, "spec": spec_record})
+
+
+def _prepare_directory(out: Path, spec: CollectionSpec) -> dict[str, Any] | None:
+    """Check ``out`` can hold this collection; return the manifest if it is already complete."""
+    dataset_id = spec.dataset_id()
+    claim_directory(out, dataset_id, dataclasses.asdict(spec))
+    if (out / schema.MANIFEST_NAME).is_file():
+        manifest = read_manifest(out)
+        if manifest.get("dataset_id") == dataset_id:
+            damaged = damaged_shards(out, manifest)
+            if not damaged:
+                return manifest
+            # Repair: drop what no longer matches the manifest, then re-collect those units.
+            log.warning("re-collecting %d missing or damaged shards: %s", len(damaged), ", ".join(damaged))
+            for name in damaged:
+                (out / name).unlink(missing_ok=True)
+            (out / schema.MANIFEST_NAME).unlink()
     return None
 
 
-def _damaged_shards(out: Path, manifest: dict[str, Any]) -> list[str]:
+def damaged_shards(out: Path, manifest: dict[str, Any]) -> list[str]:
     """Shards the manifest lists that are missing or whose checksum differs from it."""
     damaged = []
     for entry in manifest.get("shards", []):

@@ -22,6 +22,10 @@ from fusiondrive.spec import COST_LIMIT
 READ_BLOCK_ROWS = 2048  # validate big fields block by block to bound memory
 
 
+def _not_finite(block: np.ndarray) -> np.ndarray:
+    return ~np.isfinite(block)
+
+
 def _read_checked(
     h5: Any,
     name: str,
@@ -30,8 +34,10 @@ def _read_checked(
     spec_dtype: np.dtype,
     row_shape: tuple[int, ...] | None,
     rows: int | None,
+    nan_allowed: bool = False,
 ) -> np.ndarray | None:
-    """Read one field fully, recording any problem; returns the data for small fields, None for images."""
+    """Read one field fully, recording any problem; returns the data for small fields, None for images.
+    ``nan_allowed``: NaN is not a problem here (the caller checks it row by row)."""
     label = f"shard {where}, field {name}"
     if name not in h5:
         problems.append(f"{label}: missing")
@@ -52,7 +58,7 @@ def _read_checked(
     try:
         for first in range(0, ds.shape[0], READ_BLOCK_ROWS):
             block = ds[first : first + READ_BLOCK_ROWS]
-            if finite and block.dtype.kind == "f" and not np.isfinite(block).all():
+            if finite and block.dtype.kind == "f" and (np.isinf if nan_allowed else _not_finite)(block).any():
                 problems.append(f"{label}: contains NaN or inf")
                 finite = False
             if keep:
@@ -88,6 +94,8 @@ def _check_shard(
             )
         episodes: dict[str, np.ndarray | None] = {}
         for field, spec in schema.EPISODE_FIELDS.items():
+            if version is not None and int(version) == 1 and field in schema.ADDED_IN_VERSION_2:
+                continue  # read as all-IDM (storage.read_episode_column)
             episodes[field] = _read_checked(
                 h5,
                 f"{schema.EPISODES_GROUP}/{field}",
@@ -96,7 +104,9 @@ def _check_shard(
                 spec.dtype,
                 spec.shape,
                 entry["episodes"],
+                nan_allowed=field in schema.DRIVER_PARAM_FIELDS,
             )
+        _check_drivers(name, episodes, problems)
         lengths, starts = episodes["lengths"], episodes["starts"]
         steps = int(lengths.sum()) if lengths is not None else None
         if steps is not None and steps != entry["steps"]:
@@ -157,6 +167,25 @@ def _check_shard(
         )
 
 
+def _check_drivers(shard: str, episodes: dict[str, np.ndarray | None], problems: list[str]) -> None:
+    """Every episode names its source and driver; IDM episodes have finite driver parameters
+    (the others store NaN: no IDM driver drove them)."""
+    for field in ("sources", "drivers"):
+        values = episodes.get(field)
+        if values is not None and any(not str(v).strip() for v in values):
+            problems.append(f"shard {shard}, field episodes/{field}: an episode has an empty name")
+    sources = episodes.get("sources")  # None in a version-1 shard: every episode is IDM
+    for field, spec in schema.DRIVER_PARAM_FIELDS.items():
+        values = episodes.get(field)
+        if values is None or spec.dtype.kind != "f":
+            continue
+        nan = np.isnan(values)
+        if sources is not None and len(sources) == len(nan):
+            nan &= sources == schema.SOURCE_IDM
+        if nan.any():
+            problems.append(f"shard {shard}, field episodes/{field}: NaN for an episode an IDM driver drove")
+
+
 def validate_dataset(directory: str | Path) -> list[str]:
     """Every problem found, one line each (empty = valid). A missing/newer manifest raises UserError."""
     directory = Path(directory)
@@ -181,7 +210,7 @@ def validate_dataset(directory: str | Path) -> list[str]:
         problems.append("manifest: num_episodes differs from the shards' episode counts")
     if sum(e["steps"] for e in manifest["shards"]) != manifest["num_steps"]:
         problems.append("manifest: num_steps differs from the shards' step counts")
-    if fingerprint_of(manifest["shards"]) != manifest.get("fingerprint"):
+    if fingerprint_of(manifest["shards"], manifest.get("schema_version", 1)) != manifest.get("fingerprint"):
         problems.append("manifest: fingerprint does not match the shard checksums")
     indices = [i for e in manifest["shards"] for i in e.get("episode_indices", [])]
     if len(set(indices)) != len(indices):
@@ -207,11 +236,17 @@ def _group_stats(mask: np.ndarray, table: dict[str, np.ndarray]) -> dict[str, fl
 
 
 def summarize(dataset: Any) -> dict[str, Any]:
-    """Per-road and per-driver-level statistics of an ``OfflineDataset``."""
+    """Per-road, per-driver-level and per-source (IDM level or named person) statistics of an
+    ``OfflineDataset``."""
     table = dataset.episodes
     everything = np.ones(dataset.num_episodes, bool)
     roads = sorted(set(dataset.episode_roads.tolist()))
     levels = sorted(set(dataset.episode_levels.tolist()))
+    # Who drove: "idm <level>" or "human <name>" (and any other source an import kept).
+    drivers = np.array(
+        [f"{source} {driver}" for source, driver in zip(dataset.episode_sources, dataset.episode_drivers, strict=True)],
+        dtype=object,
+    )
     return {
         "path": str(dataset.path),
         "fingerprint": dataset.fingerprint,
@@ -227,6 +262,7 @@ def summarize(dataset: Any) -> dict[str, Any]:
         "overall": _group_stats(everything, table),
         "by_road": {road: _group_stats(dataset.episode_roads == road, table) for road in roads},
         "by_level": {level: _group_stats(dataset.episode_levels == level, table) for level in levels},
+        "by_source": {key: _group_stats(drivers == key, table) for key in sorted(set(drivers.tolist()))},
     }
 
 
@@ -267,6 +303,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         *_table("road", {**summary["by_road"], "all": summary["overall"]}),
         "",
         *_table("driver level", summary["by_level"]),
+        "",
+        *_table("source / driver", summary["by_source"]),
     ]
     return "\n".join(lines)
 

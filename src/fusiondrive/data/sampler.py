@@ -22,7 +22,13 @@ from torch.utils.data import Dataset
 
 from fusiondrive.data import schema
 from fusiondrive.data.batch import SequenceBatch, TransitionBatch
-from fusiondrive.data.storage import open_shard, read_field, read_manifest, shard_metadata
+from fusiondrive.data.storage import (
+    open_shard,
+    read_episode_column,
+    read_field,
+    read_manifest,
+    shard_metadata,
+)
 from fusiondrive.errors import UserError
 from fusiondrive.spec import IMAGE_MODALITIES
 
@@ -63,7 +69,7 @@ class OfflineDataset:
                 lengths = read_field(h5, path, f"{schema.EPISODES_GROUP}/lengths")
                 num_steps = int(lengths.sum())
                 for field_name in schema.EPISODE_FIELDS:
-                    episodes[field_name].append(read_field(h5, path, f"{schema.EPISODES_GROUP}/{field_name}"))
+                    episodes[field_name].append(read_episode_column(h5, path, field_name))
                 for field_name in schema.STEP_FIELDS:
                     data = read_field(h5, path, field_name)
                     if len(data) != num_steps:
@@ -103,6 +109,8 @@ class OfflineDataset:
         self.episode_costs = self.episodes["costs"]
         self.episode_roads = self.episodes["roads"]
         self.episode_levels = self.episodes["levels"]
+        self.episode_sources = self.episodes["sources"]
+        self.episode_drivers = self.episodes["drivers"]
         # Which episode each step belongs to, and the undiscounted suffix sums within episodes.
         self.step_episode = np.repeat(np.arange(self.num_episodes), self.episode_lengths)
         self.reward_to_go = _suffix_sums(self.steps["rewards"], self.episode_starts, self.episode_lengths)

@@ -11,7 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+# 2: episodes/sources and episodes/drivers (who drove: an IDM level or a named person); driver
+# parameters are NaN for episodes no IDM driver drove. Version-1 shards are read as all-IDM.
+SCHEMA_VERSION = 2
 FORMAT_NAME = "fusiondrive-dataset"
 MANIFEST_NAME = "manifest.json"
 COLLECTION_SPEC_NAME = "collection.json"  # written first; lets a re-run recognise its own directory
@@ -63,6 +65,16 @@ DRIVER_PARAM_FIELDS: dict[str, FieldSpec] = {
 
 STRING_DTYPE = np.dtype(object)  # stored as HDF5 variable-length UTF-8 strings
 
+# Who produced an episode. Only "idm" episodes have driver parameters (and a driver noise seed);
+# the others store NaN parameters and driver seed -1.
+SOURCE_IDM = "idm"
+SOURCE_HUMAN = "human"
+SOURCES = (SOURCE_IDM, SOURCE_HUMAN)
+HUMAN_LEVEL = "human"  # episodes/levels of a human episode
+NO_DRIVER_SEED = -1
+# Episode fields that version-1 shards lack, and how a reader fills them in (all episodes were IDM).
+ADDED_IN_VERSION_2 = ("sources", "drivers")
+
 # One row per episode, in ``episodes/``. ``starts`` are offsets into this shard's step arrays.
 EPISODE_FIELDS: dict[str, FieldSpec] = {
     "starts": FieldSpec(np.dtype(np.int64)),
@@ -72,6 +84,8 @@ EPISODE_FIELDS: dict[str, FieldSpec] = {
     "driver_seeds": FieldSpec(np.dtype(np.int64)),
     "roads": FieldSpec(STRING_DTYPE),
     "levels": FieldSpec(STRING_DTYPE),
+    "sources": FieldSpec(STRING_DTYPE),  # one of SOURCES
+    "drivers": FieldSpec(STRING_DTYPE),  # the IDM level, or the person's --driver name
     **DRIVER_PARAM_FIELDS,
     "success": FieldSpec(np.dtype(bool)),
     "arrival": FieldSpec(np.dtype(bool)),

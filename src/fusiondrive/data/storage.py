@@ -136,6 +136,18 @@ def read_field(h5: h5py.File, path: Path, name: str, selection: Any = ()) -> np.
     return data
 
 
+def read_episode_column(h5: h5py.File, path: Path, name: str) -> np.ndarray:
+    """``episodes/<name>`` of a shard. A version-1 shard has no sources/drivers: every one of its
+    episodes was driven by an IDM driver, whose name is its level."""
+    key = f"{schema.EPISODES_GROUP}/{name}"
+    if key not in h5 and name in schema.ADDED_IN_VERSION_2 and int(h5.attrs.get("schema_version", 0)) == 1:
+        levels = read_field(h5, path, f"{schema.EPISODES_GROUP}/levels")
+        if name == "sources":
+            return np.full(len(levels), schema.SOURCE_IDM, dtype=object)
+        return levels
+    return read_field(h5, path, key)
+
+
 def shard_metadata(h5: h5py.File, path: Path) -> dict[str, Any]:
     version = h5.attrs.get("schema_version")
     if version is None or h5.attrs.get("format") != schema.FORMAT_NAME:
@@ -164,7 +176,7 @@ def read_episode_fields(directory: Path, fields: tuple[str, ...]) -> dict[str, n
         path = directory / entry["file"]
         with open_shard(path) as h5:
             for name in fields:
-                parts[name].append(read_field(h5, path, f"{schema.EPISODES_GROUP}/{name}"))
+                parts[name].append(read_episode_column(h5, path, name))
     return {name: np.concatenate(chunks) for name, chunks in parts.items()}
 
 
@@ -238,9 +250,9 @@ def shard_summary(path: Path) -> dict[str, Any]:
     }
 
 
-def fingerprint_of(shards: list[dict[str, Any]]) -> str:
+def fingerprint_of(shards: list[dict[str, Any]], schema_version: int = schema.SCHEMA_VERSION) -> str:
     """Content fingerprint of a dataset: the schema version and every shard's checksum, in order."""
-    digest = hashlib.sha256(f"{schema.FORMAT_NAME}/{schema.SCHEMA_VERSION}".encode())
+    digest = hashlib.sha256(f"{schema.FORMAT_NAME}/{schema_version}".encode())
     for entry in shards:
         digest.update(f"{entry['file']}:{entry['sha256']}".encode())
     return digest.hexdigest()[:16]

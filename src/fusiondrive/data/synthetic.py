@@ -90,6 +90,8 @@ def synthetic_episode(rng: np.random.Generator, index: int, spec: SyntheticSpec)
         "driver_seeds": 10_000 + index,
         "roads": ROAD_NAMES[index % len(ROAD_NAMES)],
         "levels": LEVELS[index % len(LEVELS)],
+        "sources": schema.SOURCE_IDM,
+        "drivers": LEVELS[index % len(LEVELS)],
         "target_speed_kph": float(rng.uniform(20, 60)),
         "acc_factor": 1.0,
         "deacc_factor": -5.0,
