@@ -1,4 +1,4 @@
-"""``fusiondrive collect``, ``fusiondrive dataset info`` and ``fusiondrive dataset export``."""
+"""``fusiondrive collect`` and ``drive``, and ``fusiondrive dataset info|export|import|merge``."""
 
 from __future__ import annotations
 
@@ -102,7 +102,94 @@ def collect_command(
         )
 
 
-dataset_app = typer.Typer(help="Inspect, validate and export datasets.", no_args_is_help=True)
+def drive_command(
+    out: Annotated[
+        Path, typer.Option("--out", help="dataset directory (created; re-run the same command to resume)")
+    ],
+    driver: Annotated[str, typer.Option("--driver", help="your name, kept in every episode you drive")],
+    episodes: Annotated[
+        int, typer.Option("--episodes", help="episodes the dataset should hold (quit any time: Esc)")
+    ] = 20,
+    preset: Annotated[
+        str, typer.Option("--preset", help="collect preset whose env settings to use (roads, horizon, BEV)")
+    ] = "quick",
+    roads: Annotated[
+        str | None, typer.Option("--roads", help="comma-separated roads, e.g. straight,roundabout")
+    ] = None,
+    density: Annotated[float | None, typer.Option("--density", help="traffic density in (0, 1]")] = None,
+    traffic_style: Annotated[
+        str | None, typer.Option("--traffic-style", help="surrounding traffic: calm, normal or aggressive")
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option("--seed", help="scenario seed block 0..9, as for collect (default 0)")
+    ] = None,
+    bev: Annotated[
+        bool | None, typer.Option("--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)")
+    ] = None,
+) -> None:
+    """Drive the env yourself (arrow keys or WASD; a gamepad's left stick) and record every episode."""
+    from fusiondrive.data.human import (
+        build_drive_spec,
+        check_driver_name,
+        check_episode_count,
+        drive,
+        outcome_text,
+    )
+    from fusiondrive.envs.manual import DriveWindow, ManualInput, first_gamepad
+
+    spec = build_drive_spec(
+        preset, roads=_split(roads), density=density, traffic_style=traffic_style, seed=seed, bev=bev
+    )
+    check_driver_name(driver)
+    check_episode_count(episodes)
+    command = ["fusiondrive", "drive", "--out", str(out), "--driver", driver, "--episodes", str(episodes)]
+    command += ["--preset", preset]
+    for flag, value in (
+        ("--roads", roads),
+        ("--density", density),
+        ("--traffic-style", traffic_style),
+        ("--seed", seed),
+    ):
+        if value is not None:
+            command += [flag, str(value)]
+    if bev is not None:
+        command.append("--bev" if bev else "--no-bev")
+    # Open the window before the simulator: SafeDriveEnv defaults SDL to its dummy (headless) driver.
+    window = DriveWindow()
+    gamepad = first_gamepad()
+    if gamepad is not None:
+        typer.echo(f"gamepad {gamepad.get_name()}: left stick steers, forward/back is throttle/brake")
+    typer.echo("drive with the arrow keys or WASD; Esc or closing the window quits (finished episodes kept)")
+
+    def report(index: int, record) -> None:
+        typer.echo(f"episode {index}: {outcome_text(record)}, {record.length} steps (saved)")
+
+    try:
+        result = drive(
+            spec,
+            out,
+            driver=driver,
+            episodes=episodes,
+            controls=ManualInput(gamepad=gamepad),
+            window=window,
+            created_by=shlex.join(command),
+            on_episode=report,
+        )
+    finally:
+        window.close()
+    if not result.driven and result.discarded is None:
+        typer.echo(f"{out} already holds all {episodes} episodes of this drive; raise --episodes for more")
+        return
+    message = f"kept {result.finished} finished episodes in {out} ({len(result.driven)} driven now)"
+    if result.discarded is not None:
+        message += (
+            f"; you quit during episode {result.discarded}, which was not saved: "
+            "re-run the same command to drive the rest"
+        )
+    typer.echo(f"{message}; inspect with: fusiondrive dataset info {out}")
+
+
+dataset_app = typer.Typer(help="Inspect, validate, export, import and merge datasets.", no_args_is_help=True)
 
 
 @dataset_app.command("info")
@@ -151,4 +238,5 @@ def export_command(
 def register(app: typer.Typer) -> None:
     """Add this subpackage's commands to the root app."""
     app.command("collect")(collect_command)
+    app.command("drive")(drive_command)
     app.add_typer(dataset_app, name="dataset")

@@ -243,10 +243,8 @@ def summarize(dataset: Any) -> dict[str, Any]:
     roads = sorted(set(dataset.episode_roads.tolist()))
     levels = sorted(set(dataset.episode_levels.tolist()))
     # Who drove: "idm <level>" or "human <name>" (and any other source an import kept).
-    drivers = np.array(
-        [f"{source} {driver}" for source, driver in zip(dataset.episode_sources, dataset.episode_drivers, strict=True)],
-        dtype=object,
-    )
+    pairs = zip(dataset.episode_sources, dataset.episode_drivers, strict=True)
+    drivers = np.array([f"{source} {driver}" for source, driver in pairs], dtype=object)
     return {
         "path": str(dataset.path),
         "fingerprint": dataset.fingerprint,

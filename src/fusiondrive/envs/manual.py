@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from fusiondrive.errors import UserError
+
 # pygame prints a banner on import and ALSA errors on machines without sound.
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
@@ -202,7 +204,14 @@ class DriveWindow:
     def __init__(self, title: str = "fusiondrive drive"):
         pygame.display.init()
         pygame.font.init()
-        self.surface = pygame.display.set_mode((MAP_PX, MAP_PX + HUD_PX))
+        try:
+            self.surface = pygame.display.set_mode((MAP_PX, MAP_PX + HUD_PX))
+        except pygame.error as err:
+            pygame.display.quit()
+            raise UserError(
+                f"cannot open the drive window ({err}); run it on a desktop session, or in a virtual "
+                "display with xvfb-run (then nobody sees it)"
+            ) from err
         pygame.display.set_caption(title)
         self._font = pygame.font.Font(None, 26)
         self._big = pygame.font.Font(None, 44)
