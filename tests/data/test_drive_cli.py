@@ -20,7 +20,7 @@ def test_options_reach_the_drive_spec_and_quitting_is_reported(tmp_path: Path, m
     seen = {}
 
     def fake_drive(spec, out, *, driver, episodes, controls, window, created_by, on_episode):
-        seen.update(spec=spec, out=out, driver=driver, episodes=episodes, controls=controls, command=created_by)
+        seen.update(spec=spec, driver=driver, episodes=episodes, controls=controls, command=created_by)
         record = EpisodeRecord({}, {}, {"rewards": [1.0] * 7, "costs": [0.0] * 7}, {"collision": True})
         on_episode(0, record)
         return human.DriveResult(manifest={}, finished_before=2, driven=[0], discarded=3)
