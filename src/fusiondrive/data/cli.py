@@ -235,6 +235,69 @@ def export_command(
     typer.echo(f"exported {directory} as {fmt} to {path}")
 
 
+@dataset_app.command("import")
+def import_command(
+    source: Annotated[Path, typer.Argument(help="a DSRL-layout .h5 file or a Minari dataset directory")],
+    fmt: Annotated[str, typer.Option("--format", help="dsrl (one flat HDF5 file) or minari")],
+    out: Annotated[Path, typer.Option("--out", help="dataset directory to create; must not exist")],
+) -> None:
+    """Import a DSRL-layout HDF5 file or a Minari dataset as a dataset (the inverse of export)."""
+    from fusiondrive.data.imports import import_dataset
+
+    command = shlex.join(["fusiondrive", "dataset", "import", str(source), "--format", fmt])
+    command += f" --out {shlex.quote(str(out))}"
+    result = import_dataset(source, fmt, out, created_by=command)
+    manifest = result.manifest
+    typer.echo(
+        f"imported {manifest['num_episodes']} episodes / {manifest['num_steps']} steps from {source} "
+        f"to {out} "
+        f"(fingerprint {manifest['fingerprint']})"
+    )
+    if result.same_as_source is not None:
+        typer.echo(
+            "same fingerprint as the exported dataset: the shards are byte-identical"
+            if result.same_as_source
+            else f"note: the exported dataset had fingerprint {result.source_fingerprint}; the episodes are "
+            "the same but the shards differ (it was written by another schema version)"
+        )
+
+
+@dataset_app.command("merge")
+def merge_command(
+    inputs: Annotated[list[Path], typer.Argument(help="two or more dataset directories")],
+    out: Annotated[Path, typer.Option("--out", help="dataset directory to create; must not exist")],
+    modalities: Annotated[
+        str | None,
+        typer.Option("--modalities", help="observations to keep when the inputs differ, e.g. state,lidar"),
+    ] = None,
+    env_config_from: Annotated[
+        Path | None,
+        typer.Option("--env-config-from", help="the input whose env config to keep when the inputs differ"),
+    ] = None,
+) -> None:
+    """Merge datasets (e.g. IDM + human) into one; every episode keeps its source, driver and seeds."""
+    from fusiondrive.data.merge import merge_datasets
+
+    command = ["fusiondrive", "dataset", "merge", *map(str, inputs), "--out", str(out)]
+    if modalities is not None:
+        command += ["--modalities", modalities]
+    if env_config_from is not None:
+        command += ["--env-config-from", str(env_config_from)]
+    manifest = merge_datasets(
+        inputs,
+        out,
+        modalities=_split(modalities, "--modalities"),
+        env_config_from=env_config_from,
+        created_by=shlex.join(command),
+    )
+    sources = manifest["collection"]["merged_from"]
+    parts = ", ".join(f"{entry['episodes']} from {entry['path']}" for entry in sources)
+    typer.echo(
+        f"merged {manifest['num_episodes']} episodes ({parts}) into {out} "
+        f"(fingerprint {manifest['fingerprint']}); inspect with: fusiondrive dataset info {out}"
+    )
+
+
 def register(app: typer.Typer) -> None:
     """Add this subpackage's commands to the root app."""
     app.command("collect")(collect_command)

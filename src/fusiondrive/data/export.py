@@ -4,7 +4,9 @@ DSRL layout (one HDF5 file; docs/data.md lists every key): ``observations`` / ``
 are the vector modalities concatenated per step in manifest order (state, then lidar), with the
 column ranges in the ``observation_layout`` attribute; BEV, if present, is kept as separate
 ``bev_observations`` / ``next_bev_observations`` uint8 arrays. ``next_observations`` is
-materialized, using the stored final observation after each episode's last step.
+materialized, using the stored final observation after each episode's last step. The episode
+table (``episodes/``), the source manifest and the shard layout travel along, so that
+``dataset import`` (data/imports.py) rebuilds the very same shards.
 """
 
 from __future__ import annotations
@@ -24,13 +26,39 @@ from fusiondrive import locks
 from fusiondrive.data import schema
 from fusiondrive.data.info import verify_dataset
 from fusiondrive.data.sampler import OfflineDataset
-from fusiondrive.data.storage import atomic_path, open_shard, read_field
+from fusiondrive.data.storage import atomic_path, open_shard, read_field, shard_metadata
 from fusiondrive.errors import UserError
 from fusiondrive.fsio import WriteFailure, device_of, write_errors
 from fusiondrive.spec import IMAGE_MODALITIES
 
 FORMATS = ("dsrl", "minari")
 MINARI_EXTRA_HINT = "install the 'minari' extra: pip install 'fusiondrive[minari]'"
+MINARI_DATASET_ID = "fusiondrive/safedrive-v0"
+# What an export carries besides the steps so that `dataset import` rebuilds the same shards
+# (same fingerprint): the episode table, the source manifest and each shard's episodes and
+# metadata. DSRL: an `episodes/` group and two JSON string datasets; Minari: per-episode metadata
+# `fusiondrive/<field>` and a `fusiondrive` key in the dataset metadata.
+DSRL_EPISODES_GROUP = schema.EPISODES_GROUP
+DSRL_MANIFEST_KEY = "fusiondrive/manifest"
+DSRL_SHARDS_KEY = "fusiondrive/shards"
+MINARI_METADATA_KEY = "fusiondrive"
+MINARI_EPISODE_PREFIX = "fusiondrive/"
+
+
+def shard_layout(dataset: OfflineDataset) -> list[dict[str, Any]]:
+    """Each shard's file name, episode count and metadata attribute, in manifest order."""
+    layout = []
+    for entry in dataset.manifest["shards"]:
+        path = dataset.path / entry["file"]
+        with open_shard(path) as h5:
+            metadata = shard_metadata(h5, path)
+        layout.append({"file": entry["file"], "episodes": int(entry["episodes"]), "metadata": metadata})
+    return layout
+
+
+def _json_value(value: Any) -> Any:
+    """A numpy scalar as a plain Python value (HDF5 attributes and JSON take those)."""
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def _next_rows(
@@ -84,6 +112,16 @@ def export_dsrl(dataset: OfflineDataset, out: Path) -> Path:
             h5.create_dataset(name, data=dataset.steps[name], compression=schema.VECTOR_COMPRESSION)
         for image in (m for m in dataset.modalities if m in IMAGE_MODALITIES):
             _export_images(dataset, h5, image)
+        episodes = h5.create_group(DSRL_EPISODES_GROUP)  # starts are rows of this flat file
+        for name, spec in schema.EPISODE_FIELDS.items():
+            values = dataset.episodes[name]
+            if spec.dtype == schema.STRING_DTYPE:
+                strings = values.astype(str).astype(object)
+                episodes.create_dataset(name, data=strings, dtype=h5py.string_dtype())
+            else:
+                episodes.create_dataset(name, data=values.astype(spec.dtype))
+        h5.create_dataset(DSRL_MANIFEST_KEY, data=json.dumps(dataset.manifest, sort_keys=True))
+        h5.create_dataset(DSRL_SHARDS_KEY, data=json.dumps(shard_layout(dataset), sort_keys=True))
     return out
 
 
@@ -111,7 +149,7 @@ def _export_images(dataset: OfflineDataset, h5: h5py.File, modality: str) -> Non
         next_out[offset : offset + len(rows)] = _next_rows(dataset, rows, finals, local_starts, local_lengths)
 
 
-def export_minari(dataset: OfflineDataset, out: Path, dataset_id: str = "fusiondrive/safedrive-v0") -> Path:
+def export_minari(dataset: OfflineDataset, out: Path, dataset_id: str = MINARI_DATASET_ID) -> Path:
     """A Minari dataset under ``out`` (used as MINARI_DATASETS_PATH). BEV is a raw uint8 Box array:
     Minari's default JPEG encoding cannot encode 5-channel images."""
     try:
@@ -169,7 +207,7 @@ def export_minari(dataset: OfflineDataset, out: Path, dataset_id: str = "fusiond
         with warnings.catch_warnings():
             # Minari warns about metadata we cannot know (author e-mail, code permalink, eval env).
             warnings.simplefilter("ignore", UserWarning)
-            minari.create_dataset_from_buffers(
+            exported = minari.create_dataset_from_buffers(
                 dataset_id=dataset_id,
                 buffer=buffers,
                 observation_space=observation_space,
@@ -180,6 +218,19 @@ def export_minari(dataset: OfflineDataset, out: Path, dataset_id: str = "fusiond
                 data_format="hdf5",
                 jpeg_encoding=False,
             )
+        exported.storage.update_episode_metadata(
+            [
+                {
+                    f"{MINARI_EPISODE_PREFIX}{name}": _json_value(dataset.episodes[name][e])
+                    for name in schema.EPISODE_FIELDS
+                    if name != "starts"  # a row offset into the shard; meaningless here
+                }
+                for e in range(dataset.num_episodes)
+            ]
+        )
+        exported.storage.update_metadata(
+            {MINARI_METADATA_KEY: {"manifest": dataset.manifest, "shards": shard_layout(dataset)}}
+        )
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

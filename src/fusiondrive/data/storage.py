@@ -148,6 +148,33 @@ def read_episode_column(h5: h5py.File, path: Path, name: str) -> np.ndarray:
     return read_field(h5, path, key)
 
 
+def read_shard(path: Path, modalities: tuple[str, ...] | None = None) -> list[EpisodeRecord]:
+    """The episodes of one shard, whole (the inverse of ``write_shard``); only ``modalities``
+    (default: all the shard has) are read."""
+    path = Path(path)
+    with open_shard(path) as h5:
+        shard_metadata(h5, path)
+        table = {name: read_episode_column(h5, path, name) for name in schema.EPISODE_FIELDS}
+        if modalities is None:
+            modalities = tuple(m for m in schema.OBS_DTYPES if f"{schema.OBS_GROUP}/{m}" in h5)
+        observations = {m: read_field(h5, path, f"{schema.OBS_GROUP}/{m}") for m in modalities}
+        finals = {m: read_field(h5, path, f"{schema.FINAL_OBS_GROUP}/{m}") for m in modalities}
+        steps = {name: read_field(h5, path, name) for name in schema.STEP_FIELDS}
+    episodes = []
+    computed = ("starts", "lengths", "returns", "costs")  # write_shard derives these from the steps
+    for e, (start, length) in enumerate(zip(table["starts"], table["lengths"], strict=True)):
+        rows = slice(int(start), int(start + length))
+        episodes.append(
+            EpisodeRecord(
+                observations={m: v[rows] for m, v in observations.items()},
+                final_observation={m: v[e] for m, v in finals.items()},
+                steps={name: v[rows] for name, v in steps.items()},
+                info={name: v[e] for name, v in table.items() if name not in computed},
+            )
+        )
+    return episodes
+
+
 def shard_metadata(h5: h5py.File, path: Path) -> dict[str, Any]:
     version = h5.attrs.get("schema_version")
     if version is None or h5.attrs.get("format") != schema.FORMAT_NAME:
