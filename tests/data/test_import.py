@@ -15,12 +15,9 @@ import pytest
 from fusiondrive.cli import main
 from fusiondrive.data import schema
 from fusiondrive.data.export import export_dsrl, export_minari
-from fusiondrive.data.human import human_episode_fields
 from fusiondrive.data.imports import import_dataset
 from fusiondrive.data.info import validate_dataset
 from fusiondrive.data.sampler import OfflineDataset
-from fusiondrive.data.storage import write_manifest, write_shard
-from fusiondrive.data.synthetic import SyntheticSpec, synthetic_episode
 from fusiondrive.errors import UserError
 
 
@@ -63,28 +60,7 @@ def test_minari_export_import_round_trips_to_the_same_fingerprint(
     assert_same_episodes(synthetic_dir, tmp_path / "back")
 
 
-def write_human_dataset(directory: Path, episodes: int = 4, **spec_changes) -> Path:
-    """Synthetic episodes relabelled as a person's driving (NaN driver parameters, source human)."""
-    spec = SyntheticSpec(episodes=episodes, min_length=3, max_length=12, seed=9, **spec_changes)
-    rng = np.random.default_rng(spec.seed)
-    directory.mkdir(parents=True)
-    for i in range(episodes):
-        record = synthetic_episode(rng, i, spec)
-        record.info.update(human_episode_fields(i, 50 + i, "straight", "alice"))
-        write_shard(directory / schema.SHARD_PATTERN.format(i), [record], {"unit": i, "dataset_id": "human"})
-    env_config = {"roads": ["straight"], "traffic_density": 0.15, "traffic_style": "normal"}
-    env_config |= {"horizon": spec.max_length, "modalities": list(spec.modalities)}
-    write_manifest(
-        directory,
-        dataset_id="human",
-        env_config=env_config,
-        collection={"source": "human"},
-        created_by="test",
-    )
-    return directory
-
-
-def test_a_human_dataset_round_trips_with_its_source_and_driver(tmp_path: Path) -> None:
+def test_a_human_dataset_round_trips_with_its_source_and_driver(tmp_path: Path, write_human_dataset) -> None:
     human = write_human_dataset(tmp_path / "human")
     assert validate_dataset(human) == []
     flat = export_dsrl(OfflineDataset(human), tmp_path / "human.h5")
