@@ -37,8 +37,13 @@ def _write_human_dataset(directory: Path, episodes: int = 4, **spec_changes) -> 
         write_shard(shard, [record], {"unit": i, "dataset_id": "human"})
     env_config = {"roads": ["straight"], "traffic_density": 0.15, "traffic_style": "normal"}
     env_config |= {"horizon": spec.max_length, "modalities": list(spec.modalities)}
-    collection = {"source": "human"}
-    write_manifest(directory, dataset_id="human", env_config=env_config, collection=collection, created_by="t")
+    write_manifest(
+        directory,
+        dataset_id="human",
+        env_config=env_config,
+        collection={"source": "human"},
+        created_by="tests/data/conftest.py",
+    )
     return directory
 
 
