@@ -74,9 +74,17 @@ class ScriptedKeys:
 
 @pytest.fixture(scope="module")
 def env():
-    environment = SafeDriveEnv(EnvConfig.from_dict(SPEC.env_config), render_mode="rgb_array")
+    environment = SafeDriveEnv(EnvConfig.from_dict(SPEC.env_config))
     yield environment
     environment.close()
+
+
+@pytest.fixture()
+def event_queue():
+    """pygame's event queue without a window (drawing is slow; the first test draws)."""
+    pygame.display.init()
+    yield
+    pygame.display.quit()
 
 
 @pytest.fixture()
@@ -139,27 +147,37 @@ def test_scripted_keys_drive_a_straight_road_to_the_goal(env, window, tmp_path: 
     for name, values in replay.items():
         np.testing.assert_array_equal(dataset.steps[name], np.asarray(values, np.float32), err_msg=name)
 
+    # The route drawn in the window runs from the start of the road to the goal.
+    from fusiondrive.envs.manual import route_points, world_to_view
+
+    env.reset(seed=seed, options={"road": road})
+    route, vehicle = route_points(env), env.vehicle
+    goal = vehicle.navigation.final_lane.position(vehicle.navigation.final_lane.length, 0)
+    assert np.linalg.norm(route[-1] - np.asarray(goal)[:2]) < 3 * EnvConfig().lane_width
+    ahead = world_to_view(route, vehicle.position, vehicle.heading_theta)
+    assert ahead[-1, 1] < ahead[0, 1]  # the goal is up the screen, ahead of the car
+
     # dataset info reports the human driver as its own source.
     assert main(["dataset", "info", str(out), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["valid"] and set(report["summary"]["by_source"]) == {"human tester"}
 
 
-def test_quitting_mid_episode_keeps_finished_episodes_and_resumes(env, window, tmp_path: Path) -> None:
+def test_quitting_mid_episode_keeps_finished_episodes_and_resumes(env, event_queue, tmp_path: Path) -> None:
     out = tmp_path / "human"
     keys = ScriptedKeys({0: [(pygame.KEYDOWN, pygame.K_UP)]})
 
     def quit_soon(index, record):  # Escape ten polls into the next episode
         keys.later(10, [(pygame.KEYDOWN, pygame.K_ESCAPE)])
 
-    first = _drive(env, window, out, keys, episodes=3, on_episode=quit_soon)
+    first = _drive(env, None, out, keys, episodes=3, on_episode=quit_soon)
     assert first.driven == [0] and first.discarded == 1
     assert validate_dataset(out) == [] and OfflineDataset(out).num_episodes == 1
     fingerprint = OfflineDataset(out).fingerprint
 
     # The same command resumes with the discarded episode; another person may add to it.
     keys = ScriptedKeys({0: [(pygame.KEYDOWN, pygame.K_UP)]})
-    second = _drive(env, window, out, keys, episodes=3, driver="bob")
+    second = _drive(env, None, out, keys, episodes=3, driver="bob")
     assert second.finished_before == 1 and second.driven == [1, 2]
     dataset = OfflineDataset(out)
     assert dataset.episodes["index"].tolist() == [0, 1, 2]
@@ -170,6 +188,6 @@ def test_quitting_mid_episode_keeps_finished_episodes_and_resumes(env, window, t
     assert {k: v["episodes"] for k, v in summary["by_source"].items()} == {"human tester": 1, "human bob": 2}
 
     # Complete: nothing to drive, nothing touched.
-    third = _drive(env, window, out, ScriptedKeys({}), episodes=3)
+    third = _drive(env, None, out, ScriptedKeys({}), episodes=3)
     assert third.driven == [] and third.finished == 3
     assert OfflineDataset(out).fingerprint == dataset.fingerprint

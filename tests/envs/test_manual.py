@@ -25,6 +25,7 @@ from fusiondrive.envs.manual import (
     STEER_RIGHT,
     THROTTLE,
     THROTTLE_RATE,
+    VIEW_SCALING,
     Controls,
     DriveWindow,
     Hud,
@@ -32,6 +33,7 @@ from fusiondrive.envs.manual import (
     controls_from_gamepad,
     controls_from_keys,
     next_action,
+    world_to_view,
 )
 
 
@@ -82,6 +84,25 @@ def test_gamepad_stick_is_analog_with_a_dead_zone() -> None:
     np.testing.assert_array_equal(next_action((1.0, -1.0), pad), np.array([-0.5, 1.0], np.float32))
 
 
+def test_the_view_puts_the_car_in_the_middle_pointing_up() -> None:
+    centre = MAP_PX / 2
+    metres = 10 * VIEW_SCALING
+    ego = (100.0, -20.0)
+    east, north = (110.0, -20.0), (100.0, -10.0)
+    # Heading east (0): east is ahead (up), north is to the left.
+    np.testing.assert_allclose(
+        world_to_view(np.array([ego, east, north]), ego, 0.0),
+        [[centre, centre], [centre, centre - metres], [centre - metres, centre]],
+        atol=1e-9,
+    )
+    # Heading north: north is ahead, east is to the right.
+    np.testing.assert_allclose(
+        world_to_view(np.array([north, east]), ego, np.pi / 2),
+        [[centre, centre - metres], [centre + metres, centre]],
+        atol=1e-9,
+    )
+
+
 @pytest.fixture()
 def display():
     pygame.display.init()
@@ -130,10 +151,13 @@ def test_window_draws_frame_and_hud(display) -> None:
     frame = np.zeros((400, 400, 3), np.uint8)
     frame[:, :200] = (255, 0, 0)  # left half red: the frame is (rows, columns, rgb)
     hud = Hud(45.0, 40.0, 0.3, "straight", 0.5, 60.0, 1, 3, "alice")
-    window.draw(frame, hud, banner=None)
+    route = np.array([[MAP_PX / 2, MAP_PX / 2], [MAP_PX / 2, 40.0]])  # straight ahead, goal near the top
+    window.draw(frame, hud, banner=None, route_px=route)
     assert window.surface.get_size() == (MAP_PX, MAP_PX + HUD_PX)
     assert window.surface.get_at((10, MAP_PX // 2))[:3] == (255, 0, 0)
     assert window.surface.get_at((MAP_PX - 10, MAP_PX // 2))[:3] == (0, 0, 0)
+    on_route = window.surface.get_at((MAP_PX // 2, MAP_PX // 4))[:3]
+    assert on_route[2] > 0 and on_route != (255, 0, 0)  # the translucent blue route over the red frame
     # The route bar is filled to the route completion (0.5).
     x, y, width, height = ROUTE_BAR_RECT
     assert window.surface.get_at((x + width // 4, y + height // 2))[:3] == ROUTE_BAR

@@ -152,10 +152,21 @@ class _Screen:
         self.window = window
         self.frame_seconds = frame_seconds
         self._next_frame = time.perf_counter()
+        self._route = None
+
+    def start_episode(self, env: Any) -> None:
+        if self.window is not None:
+            from fusiondrive.envs.manual import route_points
+
+            self._route = route_points(env)  # fixed for the episode
 
     def show(self, env: Any, hud: Any, banner: str | None = None) -> None:
         if self.window is not None:
-            self.window.draw(env.render(), hud, banner)
+            from fusiondrive.envs.manual import top_down_frame, world_to_view
+
+            vehicle = env.vehicle
+            route_px = world_to_view(self._route, vehicle.position, vehicle.heading_theta)
+            self.window.draw(top_down_frame(env), hud, banner, route_px)
 
     def wait_frame(self) -> None:
         if self.frame_seconds <= 0:
@@ -176,6 +187,7 @@ def _drive_one(
 
     scenario_seed, road = spec.scenario(index)
     obs, _ = env.reset(seed=scenario_seed, options={"road": road})
+    screen.start_episode(env)
     recorder = EpisodeRecorder(obs)
     action = np.zeros(2, dtype=np.float32)
     started = False
@@ -240,8 +252,8 @@ def drive(
     """Drive the episodes of ``spec`` that ``out`` lacks, up to ``episodes`` in all.
 
     ``controls`` is a ``ManualInput`` (or anything with ``poll()`` and ``quit_requested``);
-    ``env`` a ``SafeDriveEnv`` with ``render_mode="rgb_array"`` and this spec's env config
-    (made here when None); ``realtime`` paces steps at the simulator's own rate (10 per second).
+    ``env`` a ``SafeDriveEnv`` with this spec's env config (made here when None); ``realtime``
+    paces steps at the simulator's own rate (10 per second).
     """
     out = Path(out)
     check_driver_name(driver)
@@ -263,9 +275,9 @@ def drive(
         if own_env:
             from fusiondrive.envs import EnvConfig, SafeDriveEnv
 
-            env = SafeDriveEnv(EnvConfig.from_dict(spec.env_config), render_mode="rgb_array")
-        elif env.config.to_dict() != spec.env_config or env.render_mode != "rgb_array":
-            raise ValueError("drive() needs an rgb_array SafeDriveEnv with the spec's env config")
+            env = SafeDriveEnv(EnvConfig.from_dict(spec.env_config))
+        elif env.config.to_dict() != spec.env_config:
+            raise ValueError("drive() needs a SafeDriveEnv with the spec's env config")
         md_config = env.metadrive.config
         screen = _Screen(
             window, md_config["physics_world_step_size"] * md_config["decision_repeat"] if realtime else 0.0

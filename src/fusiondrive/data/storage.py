@@ -219,7 +219,8 @@ def read_manifest(directory: Path) -> dict[str, Any]:
     manifest_path = directory / schema.MANIFEST_NAME
     if not manifest_path.is_file():
         hint = (
-            "an unfinished collection: re-run the same `fusiondrive collect` command to finish it"
+            "an unfinished collection: re-run the same `fusiondrive collect` (or `drive`) command "
+            "to finish it"
             if (directory / schema.COLLECTION_SPEC_NAME).exists()
             else "not a dataset made by `fusiondrive collect`"
         )

@@ -9,8 +9,8 @@ The input layer has three parts, so each can be tested without a person:
 - ``ManualInput``: reads events from an injectable source (``pygame.event.get`` by default;
   a test posts scripted key events into pygame's queue) and tracks which keys are held.
 
-``DriveWindow`` shows MetaDrive's top-down view (the env's ``rgb_array`` render: no 3D assets)
-with a HUD: speed, speed limit, cost so far and the route.
+``DriveWindow`` shows MetaDrive's top-down view (``top_down_frame``: pygame, no 3D assets) with
+a HUD: speed, speed limit, cost so far and the route.
 """
 
 from __future__ import annotations
@@ -153,13 +153,20 @@ class ManualInput:
 # ------------------------------------------------------------------------------------------
 # the window
 
-MAP_PX = 560  # the env renders 400 x 400 (80 m across); shown a little larger
+MAP_PX = 560
+# 4 px per metre: the map shows 140 m around the car (env.render()'s 80 m is too short a look ahead
+# at 40 km/h), turned so that the car points up and the arrow keys mean what they say.
+VIEW_SCALING = 4
 HUD_PX = 112
 HUD_BACKGROUND = (28, 30, 34)
 HUD_TEXT = (235, 235, 235)
 HUD_WARN = (255, 110, 90)
 HUD_GOOD = (120, 220, 120)
 ROUTE_BAR = (90, 160, 255)
+ROUTE_LINE = (40, 120, 255, 110)  # RGBA: the route drawn over the map, translucent
+ROUTE_LINE_PX = 9
+GOAL_MARK = (230, 40, 40)
+ROUTE_SAMPLE_M = 2.0
 ROUTE_BAR_EMPTY = (70, 72, 78)
 ROUTE_BAR_RECT = (12, MAP_PX + 66, MAP_PX - 24, 10)  # x, y, width, height: filled to route completion
 
@@ -177,6 +184,48 @@ class Hud:
     episode: int  # 1-based, within this session's target
     episodes: int
     driver: str
+
+
+def top_down_frame(env: Any) -> np.ndarray:
+    """MetaDrive's top-down view of ``env`` (a ``SafeDriveEnv``), centred on the car, heading up.
+
+    MetaDrive makes a new top-down renderer at each reset with the arguments of the first
+    render call after it, so this view and ``env.render()`` may alternate between episodes but
+    not within one."""
+    frame = env.metadrive.render(
+        mode="topdown",
+        window=False,
+        screen_size=(MAP_PX, MAP_PX),
+        scaling=VIEW_SCALING,
+        target_agent_heading_up=True,
+    )
+    return np.asarray(frame, dtype=np.uint8)
+
+
+def route_points(env: Any) -> np.ndarray:
+    """The ego's route in world coordinates [K, 2]: the centre lane of every road of the
+    navigation's checkpoints, sampled every ``ROUTE_SAMPLE_M``; the last point is the goal."""
+    navigation = env.vehicle.navigation
+    graph = navigation.map.road_network.graph
+    points = []
+    for start, end in zip(navigation.checkpoints[:-1], navigation.checkpoints[1:], strict=True):
+        lanes = graph[start][end]
+        lane = lanes[len(lanes) // 2]
+        for s in np.append(np.arange(0.0, lane.length, ROUTE_SAMPLE_M), lane.length):
+            points.append(np.asarray(lane.position(float(s), 0.0), dtype=np.float64)[:2])
+    return np.array(points).reshape(-1, 2)
+
+
+def world_to_view(
+    points: np.ndarray, ego_xy: Any, heading: float, scaling: float = VIEW_SCALING
+) -> np.ndarray:
+    """World points [K, 2] -> pixels of the heading-up view [K, 2] (``top_down_frame``): the car at
+    the centre pointing up; world y grows up, screen y grows down."""
+    offset = (np.asarray(points, dtype=np.float64) - np.asarray(ego_xy, dtype=np.float64)[:2]) * scaling
+    dx, dy = offset[:, 0], -offset[:, 1]  # screen axes, not yet turned
+    turn = np.pi / 2 - heading  # MetaDrive turns the view counter-clockwise by this angle
+    cos, sin = np.cos(turn), np.sin(turn)
+    return np.stack([dx * cos + dy * sin, -dx * sin + dy * cos], axis=1) + MAP_PX / 2
 
 
 def hud_from_env(env: Any, cost_so_far: float, episode: int, episodes: int, driver: str) -> Hud:
@@ -216,11 +265,27 @@ class DriveWindow:
         self._font = pygame.font.Font(None, 26)
         self._big = pygame.font.Font(None, 44)
 
-    def draw(self, frame: np.ndarray | None, hud: Hud, banner: str | None = None) -> None:
+    def draw(
+        self,
+        frame: np.ndarray | None,
+        hud: Hud,
+        banner: str | None = None,
+        route_px: np.ndarray | None = None,
+    ) -> None:
+        """``route_px``: the route in view pixels (``world_to_view``), drawn over the map; its last
+        point is the goal."""
         self.surface.fill(HUD_BACKGROUND)
         if frame is not None:
             image = pygame.surfarray.make_surface(np.ascontiguousarray(frame.transpose(1, 0, 2)))
-            self.surface.blit(pygame.transform.smoothscale(image, (MAP_PX, MAP_PX)), (0, 0))
+            if image.get_size() != (MAP_PX, MAP_PX):
+                image = pygame.transform.smoothscale(image, (MAP_PX, MAP_PX))
+            self.surface.blit(image, (0, 0))
+        if route_px is not None and len(route_px) >= 2:
+            overlay = pygame.Surface((MAP_PX, MAP_PX), pygame.SRCALPHA)
+            pygame.draw.lines(overlay, ROUTE_LINE, False, [tuple(p) for p in route_px], ROUTE_LINE_PX)
+            self.surface.blit(overlay, (0, 0))
+            goal = tuple(int(v) for v in route_px[-1])
+            pygame.draw.circle(self.surface, GOAL_MARK, goal, 9, 3)
         self._draw_hud(hud)
         if banner:
             text = self._big.render(banner, True, HUD_TEXT)
