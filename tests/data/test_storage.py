@@ -137,3 +137,39 @@ def test_episode_fields_alone_match_the_loaded_episode_table(synthetic_dir):
     np.testing.assert_array_equal(table["returns"], dataset.episode_returns)
     np.testing.assert_array_equal(table["costs"], dataset.episode_costs)
     np.testing.assert_array_equal(table["levels"], dataset.episode_levels)
+
+
+def _downgrade_to_version_1(directory: Path) -> None:
+    """Make a dataset look as fusiondrive wrote it before schema version 2 (no sources/drivers)."""
+    from fusiondrive.data.storage import file_sha256, fingerprint_of
+
+    manifest = read_manifest(directory)
+    for entry in manifest["shards"]:
+        path = directory / entry["file"]
+        with h5py.File(path, "r+") as h5:
+            for name in schema.ADDED_IN_VERSION_2:
+                del h5[f"{schema.EPISODES_GROUP}/{name}"]
+            h5.attrs["schema_version"] = 1
+        entry["sha256"], entry["bytes"] = file_sha256(path), path.stat().st_size
+    manifest["schema_version"] = 1
+    manifest["fingerprint"] = fingerprint_of(manifest["shards"], 1)
+    (directory / schema.MANIFEST_NAME).write_text(json.dumps(manifest))
+
+
+def test_a_version_1_dataset_reads_as_all_idm_and_still_validates(tmp_path: Path) -> None:
+    from fusiondrive.data.info import summarize, validate_dataset
+    from fusiondrive.data.merge import merge_datasets
+
+    write_synthetic_dataset(tmp_path / "v1", SyntheticSpec(episodes=5, seed=4))
+    write_synthetic_dataset(tmp_path / "v2", SyntheticSpec(episodes=3, seed=5))
+    _downgrade_to_version_1(tmp_path / "v1")
+    assert validate_dataset(tmp_path / "v1") == []
+    old = OfflineDataset(tmp_path / "v1")
+    assert old.manifest["schema_version"] == 1
+    assert old.episode_sources.tolist() == ["idm"] * 5
+    assert old.episode_drivers.tolist() == old.episode_levels.tolist()
+    assert set(summarize(old)["by_source"]) == {f"idm {level}" for level in old.episode_levels}
+    # Merged with a version-2 dataset, its episodes are written as version 2, still all IDM.
+    merged = merge_datasets([tmp_path / "v1", tmp_path / "v2"], tmp_path / "merged")
+    assert merged["schema_version"] == schema.SCHEMA_VERSION
+    assert OfflineDataset(tmp_path / "merged").episode_sources.tolist() == ["idm"] * 8
