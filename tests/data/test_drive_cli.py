@@ -23,7 +23,7 @@ def test_options_reach_the_drive_spec_and_quitting_is_reported(tmp_path: Path, m
         seen.update(spec=spec, driver=driver, episodes=episodes, controls=controls, command=created_by)
         record = EpisodeRecord({}, {}, {"rewards": [1.0] * 7, "costs": [0.0] * 7}, {"collision": True})
         on_episode(0, record)
-        return human.DriveResult(manifest={}, finished_before=2, driven=[0], discarded=3)
+        return human.DriveResult(manifest={}, finished_before=2, driven=[0], discarded=3, quit=True)
 
     monkeypatch.setattr(human, "drive", fake_drive)
     args = ["drive", "--out", str(tmp_path / "me"), "--driver", "alice", "--episodes", "5"]

@@ -171,7 +171,7 @@ def test_quitting_mid_episode_keeps_finished_episodes_and_resumes(env, event_que
         keys.later(10, [(pygame.KEYDOWN, pygame.K_ESCAPE)])
 
     first = _drive(env, None, out, keys, episodes=3, on_episode=quit_soon)
-    assert first.driven == [0] and first.discarded == 1
+    assert first.driven == [0] and first.discarded == 1 and first.quit
     assert validate_dataset(out) == [] and OfflineDataset(out).num_episodes == 1
     fingerprint = OfflineDataset(out).fingerprint
 
@@ -186,6 +186,11 @@ def test_quitting_mid_episode_keeps_finished_episodes_and_resumes(env, event_que
     assert dataset.fingerprint != fingerprint and validate_dataset(out) == []
     summary = summarize(dataset)
     assert {k: v["episodes"] for k, v in summary["by_source"].items()} == {"human tester": 1, "human bob": 2}
+
+    # Quitting before the car moved loses nothing: there is no episode to discard.
+    before_start = ScriptedKeys({0: [(pygame.KEYDOWN, pygame.K_ESCAPE)]})
+    fourth = _drive(env, None, out, before_start, episodes=4)
+    assert fourth.quit and fourth.discarded is None and fourth.driven == []
 
     # Complete: nothing to drive, nothing touched.
     third = _drive(env, None, out, ScriptedKeys({}), episodes=3)

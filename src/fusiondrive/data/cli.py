@@ -177,18 +177,20 @@ def drive_command(
         )
     finally:
         window.close()
-    if not result.driven and result.discarded is None:
+    if not result.driven and not result.quit:
         typer.echo(f"{out} already holds all {episodes} episodes of this drive; raise --episodes for more")
         return
     quit_note = (
-        f"you quit during episode {result.discarded}, which was not saved: re-run the same command to "
-        "drive the rest"
+        f"you quit during episode {result.discarded}, which was not saved"
+        if result.discarded is not None
+        else "you quit before the next episode started"
     )
+    quit_note += ": re-run the same command to drive the rest"
     if result.finished == 0:
         typer.echo(f"no episode was finished, so {out} holds none yet; {quit_note}")
         return
     message = f"kept {result.finished} finished episodes in {out} ({len(result.driven)} driven now)"
-    if result.discarded is not None:
+    if result.quit:
         message += f"; {quit_note}"
     typer.echo(f"{message}; inspect with: fusiondrive dataset info {out}")
 

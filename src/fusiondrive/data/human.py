@@ -139,6 +139,7 @@ class DriveResult:
     finished_before: int  # episodes the directory already held
     driven: list[int]  # indices finished in this session
     discarded: int | None  # the episode being driven when the person quit (not saved)
+    quit: bool = False  # the person quit before driving all the episodes asked for
 
     @property
     def finished(self) -> int:
@@ -179,10 +180,18 @@ class _Screen:
             self._next_frame = time.perf_counter()  # fell behind: do not rush to catch up
 
 
+class _Quit(Exception):
+    """The person quit; ``started``: during the episode (its steps are lost), not before it."""
+
+    def __init__(self, started: bool):
+        super().__init__()
+        self.started = started
+
+
 def _drive_one(
     env: Any, spec: DriveSpec, index: int, driver: str, controls: Any, screen: _Screen, label: tuple[int, int]
-) -> EpisodeRecord | None:
-    """One episode with a person at the controls; None if they quit before it ended."""
+) -> EpisodeRecord:
+    """One episode with a person at the controls; ``_Quit`` if they quit before it ended."""
     from fusiondrive.envs.manual import hud_from_env, next_action
 
     scenario_seed, road = spec.scenario(index)
@@ -194,7 +203,7 @@ def _drive_one(
     while True:
         wanted = controls.poll()
         if controls.quit_requested:
-            return None
+            raise _Quit(started)
         if not started and not wanted.active:  # the car waits until the person is ready
             screen.show(env, hud_from_env(env, 0.0, *label, driver), "press a drive key to start")
             screen.wait_frame()
@@ -284,9 +293,11 @@ def drive(
         )
         try:
             for index in todo:
-                record = _drive_one(env, spec, index, driver, controls, screen, (index + 1, episodes))
-                if record is None:
-                    result.discarded = index
+                try:
+                    record = _drive_one(env, spec, index, driver, controls, screen, (index + 1, episodes))
+                except _Quit as quit_:
+                    result.quit = True
+                    result.discarded = index if quit_.started else None
                     break
                 shard = out / schema.SHARD_PATTERN.format(index)
                 with write_errors(shard):
