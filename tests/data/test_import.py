@@ -48,6 +48,7 @@ def test_dsrl_export_import_round_trips_to_the_same_fingerprint(
     manifest = json.loads((tmp_path / "back" / schema.MANIFEST_NAME).read_text())
     assert manifest["collection"]["imported_from"]["format"] == "dsrl"
     assert manifest["dataset_id"] == OfflineDataset(synthetic_dir).manifest["dataset_id"]
+    assert manifest["env_config"] == OfflineDataset(synthetic_dir).manifest["env_config"]
 
 
 def test_minari_export_import_round_trips_to_the_same_fingerprint(

@@ -203,7 +203,7 @@ def info_command(
     directory: Annotated[Path, typer.Argument(help="dataset directory")],
     as_json: Annotated[bool, typer.Option("--json", help="print the summary and validation as JSON")] = False,
 ) -> None:
-    """Validate a dataset fully and print per-road / per-driver-level statistics."""
+    """Validate a dataset fully; print statistics per road, driver level and source (IDM or person)."""
     from fusiondrive.data.info import format_summary, summarize, validate_dataset
     from fusiondrive.data.sampler import OfflineDataset
 

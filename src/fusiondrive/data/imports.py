@@ -125,7 +125,7 @@ def _check_env_config(
         raise _misfit(
             source, field, f"lists modalities {list(config.modalities)}, the observations {list(modalities)}"
         )
-    return config.to_dict()
+    return dict(env_config)  # as the source has it: checked, not rewritten
 
 
 def _steps_array(source: Path, name: str, values: Any, rows: int) -> np.ndarray:
