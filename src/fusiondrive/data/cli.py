@@ -1,4 +1,4 @@
-"""``fusiondrive collect``, ``fusiondrive dataset info`` and ``fusiondrive dataset export``."""
+"""``fusiondrive collect`` and ``drive``, and ``fusiondrive dataset info|export|import|merge``."""
 
 from __future__ import annotations
 
@@ -35,6 +35,9 @@ def collect_command(
         str | None, typer.Option("--roads", help="comma-separated roads, e.g. straight,roundabout")
     ] = None,
     density: Annotated[float | None, typer.Option("--density", help="traffic density in (0, 1]")] = None,
+    traffic_style: Annotated[
+        str | None, typer.Option("--traffic-style", help="surrounding traffic: calm, normal or aggressive")
+    ] = None,
     workers: Annotated[
         int | None, typer.Option("--workers", help="simulator processes (default: the preset's)")
     ] = None,
@@ -60,6 +63,7 @@ def collect_command(
         episodes=episodes,
         roads=_split(roads),
         density=density,
+        traffic_style=traffic_style,
         seed=seed,
         bev=bev,
         levels=_split(levels, "--levels"),
@@ -72,6 +76,7 @@ def collect_command(
         ("--episodes", episodes),
         ("--roads", roads),
         ("--density", density),
+        ("--traffic-style", traffic_style),
         ("--seed", seed),
         ("--levels", levels),
     ):
@@ -97,7 +102,100 @@ def collect_command(
         )
 
 
-dataset_app = typer.Typer(help="Inspect, validate and export datasets.", no_args_is_help=True)
+def drive_command(
+    out: Annotated[
+        Path, typer.Option("--out", help="dataset directory (created; re-run the same command to resume)")
+    ],
+    driver: Annotated[str, typer.Option("--driver", help="your name, kept in every episode you drive")],
+    episodes: Annotated[
+        int, typer.Option("--episodes", help="episodes the dataset should hold (quit any time: Esc)")
+    ] = 20,
+    preset: Annotated[
+        str, typer.Option("--preset", help="collect preset whose env settings to use (roads, horizon, BEV)")
+    ] = "quick",
+    roads: Annotated[
+        str | None, typer.Option("--roads", help="comma-separated roads, e.g. straight,roundabout")
+    ] = None,
+    density: Annotated[float | None, typer.Option("--density", help="traffic density in (0, 1]")] = None,
+    traffic_style: Annotated[
+        str | None, typer.Option("--traffic-style", help="surrounding traffic: calm, normal or aggressive")
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option("--seed", help="scenario seed block 0..9, as for collect (default 0)")
+    ] = None,
+    bev: Annotated[
+        bool | None, typer.Option("--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)")
+    ] = None,
+) -> None:
+    """Drive the env yourself (arrow keys or WASD; a gamepad's left stick) and record every episode."""
+    from fusiondrive.data.human import (
+        build_drive_spec,
+        check_driver_name,
+        check_episode_count,
+        drive,
+        outcome_text,
+    )
+    from fusiondrive.envs.manual import DriveWindow, ManualInput, first_gamepad
+
+    spec = build_drive_spec(
+        preset, roads=_split(roads), density=density, traffic_style=traffic_style, seed=seed, bev=bev
+    )
+    check_driver_name(driver)
+    check_episode_count(episodes)
+    command = ["fusiondrive", "drive", "--out", str(out), "--driver", driver, "--episodes", str(episodes)]
+    command += ["--preset", preset]
+    for flag, value in (
+        ("--roads", roads),
+        ("--density", density),
+        ("--traffic-style", traffic_style),
+        ("--seed", seed),
+    ):
+        if value is not None:
+            command += [flag, str(value)]
+    if bev is not None:
+        command.append("--bev" if bev else "--no-bev")
+    # Open the window before the simulator: SafeDriveEnv defaults SDL to its dummy (headless) driver.
+    window = DriveWindow()
+    gamepad = first_gamepad()
+    if gamepad is not None:
+        typer.echo(f"gamepad {gamepad.get_name()}: left stick steers, forward/back is throttle/brake")
+    typer.echo("drive with the arrow keys or WASD; Esc or closing the window quits (finished episodes kept)")
+
+    def report(index: int, record) -> None:
+        typer.echo(f"episode {index}: {outcome_text(record)}, {record.length} steps (saved)")
+
+    try:
+        result = drive(
+            spec,
+            out,
+            driver=driver,
+            episodes=episodes,
+            controls=ManualInput(gamepad=gamepad),
+            window=window,
+            created_by=shlex.join(command),
+            on_episode=report,
+        )
+    finally:
+        window.close()
+    if not result.driven and not result.quit:
+        typer.echo(f"{out} already holds all {episodes} episodes of this drive; raise --episodes for more")
+        return
+    quit_note = (
+        f"you quit during episode {result.discarded}, which was not saved"
+        if result.discarded is not None
+        else "you quit before the next episode started"
+    )
+    quit_note += ": re-run the same command to drive the rest"
+    if result.finished == 0:
+        typer.echo(f"no episode was finished, so {out} holds none yet; {quit_note}")
+        return
+    message = f"kept {result.finished} finished episodes in {out} ({len(result.driven)} driven now)"
+    if result.quit:
+        message += f"; {quit_note}"
+    typer.echo(f"{message}; inspect with: fusiondrive dataset info {out}")
+
+
+dataset_app = typer.Typer(help="Inspect, validate, export, import and merge datasets.", no_args_is_help=True)
 
 
 @dataset_app.command("info")
@@ -105,7 +203,7 @@ def info_command(
     directory: Annotated[Path, typer.Argument(help="dataset directory")],
     as_json: Annotated[bool, typer.Option("--json", help="print the summary and validation as JSON")] = False,
 ) -> None:
-    """Validate a dataset fully and print per-road / per-driver-level statistics."""
+    """Validate a dataset fully; print statistics per road, driver level and source (IDM or person)."""
     from fusiondrive.data.info import format_summary, summarize, validate_dataset
     from fusiondrive.data.sampler import OfflineDataset
 
@@ -143,7 +241,71 @@ def export_command(
     typer.echo(f"exported {directory} as {fmt} to {path}")
 
 
+@dataset_app.command("import")
+def import_command(
+    source: Annotated[Path, typer.Argument(help="a DSRL-layout .h5 file or a Minari dataset directory")],
+    fmt: Annotated[str, typer.Option("--format", help="dsrl (one flat HDF5 file) or minari")],
+    out: Annotated[Path, typer.Option("--out", help="dataset directory to create; must not exist")],
+) -> None:
+    """Import a DSRL-layout HDF5 file or a Minari dataset as a dataset (the inverse of export)."""
+    from fusiondrive.data.imports import import_dataset
+
+    command = shlex.join(["fusiondrive", "dataset", "import", str(source), "--format", fmt])
+    command += f" --out {shlex.quote(str(out))}"
+    result = import_dataset(source, fmt, out, created_by=command)
+    manifest = result.manifest
+    typer.echo(
+        f"imported {manifest['num_episodes']} episodes / {manifest['num_steps']} steps from {source} "
+        f"to {out} "
+        f"(fingerprint {manifest['fingerprint']})"
+    )
+    if result.same_as_source is not None:
+        typer.echo(
+            "same fingerprint as the exported dataset: the shards are byte-identical"
+            if result.same_as_source
+            else f"note: the exported dataset had fingerprint {result.source_fingerprint}; the episodes are "
+            "the same but the shards differ (it was written by another schema version)"
+        )
+
+
+@dataset_app.command("merge")
+def merge_command(
+    inputs: Annotated[list[Path], typer.Argument(help="two or more dataset directories")],
+    out: Annotated[Path, typer.Option("--out", help="dataset directory to create; must not exist")],
+    modalities: Annotated[
+        str | None,
+        typer.Option("--modalities", help="observations to keep when the inputs differ, e.g. state,lidar"),
+    ] = None,
+    env_config_from: Annotated[
+        Path | None,
+        typer.Option("--env-config-from", help="the input whose env config to keep when the inputs differ"),
+    ] = None,
+) -> None:
+    """Merge datasets (e.g. IDM + human) into one; every episode keeps its source, driver and seeds."""
+    from fusiondrive.data.merge import merge_datasets
+
+    command = ["fusiondrive", "dataset", "merge", *map(str, inputs), "--out", str(out)]
+    if modalities is not None:
+        command += ["--modalities", modalities]
+    if env_config_from is not None:
+        command += ["--env-config-from", str(env_config_from)]
+    manifest = merge_datasets(
+        inputs,
+        out,
+        modalities=_split(modalities, "--modalities"),
+        env_config_from=env_config_from,
+        created_by=shlex.join(command),
+    )
+    sources = manifest["collection"]["merged_from"]
+    parts = ", ".join(f"{entry['episodes']} from {entry['path']}" for entry in sources)
+    typer.echo(
+        f"merged {manifest['num_episodes']} episodes ({parts}) into {out} "
+        f"(fingerprint {manifest['fingerprint']}); inspect with: fusiondrive dataset info {out}"
+    )
+
+
 def register(app: typer.Typer) -> None:
     """Add this subpackage's commands to the root app."""
     app.command("collect")(collect_command)
+    app.command("drive")(drive_command)
     app.add_typer(dataset_app, name="dataset")

@@ -136,6 +136,45 @@ def read_field(h5: h5py.File, path: Path, name: str, selection: Any = ()) -> np.
     return data
 
 
+def read_episode_column(h5: h5py.File, path: Path, name: str) -> np.ndarray:
+    """``episodes/<name>`` of a shard. A version-1 shard has no sources/drivers: every one of its
+    episodes was driven by an IDM driver, whose name is its level."""
+    key = f"{schema.EPISODES_GROUP}/{name}"
+    if key not in h5 and name in schema.ADDED_IN_VERSION_2 and int(h5.attrs.get("schema_version", 0)) == 1:
+        levels = read_field(h5, path, f"{schema.EPISODES_GROUP}/levels")
+        if name == "sources":
+            return np.full(len(levels), schema.SOURCE_IDM, dtype=object)
+        return levels
+    return read_field(h5, path, key)
+
+
+def read_shard(path: Path, modalities: tuple[str, ...] | None = None) -> list[EpisodeRecord]:
+    """The episodes of one shard, whole (the inverse of ``write_shard``); only ``modalities``
+    (default: all the shard has) are read."""
+    path = Path(path)
+    with open_shard(path) as h5:
+        shard_metadata(h5, path)
+        table = {name: read_episode_column(h5, path, name) for name in schema.EPISODE_FIELDS}
+        if modalities is None:
+            modalities = tuple(m for m in schema.OBS_DTYPES if f"{schema.OBS_GROUP}/{m}" in h5)
+        observations = {m: read_field(h5, path, f"{schema.OBS_GROUP}/{m}") for m in modalities}
+        finals = {m: read_field(h5, path, f"{schema.FINAL_OBS_GROUP}/{m}") for m in modalities}
+        steps = {name: read_field(h5, path, name) for name in schema.STEP_FIELDS}
+    episodes = []
+    computed = ("starts", "lengths", "returns", "costs")  # write_shard derives these from the steps
+    for e, (start, length) in enumerate(zip(table["starts"], table["lengths"], strict=True)):
+        rows = slice(int(start), int(start + length))
+        episodes.append(
+            EpisodeRecord(
+                observations={m: v[rows] for m, v in observations.items()},
+                final_observation={m: v[e] for m, v in finals.items()},
+                steps={name: v[rows] for name, v in steps.items()},
+                info={name: v[e] for name, v in table.items() if name not in computed},
+            )
+        )
+    return episodes
+
+
 def shard_metadata(h5: h5py.File, path: Path) -> dict[str, Any]:
     version = h5.attrs.get("schema_version")
     if version is None or h5.attrs.get("format") != schema.FORMAT_NAME:
@@ -164,7 +203,7 @@ def read_episode_fields(directory: Path, fields: tuple[str, ...]) -> dict[str, n
         path = directory / entry["file"]
         with open_shard(path) as h5:
             for name in fields:
-                parts[name].append(read_field(h5, path, f"{schema.EPISODES_GROUP}/{name}"))
+                parts[name].append(read_episode_column(h5, path, name))
     return {name: np.concatenate(chunks) for name, chunks in parts.items()}
 
 
@@ -180,7 +219,8 @@ def read_manifest(directory: Path) -> dict[str, Any]:
     manifest_path = directory / schema.MANIFEST_NAME
     if not manifest_path.is_file():
         hint = (
-            "an unfinished collection: re-run the same `fusiondrive collect` command to finish it"
+            "an unfinished collection: re-run the same `fusiondrive collect` (or `drive`) command "
+            "to finish it"
             if (directory / schema.COLLECTION_SPEC_NAME).exists()
             else "not a dataset made by `fusiondrive collect`"
         )
@@ -238,9 +278,9 @@ def shard_summary(path: Path) -> dict[str, Any]:
     }
 
 
-def fingerprint_of(shards: list[dict[str, Any]]) -> str:
+def fingerprint_of(shards: list[dict[str, Any]], schema_version: int = schema.SCHEMA_VERSION) -> str:
     """Content fingerprint of a dataset: the schema version and every shard's checksum, in order."""
-    digest = hashlib.sha256(f"{schema.FORMAT_NAME}/{schema.SCHEMA_VERSION}".encode())
+    digest = hashlib.sha256(f"{schema.FORMAT_NAME}/{schema_version}".encode())
     for entry in shards:
         digest.update(f"{entry['file']}:{entry['sha256']}".encode())
     return digest.hexdigest()[:16]
