@@ -36,7 +36,8 @@ case "${1:-}" in
   test)
     shift
     install dev,ray,minari
-    exec .venv/bin/python -m pytest -q "$@"
+    # One pytest worker per core; tests that share a Ray instance stay on one worker (tests/conftest.py).
+    exec .venv/bin/python -m pytest -q -n auto --dist loadgroup "$@"
     ;;
   *)
     echo "usage: bash run.sh {demo|test} [args...]" >&2
