@@ -24,7 +24,7 @@ from fusiondrive.algos.registry import get_algorithm
 from fusiondrive.algos.trainer import build_sampler, timesteps_per_update
 from fusiondrive.spec import DataSpec
 
-ALGORITHMS = ("fusion", "bc-safe", "bcq-lag", "bear-lag", "cpq", "icil", "bnn", "gsa", "cdt")
+ALGORITHMS = ("fusion", "bc-safe", "bcq-lag", "bear-lag", "cpq", "icil", "bnn", "gsa", "cdt", "fisor")
 
 
 def _dataset(data_dir: str | None, episodes: int):

@@ -282,6 +282,7 @@ TINY_CONFIGS: dict[str, dict] = {
     "icil": dict(hidden=(32, 32), batch_size=64, lr=1e-3, bev_features=16, causal_dim=8, noise_dim=4),
     "bnn": dict(hidden=(32, 32), batch_size=64, lr=1e-3, bev_features=16),
     "gsa": dict(hidden=(32, 32), batch_size=64, lr=3e-3, bev_features=16, num_experts=4),
+    "fisor": dict(hidden=(32, 32), actor_hidden=(32, 32), batch_size=64, bev_features=16, act_candidates=4),
     "cdt": dict(
         batch_size=16,
         lr=1e-3,
@@ -309,6 +310,7 @@ FALLING_LOSSES: dict[str, tuple[str, ...]] = {
     "icil": ("bc_loss", "loss"),
     "bnn": ("nll",),
     "gsa": ("nll",),
+    "fisor": ("actor_loss", "reward_critic_loss"),
     "cdt": ("loss/nll",),
 }
 

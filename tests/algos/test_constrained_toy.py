@@ -24,6 +24,9 @@ CONSTRAINED = {
     "bear-lag": (400, FAST_Q),
     "cpq": (400, FAST_Q),
     "cdt": (150, dict(batch_size=64, context_length=1)),
+    # Acting with the mode alone: the weighted behaviour cloning must choose the safe action
+    # (without FISOR's lowest-Q_h pick among candidates).
+    "fisor": (200, dict(tau=0.05, lr=1e-3, critic_lr=1e-3, act_candidates=1)),
 }
 
 

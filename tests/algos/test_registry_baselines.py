@@ -15,7 +15,7 @@ from fusiondrive.cli import main
 from fusiondrive.errors import UserError
 from tests.algos.helpers_baselines import ALGORITHMS
 
-BASELINES = ("bc-safe", "bcq-lag", "bear-lag", "cpq", "icil", "bnn", "gsa", "cdt")
+BASELINES = ("bc-safe", "bcq-lag", "bear-lag", "cpq", "icil", "bnn", "gsa", "cdt", "fisor")
 
 
 def test_the_baselines_are_registered_under_their_names():

@@ -28,6 +28,7 @@ ALGORITHM_MODULES = (
     "fusiondrive.algos.bnn",
     "fusiondrive.algos.gsa",
     "fusiondrive.algos.cdt",
+    "fusiondrive.algos.fisor",
 )
 
 

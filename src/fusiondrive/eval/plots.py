@@ -37,6 +37,7 @@ METHOD_STYLES: dict[str, dict[str, Any]] = {
     "bear-lag": {"color": "#8c564b", "linestyle": "--", "marker": "D"},
     "bcq-lag": {"color": "#e377c2", "linestyle": "--", "marker": "P"},
     "cpq": {"color": "#17becf", "linestyle": "--", "marker": "X"},
+    "fisor": {"color": "#c49c94", "linestyle": "--", "marker": "H"},
     "dt": {"color": "#bcbd22", "linestyle": "-.", "marker": "<"},
     "cdt": {"color": "#7f7f7f", "linestyle": "-.", "marker": ">"},
     "fusion-short": {"color": "#aec7e8", "linestyle": ":", "marker": "h"},

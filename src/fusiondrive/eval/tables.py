@@ -39,6 +39,7 @@ DISPLAY_NAMES = {
     "bear-lag": "BEAR-Lag",
     "bcq-lag": "BCQ-Lag",
     "cpq": "CPQ",
+    "fisor": "FISOR",
     "dt": "DT",
     "cdt": "CDT",
     "fusion-short": "FUSION Short",
@@ -46,8 +47,11 @@ DISPLAY_NAMES = {
     "fusion-no-cbl": "FUSION w/o CBL",
     "fusion": "FUSION",
 }
-# Column order of Table I (the paper's: IL baselines, safe RL baselines, FUSION last).
-TABLE_ONE_ORDER = ("bc-safe", "icil", "bnn", "gsa", "bear-lag", "bcq-lag", "cpq", "dt", "cdt", "fusion")
+# Column order of Table I (the paper's: IL baselines, safe RL baselines, FUSION last; FISOR,
+# not in the paper, after the safe RL baselines).
+TABLE_ONE_ORDER = (
+    "bc-safe", "icil", "bnn", "gsa", "bear-lag", "bcq-lag", "cpq", "fisor", "dt", "cdt", "fusion"
+)
 TABLE_TWO_ORDER = ("fusion-short", "fusion-no-cewm", "fusion-no-cbl", "fusion")
 
 

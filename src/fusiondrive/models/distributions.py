@@ -119,6 +119,11 @@ class TanhGaussian:
         """Deterministic action used at evaluation: ``tanh(mean)``."""
         return torch.tanh(self.mean)
 
+    def at_noise(self, noise: torch.Tensor) -> torch.Tensor:
+        """The action a reparameterized draw gives at standard-normal ``noise`` (broadcast
+        against the mean): ``tanh(mean + std * noise)``; fixed noise gives fixed candidates."""
+        return torch.tanh(self.mean + self.std * noise)
+
 
 class BoundedGaussian:
     """A diagonal Gaussian over the action itself: ``a ~ N(mean, exp(log_std)^2)`` with
@@ -134,6 +139,11 @@ class BoundedGaussian:
 
     def mode(self) -> torch.Tensor:
         return self.mean
+
+    def at_noise(self, noise: torch.Tensor) -> torch.Tensor:
+        """The action at standard-normal ``noise`` (broadcast against the mean), clipped into the
+        action box: ``clip(mean + std * noise, -1, 1)``."""
+        return (self.mean + self.log_std.exp() * noise).clamp(-1.0, 1.0)
 
 
 def check_action_likelihood(likelihood: str) -> None:

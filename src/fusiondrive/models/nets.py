@@ -1,4 +1,4 @@
-"""Networks of the transition baselines (bc-safe, bcq-lag, bear-lag, cpq, icil, bnn, gsa).
+"""Networks of the transition baselines (bc-safe, bcq-lag, bear-lag, cpq, icil, bnn, gsa, fisor).
 
 Everything here works on a flat feature vector produced by ``ObsEncoder`` (normalized state and
 lidar, plus BEV CNN features when the config asks for BEV). The pieces:

@@ -16,6 +16,7 @@ train:
     cpq: {steps: 12000}
     gsa: {steps: 12000}
     icil: {steps: 12000}
+    fisor: {steps: 12000}
     cdt: {steps: 8000}
     dt: {steps: 8000}
     # FUSION's CPU recipe at its own 4,000 updates: on 720 episodes its held-out action NLL is
