@@ -146,6 +146,12 @@ class FusionConfig(TransformerConfig):
     episode_weighting: str = "cost"
     episode_weight_cost_max: float = 10.0
     episode_weight_floor: float = 0.1
+    # The action loss counts only windows of episodes whose cost is below this (cost units; None:
+    # every window). The world model (CEWM) and CBL still learn from every window: the policy
+    # imitates the drivers that kept the budget, the critics and dynamics learn how all of them
+    # fared. Why: docs/research/speeding-mode.md (a model copied the fast drivers' throttle from
+    # their states whatever its cost token said).
+    imitate_below_cost: float | None = None
     # Extra factor on the weight of episodes that did not reach the goal (1: none). A crash or a
     # departure costs exactly 1, so the cost weight barely separates a careful success from a
     # careless failure at a roundabout; this says which of the two to reproduce.
@@ -206,6 +212,10 @@ class FusionConfig(TransformerConfig):
                 "target_return_quantile must be in [0, 1] or null",
             ),
             (self.ensemble_size >= 1, "ensemble_size must be >= 1"),
+            (
+                self.imitate_below_cost is None or self.imitate_below_cost > 0,
+                "imitate_below_cost must be > 0 or null",
+            ),
             (self.train_precision in PRECISIONS, f"train_precision must be one of {PRECISIONS}"),
             (self.ensemble_action in ENSEMBLE_ACTIONS, f"ensemble_action must be one of {ENSEMBLE_ACTIONS}"),
         ]
@@ -492,15 +502,16 @@ class FusionAlgorithm(Algorithm):
         mask = batch.mask
         weights = mask.float()
         count = weights.sum().clamp_min(1.0)
+        act_weights, act_count = self._imitation_weights(batch, weights, count)
         policy = model.policy(out, batch)
         actions = batch.actions
         if cfg.action_loss == "nll" and cfg.action_likelihood == "pre-tanh":
             clipped = actions.clamp(-ACTION_LIKELIHOOD_LIMIT, ACTION_LIKELIHOOD_LIMIT)
-            act = _masked_mean(-policy.log_prob(clipped), weights, count)
+            act = _masked_mean(-policy.log_prob(clipped), act_weights, act_count)
         elif cfg.action_loss == "nll":
-            act = _masked_mean(-policy.log_prob(actions), weights, count)
+            act = _masked_mean(-policy.log_prob(actions), act_weights, act_count)
         else:
-            act = _masked_mean((policy.mode() - actions).pow(2).sum(-1), weights, count)
+            act = _masked_mean((policy.mode() - actions).pow(2).sum(-1), act_weights, act_count)
         losses = {"act": act}
         total = cfg.w_act * act
         next_mean = next_std = None
@@ -549,6 +560,19 @@ class FusionAlgorithm(Algorithm):
             total = total + cfg.bisim_weight * losses["bisim"]
         losses["total"] = total
         return losses
+
+    def _imitation_weights(
+        self, batch: SequenceBatch, weights: torch.Tensor, count: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The action loss's step weights and their count: ``weights`` without the windows of
+        episodes whose cost (raw units, as the sampler gives it) is at or above ``imitate_below_cost``."""
+        limit = self.config.imitate_below_cost
+        if limit is None:
+            return weights, count
+        if batch.episode_cost is None:
+            raise ValueError("imitate_below_cost needs the windows' episode_cost (sampler batches have it)")
+        kept = weights * (batch.episode_cost < limit).float().unsqueeze(1)
+        return kept, kept.sum().clamp_min(1.0)
 
     def update(self, batch: SequenceBatch, step: int) -> dict[str, float]:
         cfg = self.config
