@@ -305,6 +305,24 @@ def test_action_likelihood_switch_fits_the_action_or_its_pre_tanh_value():
         make_algo(action_likelihood="logit")
 
 
+def test_imitate_below_cost_drops_only_the_costly_windows_from_the_action_loss():
+    batch = make_batch(tiny_spec(("state", "lidar")), size=4, horizon=4)
+    batch = dataclasses.replace(batch, episode_cost=torch.tensor([0.0, 0.5, 1.0, 7.0]))
+    plain = make_algo(use_cbl=False)
+    picky = make_algo(use_cbl=False, imitate_below_cost=1.0)  # same seed: the same weights
+    for algo in (plain, picky):
+        algo.model.eval()
+    every, kept = plain.compute_losses(batch, False), picky.compute_losses(batch, False)
+    # The world-model terms see every window; the action term only the two cheap episodes'.
+    for term in ("rtg", "ctg", "dyn"):
+        assert kept[term].item() == pytest.approx(every[term].item())
+    cheap = dataclasses.replace(batch, mask=batch.mask & torch.tensor([True, True, False, False])[:, None])
+    assert kept["act"].item() == pytest.approx(plain.compute_losses(cheap, False)["act"].item(), rel=1e-5)
+    assert kept["act"].item() != pytest.approx(every["act"].item())
+    with pytest.raises(UserError, match="imitate_below_cost"):
+        make_algo(imitate_below_cost=0.0)
+
+
 def _window_batch(policy, obs_list, actions, start, end):
     """The training-style batch of steps start..end-1 with the tokens the policy used."""
     cfg = policy.config
