@@ -1,0 +1,89 @@
+"""A small study's registry, job plan and job states against a golden copy.
+
+``golden/tiny_study.txt`` was written by the single-module pipeline (``pipeline.py`` at commit
+6ee8d1a) before it became the ``fusiondrive.pipeline`` package; this test holds the package to
+the same bytes. The study exercises every job kind: it collects its smoke dataset, trains three
+baselines (one constrained, so ``constraints.jsonl`` fills), calibrates CDT's C0, evaluates
+every run and the IDM expert, and evaluates CDT's checkpoints on validation seeds.
+
+What legitimately differs between two runs is left out (``normalized_study``): wall times,
+dates, process ids, the git commit, the sha256 of ``torch.save`` bytes, and the temporary
+directory, which is written as ``<tmp>``. A change that is meant to change these numbers (new
+training code, another simulator version) rewrites the golden file from the text this test
+leaves beside the study on failure.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from fusiondrive.eval.registry import CONSTRAINTS_JSONL, CURVES_JSONL, RESULTS_JSONL, STUDY_FILE
+from fusiondrive.pipeline import JOBS_DIR, run_study
+
+pytestmark = pytest.mark.metadrive
+
+GOLDEN = Path(__file__).with_name("golden") / "tiny_study.txt"
+
+SPEC = {
+    "name": "golden",
+    "dataset": {"preset": "smoke", "episodes": 2},
+    "methods": ["bc-safe", "bcq-lag", "cdt", "expert:normal"],
+    "seeds": [0],
+    "train": {
+        "preset": "quick",
+        "steps": 4,
+        "overrides": {"batch_size": 8, "embed_dim": 16, "n_layers": 1, "encoder_hidden": 16},
+    },
+    "evaluate": {"settings": ["policy-mismatch"], "episodes": 2},
+    "curves": {"methods": ["cdt"], "checkpoints": 2, "episodes": 1},
+    "calibrate": {"methods": ["cdt"], "budgets": [0, 1], "episodes": 1},
+    "workers": 1,
+}
+# Wall times and dates, the commit, and torch.save's bytes (the weights' content hash stays).
+ROW_NOISE = {
+    "train_wall_s",
+    "eval_wall_s",
+    "env_steps_per_s",
+    "recorded_at",
+    "git_commit",
+    "checkpoint_fingerprint",
+}
+STATE_NOISE = {"started", "finished", "seconds", "pid"}
+
+
+def _lines(path: Path, drop: set[str]) -> list[str]:
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line]
+    return [json.dumps({k: v for k, v in row.items() if k not in drop}, sort_keys=True) for row in rows]
+
+
+def normalized_study(out: Path, tmp: Path) -> str:
+    """What the study wrote that must not change with the code's layout, as stable text."""
+    sections = []
+    for name in (RESULTS_JSONL, CURVES_JSONL, CONSTRAINTS_JSONL):
+        sections += [f"== {name}", *_lines(out / name, ROW_NOISE)]
+    study = json.loads((out / STUDY_FILE).read_text())
+    sections += ["== study.json spec", json.dumps(study["spec"], sort_keys=True)]
+    sections += ["== study.json jobs", *(json.dumps(job, sort_keys=True) for job in study["jobs"])]
+    for path in sorted((out / JOBS_DIR).glob("*.json")):
+        state = json.loads(path.read_text())
+        state = {k: v for k, v in state.items() if k not in STATE_NOISE}
+        state["output"] = {k: v for k, v in state.get("output", {}).items() if k != "git_commit"}
+        sections += [f"== {JOBS_DIR}/{path.name}", json.dumps(state, sort_keys=True)]
+    return "\n".join(sections).replace(str(tmp), "<tmp>") + "\n"
+
+
+def test_a_small_studys_registry_and_job_states_match_the_golden_copy(tmp_path):
+    spec = tmp_path / "golden.yaml"
+    spec.write_text(yaml.safe_dump(SPEC))
+    out = tmp_path / "study"
+    result = run_study(spec, out, workers=1, report=False)
+    assert result.exit_code == 0
+    text = normalized_study(out, tmp_path)
+    if text != GOLDEN.read_text():
+        actual = out / "normalized.txt"
+        actual.write_text(text)
+        pytest.fail(f"the study's normalized output differs from {GOLDEN}; this run's is {actual}")
