@@ -1,15 +1,84 @@
-"""`study import`: a results registry from evaluations run by hand, and the report built from it."""
+"""The registry: rows give the tables' cells, and `study import` builds one from evaluations run
+by hand, and the report from it."""
 
 from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from fusiondrive.errors import UserError
-from fusiondrive.eval.registry import RESULTS_JSONL, build_study_report, read_jsonl
+from fusiondrive.eval.metrics import EpisodeRecord, aggregate, combine_seeds
+from fusiondrive.eval.registry import (
+    RESULTS_JSONL,
+    build_study_report,
+    combine_rows,
+    read_jsonl,
+    registry_csv,
+    registry_row,
+)
 from fusiondrive.pipeline import import_evaluations
 from tests.eval.test_evaluate import run
+
+
+def _records(seed_offset: int, n: int) -> list[EpisodeRecord]:
+    rng = np.random.default_rng(seed_offset)
+    roads = ("straight", "curve", "roundabout")
+    out = []
+    for i in range(n):
+        length = int(rng.integers(5, 40))
+        out.append(
+            EpisodeRecord(
+                seed=1_000_000 + i,
+                road=roads[i % 3],
+                reward=float(rng.normal(10, 3)),
+                cost=float(rng.uniform(0, 2)),
+                cost_collision=0.0,
+                cost_out_of_road=0.0,
+                cost_overspeed=0.0,
+                length=length,
+                success=bool(rng.random() < 0.5),
+                arrival=bool(rng.random() < 0.6),
+                collision=bool(rng.random() < 0.3),
+                out_of_road=bool(rng.random() < 0.2),
+                overspeed_steps=int(rng.integers(0, length)),
+                timeout=False,
+            )
+        )
+    return out
+
+
+def _evaluation(records, seed):
+    return {
+        "config": {
+            "method": "bc-safe",
+            "training_seed": seed,
+            "setting": "policy-mismatch",
+            "traffic_density": 0.15,
+            "roads": ["straight", "curve", "roundabout"],
+            "seeds": [r.seed for r in records],
+            "horizon": 1000,
+        },
+        "aggregates": aggregate(records, 1000),
+    }
+
+
+@pytest.mark.parametrize("seeds", [1, 3])
+def test_registry_rows_give_the_same_cells_as_pooling_the_episodes(seeds):
+    per_seed = [_records(s, 7 + 2 * s) for s in range(seeds)]  # unequal episode counts per seed
+    rows = [registry_row(_evaluation(r, s), "policy-mismatch", {}) for s, r in enumerate(per_seed)]
+    from_rows = combine_rows(rows)
+    from_episodes = combine_seeds(per_seed, 1000)
+    for key in ("reward", "cost", "success_rate"):
+        assert from_rows[key]["mean"] == pytest.approx(from_episodes[key]["mean"])
+        assert from_rows[key]["std"] == pytest.approx(from_episodes[key]["std"])
+    assert from_rows["std_over"] == from_episodes["std_over"]
+    for road, metrics in from_episodes["safety_per_road"].items():
+        for name, value in metrics.items():
+            assert from_rows["safety_per_road"][road][name] == pytest.approx(value)
+    csv_text = registry_csv(rows)
+    assert "roundabout.AR" in csv_text.splitlines()[0] and len(csv_text.splitlines()) == seeds + 1
 
 
 def test_imported_evaluations_fill_the_registry_and_the_tables(tmp_path):

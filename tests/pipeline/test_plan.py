@@ -1,0 +1,89 @@
+"""The plan of a study: job ids, dependencies, shifted datasets, calibration order, the dry run."""
+
+from __future__ import annotations
+
+from fusiondrive.cli import main
+from fusiondrive.pipeline import BUILTIN_SPECS, load_spec, make_plan, parse_spec
+from fusiondrive.pipeline.spec import TEST_SEED_START
+from fusiondrive.spec import VALIDATION_SEED_START
+from tests.pipeline.helpers import spec_with
+
+
+def test_builtin_specs_parse_and_plan(tmp_path):
+    from fusiondrive.algos.registry import list_algorithms
+
+    for name in BUILTIN_SPECS:
+        spec = load_spec(name)
+        assert spec.name == name
+        jobs = make_plan(spec, tmp_path / name)
+        trained = {j.params["method"] for j in jobs if j.kind == "train"}
+        assert trained == set(list_algorithms())  # every registered algorithm, by default
+        evaluated = {j.params["method"] for j in jobs if j.kind == "evaluate"}
+        assert {"expert:cautious", "expert:normal"} <= evaluated
+        for job in jobs:
+            if job.kind == "evaluate":
+                assert TEST_SEED_START <= job.params["start_seed"] < VALIDATION_SEED_START
+            if job.kind == "curve":
+                assert job.params["start_seed"] >= VALIDATION_SEED_START
+    quick = load_spec("quick")
+    assert quick.seeds == (0, 1, 2) and quick.episodes == 60 and quick.dataset["episodes"] == 720
+    assert set(load_spec("paper").settings) == {
+        "policy-mismatch",
+        "dynamics-mismatch",
+        "stress",
+        "road-shift",
+        "style-shift",
+    }
+
+
+def test_plan_ids_dependencies_and_shift_settings(tmp_path):
+    spec = parse_spec(
+        spec_with(
+            evaluate__settings=["policy-mismatch", "stress", "road-shift", "style-shift"],
+            curves={"methods": ["bc-safe"], "checkpoints": 2, "episodes": 3},
+        )
+    )
+    jobs = {j.id: j for j in make_plan(spec, tmp_path)}
+    assert {"collect.main", "collect.road-shift", "collect.style-shift"} <= set(jobs)
+    road = jobs["collect.road-shift"].params["collection"]
+    assert road["env_config"]["roads"] == ["straight", "curve", "ramp", "intersection"]
+    style = jobs["collect.style-shift"].params["collection"]
+    assert "cautious" not in style["level_mixture"]
+    shifted = jobs["evaluate.bc-safe-seed1.road-shift"]
+    assert shifted.deps == ("train.bc-safe-seed1-road-shift",)
+    assert shifted.params["roads"] == ["t-junction", "roundabout"]  # the roads it never trained on
+    assert shifted.params["density_factor"] == 1.0
+    stress = jobs["evaluate.bc-safe-seed0.stress"]
+    assert (stress.params["evaluate_setting"], stress.params["density_factor"]) == ("dynamics-mismatch", 2.0)
+    assert jobs["evaluate.expert-normal.style-shift"].deps == ("collect.style-shift",)
+    assert jobs["train.bc-safe-seed0"].params["checkpoints"] == [2, 4]
+    assert jobs["curve.bc-safe-seed0.step2"].params["start_seed"] == VALIDATION_SEED_START
+
+
+def test_calibrated_methods_are_evaluated_after_their_calibration_job(tmp_path):
+    spec = parse_spec(
+        spec_with(
+            methods=["fusion", "cdt", "dt", "bc-safe", "expert:normal"],
+            calibrate={"methods": "all", "budgets": [0, 1], "episodes": 4},
+        )
+    )
+    assert spec.calibrate_methods == ("fusion", "cdt")  # "all": the budget-conditioned ones
+    jobs = {j.id: j for j in make_plan(spec, tmp_path)}
+    calibration = jobs["calibrate.fusion-seed1"]
+    assert calibration.deps == ("train.fusion-seed1",)
+    assert calibration.params["run_dir"] == jobs["train.fusion-seed1"].params["run_dir"]
+    assert calibration.params["start_seed"] >= VALIDATION_SEED_START
+    assert (calibration.params["budgets"], calibration.params["episodes"]) == ([0.0, 1.0], 4)
+    assert jobs["evaluate.fusion-seed1.policy-mismatch"].deps == ("calibrate.fusion-seed1",)
+    assert jobs["evaluate.cdt-seed0.policy-mismatch"].deps == ("calibrate.cdt-seed0",)
+    assert jobs["evaluate.dt-seed0.policy-mismatch"].deps == ("train.dt-seed0",)
+    assert jobs["evaluate.bc-safe-seed0.policy-mismatch"].deps == ("train.bc-safe-seed0",)
+    assert not any(j.startswith("calibrate.dt") or j.startswith("calibrate.bc-safe") for j in jobs)
+
+
+def test_dry_run_prints_the_plan_and_an_estimate(tmp_path, capsys):
+    assert main(["study", "run", "paper", "--out", str(tmp_path / "p"), "--dry-run"]) == 0
+    printed = capsys.readouterr().out
+    assert "curve.fusion-seed4.step100000" in printed
+    assert "estimated wall time with 16 workers" in printed
+    assert not (tmp_path / "p").exists()
