@@ -281,3 +281,21 @@ def test_worker_processes_see_the_same_batches(data_dir, tmp_path):
     inline = run(data_dir, tmp_path / "inline", steps=4)
     workers = run(data_dir, tmp_path / "workers", steps=4, num_workers=1)
     assert_same_state(weights(inline)["model"], weights(workers)["model"])
+
+
+def test_on_progress_reports_the_runs_updates_from_where_this_call_starts(data_dir, tmp_path):
+    seen = []
+    out = run(data_dir, tmp_path / "run", steps=6, stop_at=2, on_progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(0, 6), (1, 6), (2, 6)]  # of the whole run's steps, not of this segment's
+    resumed = []
+    train(
+        "fusion",
+        data_dir,
+        out,
+        steps=6,
+        device="cpu",
+        resume=True,
+        progress=False,
+        on_progress=lambda d, t: resumed.append((d, t)),
+    )
+    assert resumed == [(2, 6), (3, 6), (4, 6), (5, 6), (6, 6)]

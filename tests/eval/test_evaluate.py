@@ -244,3 +244,10 @@ def test_record_frames_without_bev_in_the_dataset_hides_the_bev_from_the_policy(
     assert "bev" in result["config"]["env_config"]["modalities"]
     with np.load(tmp_path / result["config"]["frames_file"]) as frames:
         assert frames["curve/bev"].ndim == 4
+
+
+@pytest.mark.parametrize("in_process", [False, True])
+def test_on_progress_counts_the_finished_episodes(tmp_path, in_process):
+    seen = []
+    run(tmp_path, episodes=4, in_process=in_process, on_progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(1, 4), (2, 4), (3, 4), (4, 4)]

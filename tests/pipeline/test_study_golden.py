@@ -23,6 +23,7 @@ import yaml
 
 from fusiondrive.eval.registry import CONSTRAINTS_JSONL, CURVES_JSONL, RESULTS_JSONL, STUDY_FILE
 from fusiondrive.pipeline import JOBS_DIR, run_study
+from fusiondrive.pipeline.progress import read_progress
 
 pytestmark = pytest.mark.metadrive
 
@@ -87,3 +88,12 @@ def test_a_small_studys_registry_and_job_states_match_the_golden_copy(tmp_path):
         actual = out / "normalized.txt"
         actual.write_text(text)
         pytest.fail(f"the study's normalized output differs from {GOLDEN}; this run's is {actual}")
+    # Every training and evaluation job reported its progress, to its end; collection none.
+    expected = {"train": "4/4 updates", "calibrate": "2/2 episodes", "evaluate": "2/2 episodes"}
+    expected["curve"] = "1/1 episodes"
+    for job in json.loads((out / STUDY_FILE).read_text())["jobs"]:
+        progress = read_progress(out, job["id"])
+        if job["kind"] == "collect":
+            assert progress is None
+        else:
+            assert f"{progress['done']}/{progress['total']} {progress['unit']}" == expected[job["kind"]]

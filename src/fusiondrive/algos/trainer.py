@@ -25,7 +25,7 @@ import math
 import random
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -297,6 +297,7 @@ def _train(
     progress: bool = True,
     threads: int | None = None,
     stop_at: int | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> Path:
     """Train algorithm ``name`` on the dataset at ``data_dir`` into run directory ``out_dir``.
 
@@ -305,7 +306,8 @@ def _train(
     (``steps`` may raise the total) and ends on the same weights as an uninterrupted run.
     ``stop_at`` ends this call after that many updates with ``last.pt`` written, leaving
     ``config.steps`` (and so any lr schedule over the run) as it is; ``final.pt`` is written
-    only when the run reaches ``config.steps``.
+    only when the run reaches ``config.steps``. ``on_progress(done, total)`` is called with the
+    run's updates done of ``config.steps``, once before the first update and after each one.
     """
     out_dir = Path(out_dir)
     if threads is not None:
@@ -420,6 +422,8 @@ def _train(
     sums: dict[str, float] = {}
     count, window_start = 0, time.perf_counter()
     bar = tqdm(total=config.steps, initial=start, disable=not progress, unit="step", desc=entry.name)
+    if on_progress is not None:
+        on_progress(start, config.steps)
     try:
         with metrics_path.open("a") as log:
             for step, raw in enumerate(loader, start=start):
@@ -445,6 +449,8 @@ def _train(
                 if done % checkpoint_every == 0 and done != end:
                     checkpoint(done, last_path)
                 bar.update(1)
+                if on_progress is not None:
+                    on_progress(done, config.steps)
         checkpoint(end, last_path)
         if end == config.steps:
             checkpoint(end, ckpt_dir / FINAL_CHECKPOINT)

@@ -450,6 +450,7 @@ def _evaluate(
     target_info: TargetInfo | None = None,
     max_retries: int = 2,
     verbose: bool = True,
+    on_progress: Callable[[int, int], None] | None = None,
     _output_guard: contextlib.ExitStack | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``target`` in ``setting``; write and return the output dict.
@@ -457,6 +458,7 @@ def _evaluate(
     ``target_info`` and ``env_factory`` replace target resolution and the simulator (tests).
     ``in_process`` drives the episodes one after another in this process (``workers`` must be 1;
     the simulator is closed at the end): the same records without a worker's start-up.
+    ``on_progress(done, total)`` is called with the episodes finished after each one.
     """
     if setting not in SETTINGS:
         raise UserError(f"unknown setting {setting!r}; choose one of {', '.join(SETTINGS)}")
@@ -504,11 +506,11 @@ def _evaluate(
         )
         for seed, road in plan
     ]
-    progress = None
-    if verbose:
-
-        def progress(done: int, total: int) -> None:
+    def progress(done: int, total: int) -> None:
+        if verbose:
             print(f"\r  episodes {done}/{total}", end="\n" if done == total else "", flush=True)
+        if on_progress is not None:
+            on_progress(done, total)
 
     if in_process:  # one simulator in this process, no worker start-up (a study job runs many of these)
         rollout: RolloutResult = run_episodes_in_process(

@@ -23,6 +23,7 @@ The modules, in the order a study passes through them:
 - ``plan``: the jobs, their dependencies and time estimates (``make_plan``)
 - ``jobs``: job state files, input hashes, and whether a finished job is still trusted
 - ``runners``: what each kind of job does in a worker (``run_job``)
+- ``progress``: a running job's progress file, which ``study status`` shows
 - ``study``: the stage loop (``run_study``) and ``study_status``
 - ``registry_io``: the registry from the finished jobs, and ``study import``
 - ``demo``: ``fusiondrive demo`` (``run_demo``) and its verdict line

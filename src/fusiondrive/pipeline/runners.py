@@ -5,7 +5,8 @@
 runner of its kind: ``collect`` (a dataset from a collect spec), ``dataset`` (an existing
 directory, fingerprinted), ``train`` (a run, in segments that stop at each curve checkpoint),
 ``calibrate`` (C0 on validation seeds), ``evaluate`` (one run or expert in one setting on the
-test seeds) and ``curve`` (one checkpoint on the validation seeds).
+test seeds) and ``curve`` (one checkpoint on the validation seeds). Training and evaluation
+jobs report their progress to ``DIR/jobs/progress/<id>.json`` (progress.py).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from fusiondrive.pipeline.jobs import (
     write_state,
 )
 from fusiondrive.pipeline.plan import Job
+from fusiondrive.pipeline.progress import ProgressCallback, ProgressFile, RunningTotal, progress_path
 from fusiondrive.spec import (
     CALIBRATION_DIR,
     CALIBRATION_FILE,
@@ -37,6 +39,9 @@ from fusiondrive.spec import (
     LAST_CHECKPOINT,
     RUN_FILE,
 )
+
+# What a job's progress counts; collecting and fingerprinting a dataset report none.
+PROGRESS_UNITS = {"train": "updates", "calibrate": "episodes", "evaluate": "episodes", "curve": "episodes"}
 
 
 def init_job_worker(threads: int) -> dict[str, Any]:
@@ -83,9 +88,13 @@ def run_job(worker: dict[str, Any], task: dict[str, Any]) -> dict[str, Any]:
             "pid": os.getpid(),
         }
         write_state(out, job.id, state)
+        progress_file = progress_path(out, job.id)
+        progress_file.unlink(missing_ok=True)  # an earlier attempt's
+        unit = PROGRESS_UNITS.get(job.kind)
+        progress = ProgressFile(progress_file, unit) if unit else None
         started = time.perf_counter()
         try:
-            output = RUNNERS[job.kind](job, worker, resume=same_inputs)
+            output = RUNNERS[job.kind](job, worker, resume=same_inputs, progress=progress)
         except Exception as err:  # a failed job is recorded and the study goes on
             if job.kind in ("calibrate", "evaluate", "curve"):
                 with contextlib.suppress(Exception):
@@ -101,7 +110,9 @@ def run_job(worker: dict[str, Any], task: dict[str, Any]) -> dict[str, Any]:
         return {"id": job.id, "status": "done", "seconds": state["seconds"]}
 
 
-def run_collect(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+def run_collect(
+    job: Job, worker: dict[str, Any], resume: bool, progress: ProgressCallback | None = None
+) -> dict[str, Any]:
     from fusiondrive.data import OfflineDataset
     from fusiondrive.data.collect import CollectionSpec, collect
     from fusiondrive.executor import ExecutorConfig
@@ -120,7 +131,9 @@ def run_collect(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any
     return {"dataset_fingerprint": str(OfflineDataset(path).fingerprint), "path": str(path)}
 
 
-def run_dataset(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+def run_dataset(
+    job: Job, worker: dict[str, Any], resume: bool, progress: ProgressCallback | None = None
+) -> dict[str, Any]:
     from fusiondrive.data import OfflineDataset
 
     return {
@@ -135,7 +148,9 @@ def _copy_atomic(source: Path, target: Path) -> None:
     os.replace(tmp, target)
 
 
-def run_train(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+def run_train(
+    job: Job, worker: dict[str, Any], resume: bool, progress: ProgressCallback | None = None
+) -> dict[str, Any]:
     from fusiondrive.algos.trainer import train
 
     p = job.params
@@ -163,6 +178,7 @@ def run_train(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
                 progress=False,
                 threads=worker["threads"],
                 stop_at=step,
+                on_progress=progress,
             )
             # Each segment stops inside the one run (its lr schedule spans all of it) on the
             # weights an uninterrupted run has at that step (resume-exact).
@@ -217,7 +233,9 @@ def drop_cached_env() -> None:
         old.close()
 
 
-def run_evaluate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+def run_evaluate(
+    job: Job, worker: dict[str, Any], resume: bool, progress: ProgressCallback | None = None
+) -> dict[str, Any]:
     from fusiondrive.eval.evaluate import evaluate
 
     p = job.params
@@ -242,15 +260,19 @@ def run_evaluate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, An
         verbose=False,
         in_process=True,
         env_factory=cached_env,
+        on_progress=progress,
     )
     return {"eval_file": p["out"], "git_commit": git_commit()}
 
 
-def run_calibrate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+def run_calibrate(
+    job: Job, worker: dict[str, Any], resume: bool, progress: ProgressCallback | None = None
+) -> dict[str, Any]:
     from fusiondrive.eval.calibrate import calibrate
 
     p = job.params
     run = Path(p["run_dir"])
+    planned = len(p["budgets"]) * p["episodes"]  # an ensemble's member screening comes on top
     if not resume:  # new weights or new candidates: this job's earlier sweep points do not apply
         shutil.rmtree(run / CALIBRATION_DIR, ignore_errors=True)
         (run / CALIBRATION_FILE).unlink(missing_ok=True)
@@ -264,6 +286,7 @@ def run_calibrate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, A
         verbose=False,
         in_process=True,
         env_factory=cached_env,
+        on_progress=None if progress is None else RunningTotal(progress, planned),
     )
     return {
         "run_dir": str(run),
@@ -274,7 +297,9 @@ def run_calibrate(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, A
     }
 
 
-def run_curve(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
+def run_curve(
+    job: Job, worker: dict[str, Any], resume: bool, progress: ProgressCallback | None = None
+) -> dict[str, Any]:
     from fusiondrive.eval.evaluate import evaluate
 
     p = job.params
@@ -299,6 +324,7 @@ def run_curve(job: Job, worker: dict[str, Any], resume: bool) -> dict[str, Any]:
         verbose=False,
         in_process=True,
         env_factory=cached_env,
+        on_progress=progress,
     )
     return {"eval_file": p["out"], "git_commit": git_commit()}
 

@@ -3,7 +3,8 @@
 ``run_study`` checks the spec and the options, plans the jobs, records the study in
 ``DIR/study.json``, runs each stage's unfinished jobs on the executor (``run_stage``), then
 writes the registry and the report. ``study_status`` prints the job table of a study
-directory. Only one ``study run`` works in a directory at a time (``DIR/.study.lock``).
+directory, with the progress each running job reports (progress.py). Only one ``study run``
+works in a directory at a time (``DIR/.study.lock``).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from fusiondrive.pipeline.plan import (
     jobs_of_methods,
     make_plan,
 )
+from fusiondrive.pipeline.progress import describe_progress, read_progress
 from fusiondrive.pipeline.registry_io import write_results
 from fusiondrive.pipeline.runners import init_job_worker, run_job
 from fusiondrive.pipeline.spec import StudySpec, load_spec
@@ -361,7 +363,8 @@ def _run_job_with(
 
 
 def study_status(out: str | Path) -> str:
-    """The job table of a study directory: done / running / failed / blocked / to do, with times."""
+    """The job table of a study directory: done / running / failed / blocked / to do, with times;
+    a running job shows how far it is (updates or episodes done of total) and its ETA."""
     out = Path(out)
     study = read_study(out)
     if study is None:
@@ -382,7 +385,11 @@ def study_status(out: str | Path) -> str:
         seconds = state.get("seconds")
         when = state.get("started", "") if s.status in ("done", "running", "failed") else ""
         timing = format_seconds(seconds) if seconds is not None and s.status in ("done", "failed") else ""
-        note = f"  {s.note}" if s.note else ""
+        note = s.note
+        if s.status == "running":
+            progress = read_progress(out, job.id)
+            note = describe_progress(progress) if progress else "no progress reported yet"
+        note = f"  {note}" if note else ""
         lines.append(f"{job.id:<52}{s.status:<10}{timing:>10}  {when}{note}")
     remaining = estimate_wall_seconds(jobs, int(study["spec"].get("workers", 1)), _pending(statuses))
     lines.append(
