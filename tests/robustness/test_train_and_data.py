@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -15,13 +16,16 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from fusiondrive import locks
+from fusiondrive.algos.trainer import train
 from fusiondrive.cli import main
 from fusiondrive.data import schema
 from fusiondrive.errors import UserError
+from tests.algos.test_trainer import assert_same_state
 from tests.robustness import helpers
-from tests.robustness.conftest import set_args
+from tests.robustness.conftest import TINY_SET, set_args
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -211,3 +215,48 @@ def test_ctrl_c_during_training_exits_130_with_resume_hint(tmp_path, dataset_dir
     lines = [line for line in stderr.splitlines() if line.startswith("interrupted:")]
     assert len(lines) == 1 and "--resume" in lines[0] and "is kept" in lines[0]
     assert "Traceback" not in stderr
+
+
+@pytest.mark.parametrize("stop_signal", ["SIGINT", "SIGTERM"])
+def test_a_stop_signal_keeps_the_current_step_and_resume_continues_bit_identically(
+    tmp_path, dataset_dir, stop_signal
+) -> None:
+    """Ctrl-C or SIGTERM long after the last periodic checkpoint: the run keeps the update it
+    was at (not step 0), says so, and --resume from there ends on the weights of a run that was
+    never stopped."""
+    out = tmp_path / "run"
+    args = _train_args(dataset_dir, out)
+    args[args.index("--steps") + 1] = "100000"
+    args += ["--checkpoint-every", "100000", "--log-every", "1"]  # no checkpoint but step 0's
+    exe = Path(sys.executable).parent / "fusiondrive"
+    env = {**os.environ, "SDL_AUDIODRIVER": "dummy", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(
+        [str(exe), *args],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        env=env,
+        preexec_fn=helpers.default_sigint,
+    )
+    metrics = out / "metrics.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not metrics.exists() or len(metrics.read_text().splitlines()) < 3):
+        time.sleep(0.1)
+    proc.send_signal(getattr(signal, stop_signal))
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    kept = torch.load(out / "checkpoints" / "last.pt", weights_only=False)["step"]
+    assert kept >= 3  # where it was stopped, not the step-0 checkpoint
+    lines = [line for line in stderr.splitlines() if line.startswith("interrupted:")]
+    assert len(lines) == 1 and f"(step {kept}) is kept" in lines[0] and "--resume" in lines[0], stderr
+    assert "Traceback" not in stderr
+
+    overrides = {key: int(value) for key, value in (pair.split("=") for pair in TINY_SET)}
+    common = {"device": "cpu", "progress": False, "threads": 1, "stop_at": kept + 2}
+    train("fusion", dataset_dir, out, resume=True, **common)
+    straight = tmp_path / "straight"
+    train("fusion", dataset_dir, straight, steps=100000, overrides=overrides, **common)
+    resumed_state = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    straight_state = torch.load(straight / "checkpoints" / "last.pt", weights_only=False)
+    assert resumed_state["step"] == straight_state["step"] == kept + 2
+    assert_same_state(resumed_state["algo_state"], straight_state["algo_state"])

@@ -40,6 +40,7 @@ from fusiondrive.algos.presets import build_config, config_from_dict, config_to_
 from fusiondrive.algos.registry import AlgoEntry, get_algorithm
 from fusiondrive.data.info import verify_dataset
 from fusiondrive.errors import Interrupted, UserError
+from fusiondrive.interrupts import StopRequest, ignore_sigint
 from fusiondrive.spec import (
     CHECKPOINT_DIR,
     FINAL_CHECKPOINT,
@@ -243,8 +244,9 @@ def train(*args: Any, **kwargs: Any) -> Path:
     """Train algorithm ``name`` on the dataset at ``data_dir`` into ``out_dir`` (see ``_train``).
 
     Holds the writer lock of ``out_dir`` for the whole run. If the run fails or is interrupted
-    before its first checkpoint, a directory this call created is removed again; Ctrl-C ends
-    with ``Interrupted`` (exit 130) saying which checkpoint is kept and how to resume.
+    before its first checkpoint, a directory this call created is removed again. Ctrl-C or
+    SIGTERM lets the current update finish, writes ``last.pt`` at that step and ends with
+    ``Interrupted`` (exit 130) saying which step is kept and how to resume.
     """
     bound = inspect.signature(_train).bind(*args, **kwargs)
     bound.apply_defaults()
@@ -412,6 +414,7 @@ def _train(
         generator=torch.Generator().manual_seed(seed),
         pin_memory=torch_device.type == "cuda",
         multiprocessing_context="spawn" if num_workers > 0 else None,
+        worker_init_fn=ignore_sigint if num_workers > 0 else None,
     )
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
@@ -424,8 +427,9 @@ def _train(
     bar = tqdm(total=config.steps, initial=start, disable=not progress, unit="step", desc=entry.name)
     if on_progress is not None:
         on_progress(start, config.steps)
+    stop = StopRequest()  # Ctrl-C / SIGTERM: finish this update, keep it in last.pt, then stop
     try:
-        with metrics_path.open("a") as log:
+        with stop, metrics_path.open("a") as log:
             for step, raw in enumerate(loader, start=start):
                 metrics = algo.update(batch_type.from_sampler(raw).to(torch_device), step)
                 _check_finite(metrics, step, out_dir)
@@ -451,6 +455,9 @@ def _train(
                 bar.update(1)
                 if on_progress is not None:
                     on_progress(done, config.steps)
+                if stop.requested and done != end:
+                    checkpoint(done, last_path)  # between two updates the state is whole
+                    raise KeyboardInterrupt  # train() says which step is kept
         checkpoint(end, last_path)
         if end == config.steps:
             checkpoint(end, ckpt_dir / FINAL_CHECKPOINT)
