@@ -193,3 +193,12 @@ def test_bev_to_rgb_paints_channels():
     assert rgb.shape == (4, 4, 3) and rgb.dtype == np.uint8
     assert rgb[0, 0, 0] > 200 and rgb[0, 0, 1] < 100  # red
     assert (rgb[1, 1] < 40).all()  # background stays dark
+
+
+def test_the_produced_by_line_names_no_directory_of_this_machine(eval_dir, tmp_path):
+    out = tmp_path / "r"
+    index = build_report([str(eval_dir)], out)  # absolute paths, outside any repository
+    text = index.read_text()
+    produced_by = text.split("```")[1]
+    assert "fusiondrive report" in produced_by and "--out ." in produced_by  # relative to the report
+    assert str(tmp_path) not in text and str(eval_dir) not in text

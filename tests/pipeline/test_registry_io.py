@@ -4,6 +4,7 @@ by hand, and the report from it."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -201,3 +202,45 @@ def test_the_study_report_shows_whether_each_constraint_binds(tmp_path):
     assert table == ["| BCQ-Lag | 0 | 5 | 0.100 | 0.100 | 1.000 | met |"]
     assert not any(line.startswith("| BC-Safe") for line in lines)
     assert (tmp_path / "constraint_curves.png").is_file()
+
+
+ABSOLUTE_PATH = re.compile(r"(?:^|[\s=`(])/[\w.-]+/")
+
+
+def test_commands_are_recorded_and_shown_without_this_machines_directories(tmp_path):
+    """A study inside a repository records its commands relative to the repository; its
+    generated page shows them so, and shows an older record's absolute paths relative too."""
+    repo = tmp_path / "checkout"
+    (repo / ".git").mkdir(parents=True)  # a work tree, as far as the registry can tell
+    outside = tmp_path / "exp" / "evals"
+    run(tmp_path, out=outside / "policy-mismatch.json")
+    study = repo / "studies" / "mine"
+    import_evaluations([str(outside)], study)
+    commands = json.loads((study / "study.json").read_text())["commands"]
+    assert commands[-1] == "fusiondrive study import ../exp/evals --out studies/mine"
+    assert not any(ABSOLUTE_PATH.search(c) for c in commands), commands
+    # A record from before: the study run from another checkout, by absolute paths.
+    record = json.loads((study / "study.json").read_text())
+    record["commands"] += [f"fusiondrive study run quick --out {study}", "fusiondrive collect --out=/data/x"]
+    (study / "study.json").write_text(json.dumps(record))
+    docs = repo / "docs" / "results.md"
+    build_study_report(study, study / "report", docs=docs)
+    for page in (docs, study / "report" / "index.md"):
+        text = page.read_text()
+        produced_by = text.split("```")[1]
+        assert "fusiondrive study run quick --out studies/mine" in produced_by
+        assert f"fusiondrive report {study.relative_to(repo)}" in produced_by
+        assert "--out=" in produced_by and not ABSOLUTE_PATH.search(text), produced_by
+
+
+def test_outside_a_repository_the_page_is_relative_to_the_study_directory(tmp_path):
+    evals = tmp_path / "evals"
+    run(tmp_path, out=evals / "policy-mismatch.json")
+    study = tmp_path / "study"
+    import_evaluations([str(evals)], study)
+    # Outside a repository the record keeps the paths as given; the page does not show them.
+    assert json.loads((study / "study.json").read_text())["commands"][-1].endswith(f"--out {study}")
+    index = build_study_report(study, study / "report")
+    produced_by = index.read_text().split("```")[1]
+    assert "fusiondrive study import ../evals --out ." in produced_by
+    assert str(tmp_path) not in index.read_text()

@@ -281,3 +281,17 @@ def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset):
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(head.pid, signal.SIGKILL)
             head.wait(timeout=10)
+
+
+def test_the_recorded_command_is_relative_to_the_repository_holding_the_study(tmp_path):
+    from fusiondrive.pipeline import parse_spec
+    from fusiondrive.pipeline.study import study_command
+    from tests.pipeline.helpers import spec_with
+
+    repo = tmp_path / "checkout"
+    (repo / ".git").mkdir(parents=True)
+    spec = parse_spec(spec_with(), str(repo / "specs" / "mine.yaml"))
+    command = study_command(spec, repo / "studies" / "mine", 2, "local", None, ["bc-safe"])
+    assert command == "fusiondrive study run specs/mine.yaml --out studies/mine --workers 2 --methods bc-safe"
+    outside = study_command(spec, tmp_path / "study", 1, "local", None, None)
+    assert outside.endswith(f"--out {tmp_path / 'study'} --workers 1")  # no repository: as given

@@ -24,6 +24,7 @@ from fusiondrive import locks
 from fusiondrive.errors import UserError
 from fusiondrive.eval.evaluate import SETTINGS, load_evaluation
 from fusiondrive.eval.metrics import EpisodeRecord, combine_seeds, ordered_roads
+from fusiondrive.eval.registry import commands_root, relative_command
 from fusiondrive.eval.tables import (
     TABLE_ONE_ORDER,
     TABLE_TWO_ORDER,
@@ -263,16 +264,12 @@ def _build(
     plots: Any,
 ) -> Path:
     sections: list[str] = ["# fusiondrive report", ""]
-    sections += [
-        "Produced by:",
-        "",
-        "```",
-        "fusiondrive report "
-        + " ".join(inputs)
-        + f" --out {final_out} --attention-windows {attention_windows}",
-        "```",
-        "",
-    ]
+    # Paths on the page are relative to the repository holding the report (else to the report).
+    root = commands_root(final_out)
+    command = (
+        f"fusiondrive report {' '.join(inputs)} --out {final_out} --attention-windows {attention_windows}"
+    )
+    sections += ["Produced by:", "", "```", relative_command(command, root), "```", ""]
     groups = group_evaluations(evaluations)
     horizons = {
         (e["config"]["method"], e["config"]["setting"]): int(e["config"]["horizon"]) for e in evaluations
@@ -381,7 +378,9 @@ def _build(
             fingerprint = (c.get("checkpoint_fingerprint") or "–")[:19]
             sections.append(
                 f"| {display_name(c['method'])} | {c.get('training_seed')} | {c['setting']} "
-                f"| {len(e['episodes'])} | {c['traffic_density']:.3g} | {fingerprint} | {e['path']} |"
+                f"| {len(e['episodes'])} | {c['traffic_density']:.3g} | {fingerprint} "
+                f"| {os.path.relpath(e['path'], root) if os.path.isabs(e['path']) else e['path']} |"
             )
-        sections += ["", "```"] + sorted({e["config"]["command"] for e in evaluations}) + ["```", ""]
+        commands = sorted({relative_command(e["config"]["command"], root) for e in evaluations})
+        sections += ["", "```", *commands, "```", ""]
     return _write(staging / "index.md", "\n".join(sections))

@@ -20,6 +20,7 @@ from fusiondrive.eval.registry import (
     CURVES_JSONL,
     RESULTS_JSONL,
     STUDY_FILE,
+    recorded_command,
     write_jsonl,
     write_registry,
 )
@@ -191,14 +192,17 @@ def import_evaluations(
     write_registry(out, rows)
     write_jsonl(out / CURVES_JSONL, [])
     write_jsonl(out / CONSTRAINTS_JSONL, [])
+    command = (
+        f"fusiondrive study import {' '.join(inputs)} --out {out}"
+        + (" --method-from-run" if method_from_run else "")
+        + (f" --methods {','.join(methods)}" if methods is not None else "")
+    )
     study = {
         "imported": True,
         "spec": {"name": name or out.name},
         "commands": [
-            *dict.fromkeys(commands),
-            f"fusiondrive study import {' '.join(inputs)} --out {out}"
-            + (" --method-from-run" if method_from_run else "")
-            + (f" --methods {','.join(methods)}" if methods is not None else ""),
+            *dict.fromkeys(recorded_command(c, out) for c in commands),
+            recorded_command(command, out),
         ],
     }
     from fusiondrive.fsio import write_json_atomic

@@ -146,12 +146,7 @@ def run_study(
         return None
     started = time.perf_counter()
     with _study_lock(out):
-        command = (
-            f"fusiondrive study run {spec.source} --out {out} --workers {workers}"
-            + (f" --backend ray --address {address}" if backend == "ray" else "")
-            + (f" --methods {','.join(methods)}" if methods is not None else "")
-        )
-        _record_study(out, spec, plan, command)
+        _record_study(out, spec, plan, study_command(spec, out, workers, backend, address, methods))
         print(f"study {spec.name}: {len(jobs)} jobs -> {out}", flush=True)
         if train_gpus is None:
             from fusiondrive.executor import ray_cluster_gpus
@@ -181,6 +176,21 @@ def _check_run_options(
     ExecutorConfig(
         backend=backend, workers=workers, address=address, gpus_per_worker=train_gpus or 0.0
     ).validate()
+
+
+def study_command(
+    spec: StudySpec, out: Path, workers: int, backend: str, address: str | None, methods: list[str] | None
+) -> str:
+    """The command this run records in ``study.json`` (the report shows it), with absolute
+    paths made relative to the repository that holds the study."""
+    from fusiondrive.eval.registry import recorded_command
+
+    command = (
+        f"fusiondrive study run {spec.source} --out {out} --workers {workers}"
+        + (f" --backend ray --address {address}" if backend == "ray" else "")
+        + (f" --methods {','.join(methods)}" if methods is not None else "")
+    )
+    return recorded_command(command, out)
 
 
 def read_study(out: Path) -> dict[str, Any] | None:
