@@ -25,7 +25,7 @@ import math
 import random
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,7 @@ from fusiondrive.algos.presets import build_config, config_from_dict, config_to_
 from fusiondrive.algos.registry import AlgoEntry, get_algorithm
 from fusiondrive.data.info import verify_dataset
 from fusiondrive.errors import Interrupted, UserError
+from fusiondrive.interrupts import StopRequest, ignore_sigint
 from fusiondrive.spec import (
     CHECKPOINT_DIR,
     FINAL_CHECKPOINT,
@@ -243,8 +244,9 @@ def train(*args: Any, **kwargs: Any) -> Path:
     """Train algorithm ``name`` on the dataset at ``data_dir`` into ``out_dir`` (see ``_train``).
 
     Holds the writer lock of ``out_dir`` for the whole run. If the run fails or is interrupted
-    before its first checkpoint, a directory this call created is removed again; Ctrl-C ends
-    with ``Interrupted`` (exit 130) saying which checkpoint is kept and how to resume.
+    before its first checkpoint, a directory this call created is removed again. Ctrl-C or
+    SIGTERM lets the current update finish, writes ``last.pt`` at that step and ends with
+    ``Interrupted`` (exit 130) saying which step is kept and how to resume.
     """
     bound = inspect.signature(_train).bind(*args, **kwargs)
     bound.apply_defaults()
@@ -297,6 +299,7 @@ def _train(
     progress: bool = True,
     threads: int | None = None,
     stop_at: int | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> Path:
     """Train algorithm ``name`` on the dataset at ``data_dir`` into run directory ``out_dir``.
 
@@ -305,7 +308,8 @@ def _train(
     (``steps`` may raise the total) and ends on the same weights as an uninterrupted run.
     ``stop_at`` ends this call after that many updates with ``last.pt`` written, leaving
     ``config.steps`` (and so any lr schedule over the run) as it is; ``final.pt`` is written
-    only when the run reaches ``config.steps``.
+    only when the run reaches ``config.steps``. ``on_progress(done, total)`` is called with the
+    run's updates done of ``config.steps``, once before the first update and after each one.
     """
     out_dir = Path(out_dir)
     if threads is not None:
@@ -410,6 +414,7 @@ def _train(
         generator=torch.Generator().manual_seed(seed),
         pin_memory=torch_device.type == "cuda",
         multiprocessing_context="spawn" if num_workers > 0 else None,
+        worker_init_fn=ignore_sigint if num_workers > 0 else None,
     )
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
@@ -420,8 +425,11 @@ def _train(
     sums: dict[str, float] = {}
     count, window_start = 0, time.perf_counter()
     bar = tqdm(total=config.steps, initial=start, disable=not progress, unit="step", desc=entry.name)
+    if on_progress is not None:
+        on_progress(start, config.steps)
+    stop = StopRequest()  # Ctrl-C / SIGTERM: finish this update, keep it in last.pt, then stop
     try:
-        with metrics_path.open("a") as log:
+        with stop, metrics_path.open("a") as log:
             for step, raw in enumerate(loader, start=start):
                 metrics = algo.update(batch_type.from_sampler(raw).to(torch_device), step)
                 _check_finite(metrics, step, out_dir)
@@ -445,6 +453,11 @@ def _train(
                 if done % checkpoint_every == 0 and done != end:
                     checkpoint(done, last_path)
                 bar.update(1)
+                if on_progress is not None:
+                    on_progress(done, config.steps)
+                if stop.requested and done != end:
+                    checkpoint(done, last_path)  # between two updates the state is whole
+                    raise KeyboardInterrupt  # train() says which step is kept
         checkpoint(end, last_path)
         if end == config.steps:
             checkpoint(end, ckpt_dir / FINAL_CHECKPOINT)

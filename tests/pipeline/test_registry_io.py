@@ -1,15 +1,85 @@
-"""`study import`: a results registry from evaluations run by hand, and the report built from it."""
+"""The registry: rows give the tables' cells, and `study import` builds one from evaluations run
+by hand, and the report from it."""
 
 from __future__ import annotations
 
 import json
+import re
 
+import numpy as np
 import pytest
 
 from fusiondrive.errors import UserError
-from fusiondrive.eval.registry import RESULTS_JSONL, build_study_report, read_jsonl
+from fusiondrive.eval.metrics import EpisodeRecord, aggregate, combine_seeds
+from fusiondrive.eval.registry import (
+    RESULTS_JSONL,
+    build_study_report,
+    combine_rows,
+    read_jsonl,
+    registry_csv,
+    registry_row,
+)
 from fusiondrive.pipeline import import_evaluations
 from tests.eval.test_evaluate import run
+
+
+def _records(seed_offset: int, n: int) -> list[EpisodeRecord]:
+    rng = np.random.default_rng(seed_offset)
+    roads = ("straight", "curve", "roundabout")
+    out = []
+    for i in range(n):
+        length = int(rng.integers(5, 40))
+        out.append(
+            EpisodeRecord(
+                seed=1_000_000 + i,
+                road=roads[i % 3],
+                reward=float(rng.normal(10, 3)),
+                cost=float(rng.uniform(0, 2)),
+                cost_collision=0.0,
+                cost_out_of_road=0.0,
+                cost_overspeed=0.0,
+                length=length,
+                success=bool(rng.random() < 0.5),
+                arrival=bool(rng.random() < 0.6),
+                collision=bool(rng.random() < 0.3),
+                out_of_road=bool(rng.random() < 0.2),
+                overspeed_steps=int(rng.integers(0, length)),
+                timeout=False,
+            )
+        )
+    return out
+
+
+def _evaluation(records, seed):
+    return {
+        "config": {
+            "method": "bc-safe",
+            "training_seed": seed,
+            "setting": "policy-mismatch",
+            "traffic_density": 0.15,
+            "roads": ["straight", "curve", "roundabout"],
+            "seeds": [r.seed for r in records],
+            "horizon": 1000,
+        },
+        "aggregates": aggregate(records, 1000),
+    }
+
+
+@pytest.mark.parametrize("seeds", [1, 3])
+def test_registry_rows_give_the_same_cells_as_pooling_the_episodes(seeds):
+    per_seed = [_records(s, 7 + 2 * s) for s in range(seeds)]  # unequal episode counts per seed
+    rows = [registry_row(_evaluation(r, s), "policy-mismatch", {}) for s, r in enumerate(per_seed)]
+    from_rows = combine_rows(rows)
+    from_episodes = combine_seeds(per_seed, 1000)
+    for key in ("reward", "cost", "success_rate"):
+        assert from_rows[key]["mean"] == pytest.approx(from_episodes[key]["mean"])
+        assert from_rows[key]["std"] == pytest.approx(from_episodes[key]["std"])
+    assert from_rows["std_over"] == from_episodes["std_over"]
+    for road, metrics in from_episodes["safety_per_road"].items():
+        for name, value in metrics.items():
+            assert from_rows["safety_per_road"][road][name] == pytest.approx(value)
+    csv_text = registry_csv(rows)
+    assert "roundabout.AR" in csv_text.splitlines()[0] and len(csv_text.splitlines()) == seeds + 1
 
 
 def test_imported_evaluations_fill_the_registry_and_the_tables(tmp_path):
@@ -132,3 +202,45 @@ def test_the_study_report_shows_whether_each_constraint_binds(tmp_path):
     assert table == ["| BCQ-Lag | 0 | 5 | 0.100 | 0.100 | 1.000 | met |"]
     assert not any(line.startswith("| BC-Safe") for line in lines)
     assert (tmp_path / "constraint_curves.png").is_file()
+
+
+ABSOLUTE_PATH = re.compile(r"(?:^|[\s=`(])/[\w.-]+/")
+
+
+def test_commands_are_recorded_and_shown_without_this_machines_directories(tmp_path):
+    """A study inside a repository records its commands relative to the repository; its
+    generated page shows them so, and shows an older record's absolute paths relative too."""
+    repo = tmp_path / "checkout"
+    (repo / ".git").mkdir(parents=True)  # a work tree, as far as the registry can tell
+    outside = tmp_path / "exp" / "evals"
+    run(tmp_path, out=outside / "policy-mismatch.json")
+    study = repo / "studies" / "mine"
+    import_evaluations([str(outside)], study)
+    commands = json.loads((study / "study.json").read_text())["commands"]
+    assert commands[-1] == "fusiondrive study import ../exp/evals --out studies/mine"
+    assert not any(ABSOLUTE_PATH.search(c) for c in commands), commands
+    # A record from before: the study run from another checkout, by absolute paths.
+    record = json.loads((study / "study.json").read_text())
+    record["commands"] += [f"fusiondrive study run quick --out {study}", "fusiondrive collect --out=/data/x"]
+    (study / "study.json").write_text(json.dumps(record))
+    docs = repo / "docs" / "results.md"
+    build_study_report(study, study / "report", docs=docs)
+    for page in (docs, study / "report" / "index.md"):
+        text = page.read_text()
+        produced_by = text.split("```")[1]
+        assert "fusiondrive study run quick --out studies/mine" in produced_by
+        assert f"fusiondrive report {study.relative_to(repo)}" in produced_by
+        assert "--out=" in produced_by and not ABSOLUTE_PATH.search(text), produced_by
+
+
+def test_outside_a_repository_the_page_is_relative_to_the_study_directory(tmp_path):
+    evals = tmp_path / "evals"
+    run(tmp_path, out=evals / "policy-mismatch.json")
+    study = tmp_path / "study"
+    import_evaluations([str(evals)], study)
+    # Outside a repository the record keeps the paths as given; the page does not show them.
+    assert json.loads((study / "study.json").read_text())["commands"][-1].endswith(f"--out {study}")
+    index = build_study_report(study, study / "report")
+    produced_by = index.read_text().split("```")[1]
+    assert "fusiondrive study import ../evals --out ." in produced_by
+    assert str(tmp_path) not in index.read_text()
