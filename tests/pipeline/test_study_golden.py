@@ -1,8 +1,10 @@
 """A small study's registry, job plan and job states against a golden copy.
 
-``golden/tiny_study.txt`` was written by the single-module pipeline (``pipeline.py`` at commit
-6ee8d1a) before it became the ``fusiondrive.pipeline`` package; this test holds the package to
-the same bytes. The study exercises every job kind: it collects its smoke dataset, trains three
+``golden/tiny_study.txt`` was first written by the single-module pipeline (``pipeline.py`` at
+commit 6ee8d1a) before it became the ``fusiondrive.pipeline`` package, and the package matched
+it byte for byte; it was rewritten once since, when the dataset schema (version 2: episode
+sources) and the training kernels (fused AdamW, the cheaper dropout mask) changed the dataset
+fingerprint and the weights on purpose. The study exercises every job kind: it collects its smoke dataset, trains three
 baselines (one constrained, so ``constraints.jsonl`` fills), calibrates CDT's C0, evaluates
 every run and the IDM expert, and evaluates CDT's checkpoints on validation seeds.
 
