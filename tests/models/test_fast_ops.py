@@ -87,3 +87,18 @@ def test_training_attention_path_matches_the_fused_kernel():
         block.attn.dropout = 1e-12  # > 0: the explicit path; rounds to no dropped level
     explicit, _, _ = model(tokens, key_mask)
     assert torch.allclose(fused, explicit, atol=1e-5)
+
+
+def test_masks_cached_while_acting_serve_a_later_grad_tracked_pass():
+    from fusiondrive.models.transformer import causal_bias, causal_mask
+
+    causal_mask.cache_clear()
+    causal_bias.cache_clear()
+    torch.manual_seed(0)
+    model = CausalTransformer(width=16, layers=2, heads=2, dropout=0.1).eval()
+    tokens = torch.randn(2, 7, 16)
+    with torch.inference_mode():  # as the online policy does: the cache fills here first
+        model.infer(tokens[:, :5], keep_last=1)
+    head, _ = model.infer(tokens[:, :5], keep_last=1)  # grad-tracked: the same cached mask
+    head.sum().backward()  # raised "Inference tensors cannot be saved for backward" before
+    assert all(p.grad is not None for p in model.blocks[-1].attn.qkv.parameters())

@@ -273,6 +273,11 @@ def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset):
         assert on_ray.exit_code == 0 and on_ray.rows == 3
         assert results(tmp_path / "ray") == results(tmp_path / "local")
     finally:
+        # run_study leaves this process connected to the cluster (the GPU count it reads keeps the
+        # connection for the tasks); drop it, so later Ray tests in this process start their own.
+        import ray
+
+        ray.shutdown()
         with contextlib.suppress(ProcessLookupError):
             os.killpg(head.pid, signal.SIGTERM)
         try:

@@ -4,9 +4,10 @@
 commit 6ee8d1a) before it became the ``fusiondrive.pipeline`` package, and the package matched
 it byte for byte; it was rewritten once since, when the dataset schema (version 2: episode
 sources) and the training kernels (fused AdamW, the cheaper dropout mask) changed the dataset
-fingerprint and the weights on purpose. The study exercises every job kind: it collects its smoke dataset, trains three
-baselines (one constrained, so ``constraints.jsonl`` fills), calibrates CDT's C0, evaluates
-every run and the IDM expert, and evaluates CDT's checkpoints on validation seeds.
+fingerprint and the weights on purpose. The study exercises every job kind: it collects its
+smoke dataset, trains three baselines (one constrained, so ``constraints.jsonl`` fills),
+calibrates CDT's C0, evaluates every run and the IDM expert, and evaluates CDT's checkpoints
+on validation seeds.
 
 What legitimately differs between two runs is left out (``normalized_study``): wall times,
 dates, process ids, the git commit, the sha256 of ``torch.save`` bytes, and the temporary

@@ -23,16 +23,20 @@ KVCache = list[tuple[torch.Tensor, torch.Tensor]]
 @functools.lru_cache(maxsize=64)
 def causal_mask(query_len: int, key_len: int, device: torch.device) -> torch.Tensor:
     """Bool ``[query_len, key_len]``: the queries are the last ``query_len`` of ``key_len`` positions.
-    Cached: online inference asks for the same few shapes every step."""
-    offset = key_len - query_len
-    rows = torch.arange(query_len, device=device)[:, None] + offset
-    return torch.arange(key_len, device=device)[None, :] <= rows
+    Cached: online inference asks for the same few shapes every step. Built outside inference
+    mode, so a mask first asked for while acting can still serve a training step later."""
+    with torch.inference_mode(False):
+        offset = key_len - query_len
+        rows = torch.arange(query_len, device=device)[:, None] + offset
+        return torch.arange(key_len, device=device)[None, :] <= rows
 
 
 @functools.lru_cache(maxsize=64)
 def causal_bias(query_len: int, key_len: int, device: torch.device) -> torch.Tensor:
-    """``causal_mask`` as an additive float mask (0 where attended, -inf where hidden)."""
-    return additive(causal_mask(query_len, key_len, device))
+    """``causal_mask`` as an additive float mask (0 where attended, -inf where hidden); cached and
+    built outside inference mode like it."""
+    with torch.inference_mode(False):
+        return additive(causal_mask(query_len, key_len, device))
 
 
 def additive(mask: torch.Tensor) -> torch.Tensor:
