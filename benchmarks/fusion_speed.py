@@ -11,7 +11,8 @@ Rows, per shape (the quick/cpu model, and OSRL's MetaDrive width at batch 256):
   (CEWM, CBL), the ``cpu`` preset's recipe at that shape;
 - ensemble: the K = 3 members of ``cpu-ensemble`` trained on one batch each (K updates), against
   one member's update;
-- acting: one online step (batch 1, full H = 20 context) of the 3-member ensemble against one model.
+- acting: one online step (batch 1, full H = 20 context) of the 3-member ensemble against one model;
+- with ``--paper``: the paper preset's update (BEV, width 128), fp32 and bf16.
 Each number is the median process CPU time (one thread: the work itself, not the wait for a core);
 the variants take turns, so machine-load drift hits all alike, and the ratios are taken in this run.
 ``--src`` is not needed: run it with ``PYTHONPATH=<other checkout>/src`` to time another version
@@ -45,6 +46,13 @@ def fusion_step(shape, **overrides):
         n_heads=heads,
         **overrides,
     )
+    data = sequence_batch(spec, config.batch_size, config.context_length, "cpu")
+    return lambda step: algo.update(data, step)
+
+
+def paper_step(precision: str):
+    overrides = {"train_precision": precision} if precision != "fp32" else {}
+    algo, config, spec = build("fusion", "paper", "cpu", **overrides)
     data = sequence_batch(spec, config.batch_size, config.context_length, "cpu")
     return lambda step: algo.update(data, step)
 
@@ -95,6 +103,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--paper", action="store_true", help="also time the paper preset (about a minute)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     import_osrl()
@@ -119,6 +128,15 @@ def main() -> None:
             f"| {label}: B {batch}, H {horizon}, width {width}, {layers} layers | {ms['osrl']:.0f} "
             f"| {cells[0]} | {cells[1]} | {ensemble} |"
         )
+    if args.paper:
+        # The paper preset itself (B 64, H 20, width 128, 3 layers, state + lidar + BEV): its
+        # updates per second on this CPU and what 100k of them would take.
+        steps = {"fp32": paper_step("fp32")}
+        if has_field("train_precision"):
+            steps["bf16"] = paper_step("bf16")
+        for label, ms in timed(steps, 6, 2).items():
+            hours = ms * 1e5 / 3.6e6
+            print(f"paper preset, {label}: {ms / 1e3:.2f} s CPU per update, 100k updates ~ {hours:.1f} h")
     acting = timed({"one": acting_step("cpu"), "three": acting_step("cpu-ensemble")}, 200, 10)
     print(
         f"\nacting, batch 1, H 20, cpu model: one {acting['one']:.2f} ms, 3-member ensemble "

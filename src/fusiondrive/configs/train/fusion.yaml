@@ -40,8 +40,8 @@ cpu:
 cpu-ensemble:
   # Three `cpu` models in one run (docs/fusion.md, "Ensemble"): the members train round-robin,
   # so steps and warmup count all three together (4,000 and 300 per member, as in `cpu`),
-  # about 27 minutes of one core; online they act together (FusionConfig.ensemble_action:
-  # the mean steering with the lowest throttle any member proposes).
+  # about 25 minutes of one idle core (docs/research/performance.md); online they act together
+  # (FusionConfig.ensemble_action: the mean steering with the lowest throttle any member proposes).
   ensemble_size: 3
   steps: 12000
   batch_size: 64
