@@ -33,6 +33,25 @@ def build(name: str, preset: str, device: str, **overrides):
     return entry.cls(config, spec, device), config, spec
 
 
+def shape_update(name: str, preset: str, shape: tuple, **overrides):
+    """One training update of algorithm ``name`` (``preset``'s recipe) at ``shape`` = (label, batch,
+    context, width, layers, heads), as a function of the step, on a fixed synthetic batch."""
+    _, batch, horizon, width, layers, heads = shape
+    algo, config, spec = build(
+        name,
+        preset,
+        "cpu",
+        batch_size=batch,
+        context_length=horizon,
+        embed_dim=width,
+        n_layers=layers,
+        n_heads=heads,
+        **overrides,
+    )
+    data = sequence_batch(spec, config.batch_size, config.context_length, "cpu")
+    return lambda step: algo.update(data, step)
+
+
 def sequence_batch(spec: DataSpec, size: int, horizon: int, device: str, seed: int = 0) -> SequenceBatch:
     gen = torch.Generator().manual_seed(seed)
     batch: dict[str, torch.Tensor] = {}

@@ -26,7 +26,7 @@ import types
 
 import torch
 
-from _fusion_bench import build, sequence_batch
+from _fusion_bench import shape_update
 
 # (label, batch, context, width, layers, heads): the quick preset's transformer and OSRL's own
 # MetaDrive size (its batch is 2048 there; 256 keeps one update near a second on this CPU).
@@ -115,20 +115,7 @@ def osrl_step(shape, generator):
 
 
 def ours_step(shape, lidar_encoder: str):
-    _, batch, horizon, width, layers, heads = shape
-    algo, config, spec = build(
-        "cdt",
-        "quick",
-        "cpu",
-        batch_size=batch,
-        context_length=horizon,
-        embed_dim=width,
-        n_layers=layers,
-        n_heads=heads,
-        lidar_encoder=lidar_encoder,
-    )
-    data = sequence_batch(spec, config.batch_size, config.context_length, "cpu")
-    return lambda step: algo.update(data, step)
+    return shape_update("cdt", "quick", shape, lidar_encoder=lidar_encoder)
 
 
 def main() -> None:

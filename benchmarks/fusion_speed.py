@@ -29,25 +29,12 @@ import time
 import numpy as np
 import torch
 
-from _fusion_bench import build, random_obs, sequence_batch
+from _fusion_bench import build, random_obs, sequence_batch, shape_update
 from cdt_vs_osrl import SHAPES, import_osrl, osrl_step
 
 
 def fusion_step(shape, **overrides):
-    _, batch, horizon, width, layers, heads = shape
-    algo, config, spec = build(
-        "fusion",
-        "cpu",
-        "cpu",
-        batch_size=batch,
-        context_length=horizon,
-        embed_dim=width,
-        n_layers=layers,
-        n_heads=heads,
-        **overrides,
-    )
-    data = sequence_batch(spec, config.batch_size, config.context_length, "cpu")
-    return lambda step: algo.update(data, step)
+    return shape_update("fusion", "cpu", shape, **overrides)
 
 
 def paper_step(precision: str):
