@@ -11,6 +11,15 @@ import typer
 
 from fusiondrive.errors import UserError
 
+# The env options `collect` and `drive` share.
+RoadsOption = Annotated[
+    str | None, typer.Option("--roads", help="comma-separated roads, e.g. straight,roundabout")
+]
+DensityOption = Annotated[float | None, typer.Option("--density", help="traffic density in (0, 1]")]
+TrafficStyleOption = Annotated[
+    str | None, typer.Option("--traffic-style", help="surrounding traffic: calm, normal or aggressive")
+]
+
 
 def _split(value: str | None, flag: str = "--roads") -> list[str] | None:
     if value is None:
@@ -31,13 +40,9 @@ def collect_command(
     episodes: Annotated[
         int | None, typer.Option("--episodes", help="number of episodes (default: the preset's)")
     ] = None,
-    roads: Annotated[
-        str | None, typer.Option("--roads", help="comma-separated roads, e.g. straight,roundabout")
-    ] = None,
-    density: Annotated[float | None, typer.Option("--density", help="traffic density in (0, 1]")] = None,
-    traffic_style: Annotated[
-        str | None, typer.Option("--traffic-style", help="surrounding traffic: calm, normal or aggressive")
-    ] = None,
+    roads: RoadsOption = None,
+    density: DensityOption = None,
+    traffic_style: TrafficStyleOption = None,
     workers: Annotated[
         int | None, typer.Option("--workers", help="simulator processes (default: the preset's)")
     ] = None,
@@ -113,13 +118,9 @@ def drive_command(
     preset: Annotated[
         str, typer.Option("--preset", help="collect preset whose env settings to use (roads, horizon, BEV)")
     ] = "quick",
-    roads: Annotated[
-        str | None, typer.Option("--roads", help="comma-separated roads, e.g. straight,roundabout")
-    ] = None,
-    density: Annotated[float | None, typer.Option("--density", help="traffic density in (0, 1]")] = None,
-    traffic_style: Annotated[
-        str | None, typer.Option("--traffic-style", help="surrounding traffic: calm, normal or aggressive")
-    ] = None,
+    roads: RoadsOption = None,
+    density: DensityOption = None,
+    traffic_style: TrafficStyleOption = None,
     seed: Annotated[
         int | None, typer.Option("--seed", help="scenario seed block 0..9, as for collect (default 0)")
     ] = None,
