@@ -24,6 +24,17 @@ VECTOR_MODALITIES = ("state", "lidar")
 IMAGE_MODALITIES = ("bev",)  # uint8 images, read lazily from disk; vectors may be loaded into RAM
 # The env's action, [B, 2] in [-1, 1], component by component; a negative throttle brakes.
 ACTION_COMPONENTS = ("steering", "throttle")
+# Where the "state" vector holds the ego speed: MetaDrive's StateObservation writes
+# (v_kph + 1) / (max_speed_kph + 1) there, and the ego vehicle's max speed is MetaDrive's default
+# 80 km/h (tests/envs checks both against the env's own speed_kph).
+STATE_SPEED_INDEX = 3
+STATE_SPEED_SCALE_KPH = 81.0
+
+
+def speed_kph_from_state(value: Any) -> Any:
+    """The ego speed in km/h from ``state[..., STATE_SPEED_INDEX]`` (an array or a tensor)."""
+    return value * STATE_SPEED_SCALE_KPH - 1.0
+
 
 # The paper's episodic cost limit kappa; a dataset manifest may record another as "cost_limit".
 COST_LIMIT = 1.0
@@ -70,6 +81,8 @@ class DataSpec:
     max_episode_return: float = 1.0
     max_episode_cost: float = 1.0
     cost_limit: float = COST_LIMIT  # kappa, episodic
+    # The cost's speed limit (the env config's cost.speed_limit_kph); None: unknown.
+    speed_limit_kph: float | None = None
     # Per road, every episode's [cost, return]: conditioned policies pick feasible targets from it.
     episode_outcomes: dict[str, list[list[float]]] = field(default_factory=dict)
 
@@ -94,6 +107,7 @@ class DataSpec:
             max_episode_return=float(np.max(dataset.episode_returns)),
             max_episode_cost=float(np.max(dataset.episode_costs)),
             cost_limit=cost_limit,
+            speed_limit_kph=float(dataset.env_config.cost.speed_limit_kph),
             episode_outcomes=_episode_outcomes(dataset),
         )
 

@@ -439,7 +439,7 @@ def test_bev_dynamics_target_is_the_stop_gradient_feature_of_the_next_frame():
     inside = real[:, :-1]  # real steps with a real next step in the window
     assert torch.equal(batch.next_obs["bev"][:, :-1][inside], batch.obs["bev"][:, 1:][inside])
     out = algo.model(batch)
-    targets = algo.model.dynamics_targets(batch, out)
+    targets, _ = algo.model.dynamics_targets(batch, out)
     frames = algo.model.normalizer.forward_some({"bev": batch.next_obs["bev"].flatten(0, 1)})["bev"]
     expected = algo.model.encoder.encoders["bev"](frames).view(2, 4, -1)
     torch.testing.assert_close(targets["bev"][real], expected[real], rtol=1e-4, atol=1e-5)
@@ -454,7 +454,7 @@ def test_bev_dynamics_target_is_the_stop_gradient_feature_of_the_next_frame():
     assert encoded == [2]
     # A batch that is not a contiguous window takes the full path and is still right.
     batch.next_obs["bev"][0, 1] = 0
-    targets = algo.model.dynamics_targets(batch, algo.model(batch))
+    targets, _ = algo.model.dynamics_targets(batch, algo.model(batch))
     frames = algo.model.normalizer.forward_some({"bev": batch.next_obs["bev"].flatten(0, 1)})["bev"]
     expected = algo.model.encoder.encoders["bev"](frames).view(2, 4, -1)
     torch.testing.assert_close(targets["bev"], expected, rtol=1e-4, atol=1e-5)

@@ -120,6 +120,9 @@ class Algorithm(abc.ABC):
 
     description: ClassVar[str]
     config_cls: ClassVar[type[AlgoConfig]]
+    # Config fields that only change how a trained model acts (evaluate --act KEY=VALUE sets them
+    # for one evaluation); every other field shapes what training learned and stays as trained.
+    acting_fields: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config: AlgoConfig, spec: DataSpec, device: str | torch.device = "cpu"):
         self.config = config

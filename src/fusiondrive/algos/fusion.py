@@ -59,7 +59,13 @@ from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.models.optim import adamw, clip_and_step, scheduled_lr, set_lr
 from fusiondrive.models.transformer import CausalTransformer, KVCache
 from fusiondrive.policy import BudgetConditionedPolicy
-from fusiondrive.spec import ACTION_COMPONENTS, IMAGE_MODALITIES, DataSpec
+from fusiondrive.spec import (
+    ACTION_COMPONENTS,
+    IMAGE_MODALITIES,
+    STATE_SPEED_INDEX,
+    DataSpec,
+    speed_kph_from_state,
+)
 
 # The tanh-Gaussian density explodes at |a| = 1 (atanh -> inf); expert data hits the limits often
 # (full brake), so the likelihood is taken at actions pulled this far inside.
@@ -70,8 +76,11 @@ PRECISIONS = ("fp32", "bf16")
 # A budget's data target return counts as the frontier's best when within this share of it.
 FRONTIER_RETURN_TOLERANCE = 0.01
 THROTTLE = ACTION_COMPONENTS.index("throttle")
+# The throttles the speed guard tries below the policy's own, highest first (-1: full brake).
+GUARD_THROTTLES = (0.5, 0.25, 0.0, -0.25, -0.5, -1.0)
 ACTION_LOSSES = ("nll", "mse")
 BISIM_SCALES = ("per_dim", "sum")
+DYNAMICS_TARGETS = ("next", "delta")
 COST_TOKENS = ("ctg", "budget")
 EPISODE_WEIGHTINGS = ("uniform", "cost")
 # The paper's text, switch by switch: `fusion-paper` registers these on top of any preset.
@@ -107,6 +116,13 @@ class FusionConfig(TransformerConfig):
     w_rtg: float = 1.0
     w_ctg: float = 1.0
     w_dyn: float = 1.0
+    # What the dynamics heads predict of a vector component: "next", the normalized next vector
+    # s_{t+1} (paper); "delta", its change s_{t+1} - s_t (the next vector is s_t plus the
+    # prediction, so CBL's W2 reads the same distribution). The change is small and action-driven
+    # while s_{t+1} is mostly s_t: the "next" head of a cpu-preset run missed the next speed by
+    # 5.8 km/h on held-out steps, where "the speed stays" misses by 0.4 (docs/research/speeding-cause.md).
+    # Images always predict the next frame's feature.
+    dynamics_target: str = "next"
     # CBL
     bisim_weight: float = 0.1
     bisim_cost_weight: float = 1.0  # lambda
@@ -179,6 +195,13 @@ class FusionConfig(TransformerConfig):
     # estimate. The plain decrement drove at least as well at lower cost on validation seeds
     # (docs/fusion.md, "Recipe").
     token_update: str = "dt"
+    # Online, a one-step lookahead with CEWM's dynamics head (None: off). A number m (km/h): the
+    # policy's mode throttle and a ladder of lower throttles (GUARD_THROTTLES, same steering) each
+    # go through the action token, the dynamics head predicts the next speed, and the highest
+    # throttle whose predicted speed stays m below the cost's speed limit is executed (none does:
+    # the one predicted slowest). Why: overspeed is the cost a trained model still pays
+    # (docs/research/speeding-cause.md), and it is decided by the speed the action leads to.
+    speed_guard_margin_kph: float | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -194,6 +217,7 @@ class FusionConfig(TransformerConfig):
             (self.bisim_every >= 1, "bisim_every must be >= 1"),
             (self.lr_decay in LR_DECAYS, f"lr_decay must be one of {LR_DECAYS}"),
             (self.bisim_scale in BISIM_SCALES, f"bisim_scale must be one of {BISIM_SCALES}"),
+            (self.dynamics_target in DYNAMICS_TARGETS, f"dynamics_target must be one of {DYNAMICS_TARGETS}"),
             (len(self.modalities) > 0, "modalities must not be empty"),
             (not (self.token_update == "fusion" and not self.use_cewm), "token_update=fusion needs use_cewm"),
             (self.cost_token in COST_TOKENS, f"cost_token must be one of {COST_TOKENS}"),
@@ -218,6 +242,14 @@ class FusionConfig(TransformerConfig):
             ),
             (self.train_precision in PRECISIONS, f"train_precision must be one of {PRECISIONS}"),
             (self.ensemble_action in ENSEMBLE_ACTIONS, f"ensemble_action must be one of {ENSEMBLE_ACTIONS}"),
+            (
+                self.speed_guard_margin_kph is None or self.speed_guard_margin_kph >= 0,
+                "speed_guard_margin_kph must be >= 0 or null",
+            ),
+            (
+                self.speed_guard_margin_kph is None or (self.use_cewm and "state" in self.modalities),
+                "speed_guard_margin_kph needs use_cewm and the state modality (the dynamics head's speed)",
+            ),
         ]
         for ok, message in checks:
             if not ok:
@@ -324,19 +356,27 @@ class FusionModel(nn.Module):
         normalized = self.normalizer(obs)
         return self.encoder(normalized), normalized
 
-    def dynamics_targets(self, batch: SequenceBatch, out: ModelOutput) -> dict[str, torch.Tensor]:
-        """``s_{t+1}^i`` per component ``[B, H, dim]``: normalized next vectors; for an image the
-        stop-gradient feature of the next frame."""
+    def dynamics_targets(
+        self, batch: SequenceBatch, out: ModelOutput
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """``(targets, bases)`` per component ``[B, H, dim]``: what each dynamics head predicts and
+        what the prediction is added to for the next state's mean (zero: none). Vectors: the
+        normalized next vector, or its change from the current one (``dynamics_target: delta``);
+        an image: the stop-gradient feature of the next frame."""
         mask = batch.mask
         vectors = [m for m in self.modalities if m not in IMAGE_MODALITIES]
-        targets = {}
+        targets, bases = {}, {}
         if vectors:
             normalized = self.normalizer.forward_some({m: batch.next_obs[m] for m in vectors})
+            if self.config.dynamics_target == "delta":
+                current = self.normalizer.forward_some({m: batch.obs[m] for m in vectors})
+                normalized = {m: normalized[m] - current[m] for m in vectors}
+                bases.update(current)
             targets.update(normalized)
         for m in self.modalities:
             if m in IMAGE_MODALITIES:
                 targets[m] = self._next_image_features(m, batch, out.features[m].detach(), mask)
-        return targets
+        return targets, bases
 
     @torch.no_grad()
     def _next_image_features(
@@ -454,6 +494,16 @@ class FusionAlgorithm(Algorithm):
         """The first member (the only one unless ``ensemble_size > 1``): inspection and tests."""
         return self.members[0].model
 
+    acting_fields = (
+        "cost_budget",
+        "target_return",
+        "target_return_quantile",
+        "budget_frontier",
+        "ensemble_action",
+        "token_update",
+        "speed_guard_margin_kph",
+    )
+
     @classmethod
     def budget_conditioned(cls, config: FusionConfig) -> bool:
         return config.use_cost_token
@@ -523,7 +573,7 @@ class FusionAlgorithm(Algorithm):
                 ("ctg", ctg_mean, ctg_log_std, batch.next_ctg),
             ):
                 losses[key] = _masked_mean(gaussian_nll(mean, log_std, target.unsqueeze(-1)), weights, count)
-            targets = model.dynamics_targets(batch, out)
+            targets, bases = model.dynamics_targets(batch, out)
             means, stds, dyn_terms = [], [], []
             for m, (mean, log_std) in zip(model.modalities, dynamics, strict=True):
                 target = targets[m]
@@ -531,7 +581,7 @@ class FusionAlgorithm(Algorithm):
                 nll = gaussian_nll(mean, log_std, target) / target.shape[-1]
                 losses[f"dyn_{m}"] = _masked_mean(nll, weights, count)
                 dyn_terms.append(losses[f"dyn_{m}"])
-                means.append(mean)
+                means.append(mean + bases[m] if m in bases else mean)
                 stds.append(log_std.exp())
             losses["dyn"] = torch.stack(dyn_terms).mean()
             total = total + cfg.w_rtg * losses["rtg"] + cfg.w_ctg * losses["ctg"] + cfg.w_dyn * losses["dyn"]
@@ -688,6 +738,14 @@ class FusionPolicy(BudgetConditionedPolicy):
         self.default_cost_budget = (
             float(config.cost_budget) if config.cost_budget is not None else float(spec.cost_limit)
         )
+        self.speed_guard_limit: float | None = None  # the highest next speed the guard lets through
+        if config.speed_guard_margin_kph is not None:
+            if spec.speed_limit_kph is None:
+                raise UserError(
+                    "speed_guard_margin_kph needs the cost's speed limit, which this run's data spec "
+                    "does not record; retrain the run with this fusiondrive version"
+                )
+            self.speed_guard_limit = float(spec.speed_limit_kph) - float(config.speed_guard_margin_kph)
         self.reset()
 
     def reset(
@@ -727,6 +785,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         # What the tokens of each step were (for tests and debugging): lists of [B] arrays.
         self.rtg_trace: list[np.ndarray] = []
         self.ctg_trace: list[np.ndarray] = []
+        self.guard_trace: list[np.ndarray] = []  # per step [B] bool: the speed guard lowered the throttle
 
     def _outcomes(self, road: str | None) -> tuple[np.ndarray, np.ndarray]:
         """(costs, returns) of the data's episodes on ``road`` (all roads if unknown or absent)."""
@@ -803,7 +862,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         size = next(iter(tensors.values())).shape[0]
         if size != self.batch_size:
             raise ValueError(f"observations have batch {size} but reset() was called with {self.batch_size}")
-        latent, _ = model.encode(tensors)
+        latent, normalized = model.encode(tensors)
         timestep = torch.full((size, 1), self.t, dtype=torch.long, device=self.device)
         cache: KVCache | None = None
         if self.history:
@@ -815,9 +874,11 @@ class FusionPolicy(BudgetConditionedPolicy):
         values = {"ctg": self.ctg.unsqueeze(1), "rtg": self.rtg.unsqueeze(1), "state": latent.unsqueeze(1)}
         kinds = model.token_kinds[:-1]
         current = model.embed_step(values, timestep, kinds).flatten(1, 2)
-        hidden, _ = model.transformer.infer(current, past=cache, keep_last=1)
+        hidden, cache = model.transformer.infer(current, past=cache, keep_last=1)
         head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
         action = model.policy_head.mode(head_input)
+        if self.speed_guard_limit is not None:
+            action = self._guard_speed(action, cache, timestep, normalized["state"])
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))
         self.rtg_trace.append(self.rtg.squeeze(1).cpu().numpy() / self.config.reward_scale)
@@ -825,6 +886,46 @@ class FusionPolicy(BudgetConditionedPolicy):
         self.t += 1
         self.awaiting_observe = True
         return action.cpu().numpy().astype(np.float32)
+
+    def _guard_speed(
+        self, action: torch.Tensor, cache: KVCache, timestep: torch.Tensor, state: torch.Tensor
+    ) -> torch.Tensor:
+        """``action [B, 2]`` after the speed guard (``FusionConfig.speed_guard_margin_kph``): the
+        mode and the lower throttles of ``GUARD_THROTTLES`` are scored by ``predict_next_speed``."""
+        size = action.shape[0]
+        own = action[:, THROTTLE : THROTTLE + 1]
+        ladder = torch.tensor(GUARD_THROTTLES, dtype=action.dtype, device=action.device)
+        throttles = torch.cat([own, torch.minimum(own, ladder)], dim=1)  # [B, K], highest first
+        candidates = action.unsqueeze(1).repeat(1, throttles.shape[1], 1)
+        candidates[:, :, THROTTLE] = throttles
+        speed = self.predict_next_speed(candidates, cache, timestep, state)
+        allowed = speed <= self.speed_guard_limit
+        # The first allowed candidate is the highest throttle within the limit; none: the slowest.
+        choice = torch.where(allowed.any(dim=1), allowed.float().argmax(dim=1), speed.argmin(dim=1))
+        self.guard_trace.append((choice != 0).cpu().numpy())
+        return candidates[torch.arange(size, device=action.device), choice]
+
+    def predict_next_speed(
+        self, candidates: torch.Tensor, cache: KVCache, timestep: torch.Tensor, state: torch.Tensor
+    ) -> torch.Tensor:
+        """CEWM's next ego speed (km/h) ``[B, K]`` for each of ``candidates [B, K, 2]`` taken at this
+        step: each goes through the action token against the step's cached context ``cache`` (the
+        history and this step's C, R, s tokens), all in one batch of ``B * K`` rows; the "state"
+        dynamics head's mean is read at the speed component. ``state [B, dim]``: the normalized
+        current state (what a ``delta`` head's change adds to)."""
+        model = self.model
+        size, count = candidates.shape[:2]
+        tokens = model.embed_token(
+            "action", candidates.reshape(size * count, 1, -1), timestep.repeat_interleave(count, dim=0)
+        )
+        past = [(keys.repeat_interleave(count, 0), vals.repeat_interleave(count, 0)) for keys, vals in cache]
+        hidden, _ = model.transformer.infer(tokens, past=past, keep_last=1)
+        index = STATE_SPEED_INDEX
+        predicted = model.dynamics_heads["state"].mean(hidden[:, -1])[:, index].view(size, count)
+        if self.config.dynamics_target == "delta":
+            predicted = predicted + state[:, index : index + 1]
+        raw = predicted * model.normalizer.std_state[index] + model.normalizer.mean_state[index]
+        return speed_kph_from_state(raw)
 
 
 class FusionEnsemblePolicy(BudgetConditionedPolicy):

@@ -143,12 +143,12 @@ def config_to_dict(config: AlgoConfig) -> dict[str, Any]:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
 
 
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+def parse_overrides(pairs: list[str], flag: str = "--set") -> dict[str, Any]:
     """``["context_length=5", "modalities=[state]"]`` -> dict, values parsed as YAML scalars/lists."""
     out: dict[str, Any] = {}
     for pair in pairs:
         key, sep, raw = pair.partition("=")
         if not sep or not key.strip():
-            raise UserError(f"--set expects KEY=VALUE, got {pair!r}")
+            raise UserError(f"{flag} expects KEY=VALUE, got {pair!r}")
         out[key.strip()] = yaml.safe_load(raw)
     return out

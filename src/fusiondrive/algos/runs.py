@@ -171,13 +171,17 @@ def read_run_info(run_dir: str | Path) -> RunInfo:
             f"{path} has schema version {data.get('schema_version')!r}, expected {RUN_SCHEMA_VERSION}; "
             "retrain the run with this fusiondrive version"
         )
+    spec = DataSpec.from_dict(data["data_spec"])
+    if spec.speed_limit_kph is None:  # a run written before the spec recorded it: its env config has it
+        limit = data["dataset"]["env_config"].get("cost", {}).get("speed_limit_kph")
+        spec.speed_limit_kph = None if limit is None else float(limit)
     return RunInfo(
         run_dir=run_dir,
         algo=data["algo"],
         config=data["config"],
         seed=int(data["seed"]),
         preset=data["preset"],
-        data_spec=DataSpec.from_dict(data["data_spec"]),
+        data_spec=spec,
         dataset_fingerprint=data["dataset"]["fingerprint"],
         dataset_path=data["dataset"]["path"],
         env_config=data["dataset"]["env_config"],
@@ -224,12 +228,14 @@ def load_policy(
     device: str | torch.device = "cpu",
     checkpoint: str = "final",
     members: list[int] | None = None,
+    acting: dict[str, Any] | None = None,
 ) -> tuple[Policy, RunInfo]:
     """``(policy, run info)`` of a trained run; the evaluator calls this in each worker.
 
     The run's calibration (if any) sets the default C0 and, for an ensemble, the members that act;
-    ``members`` overrides the latter."""
-    algo, info = _load(run_dir, device, checkpoint)
+    ``members`` overrides the latter. ``acting`` overrides config fields that only change how the
+    model acts (the algorithm's ``acting_fields``, e.g. ``{"speed_guard_margin_kph": 2}``)."""
+    algo, info = _load(run_dir, device, checkpoint, acting)
     policy = algo.policy()
     calibration = read_calibration(run_dir)
     if calibration is not None:
@@ -255,10 +261,21 @@ def read_calibration(run_dir: str | Path) -> dict[str, Any] | None:
     return data
 
 
-def _load(run_dir: str | Path, device: str | torch.device, checkpoint: str) -> tuple[Algorithm, RunInfo]:
+def _load(
+    run_dir: str | Path, device: str | torch.device, checkpoint: str, acting: dict[str, Any] | None = None
+) -> tuple[Algorithm, RunInfo]:
     if checkpoint not in ("final", "last"):
         raise UserError(f"checkpoint must be 'final' or 'last', got {checkpoint!r}")
     info = read_run_info(run_dir)
+    if acting:
+        allowed = get_algorithm(info.algo).cls.acting_fields
+        wrong = sorted(set(acting) - set(allowed))
+        if wrong:
+            raise UserError(
+                f"--act {', '.join(wrong)}: not an acting setting of {info.algo} (training fixed it); "
+                f"acting settings: {', '.join(allowed) or 'none'}"
+            )
+        info.config = {**info.config, **acting}
     name = FINAL_CHECKPOINT if checkpoint == "final" else LAST_CHECKPOINT
     path = Path(run_dir) / CHECKPOINT_DIR / name
     if checkpoint == "final" and not path.is_file() and (path.parent / LAST_CHECKPOINT).is_file():

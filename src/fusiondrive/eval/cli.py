@@ -66,8 +66,17 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option(help="Ensemble members that act, e.g. 0,2 (default: the calibration's, else all)."),
         ] = None,
+        act: Annotated[
+            list[str] | None,
+            typer.Option(
+                "--act",
+                help="Acting setting KEY=VALUE of a trained run (repeatable), e.g. "
+                "--act speed_guard_margin_kph=2; training settings are refused.",
+            ),
+        ] = None,
     ) -> None:
         """Evaluate a trained run or the IDM expert online, on new scenario seeds."""
+        from fusiondrive.algos.presets import parse_overrides
         from fusiondrive.eval.evaluate import evaluate, parse_members
         from fusiondrive.eval.sweep import parse_values, run_sweep, sweep_dir
 
@@ -82,6 +91,7 @@ def register(app: typer.Typer) -> None:
             allow_seed_overlap=allow_seed_overlap,
             density_factor=density_factor,
             members=parse_members(members),
+            acting=parse_overrides(act or [], flag="--act"),
         )
         if len(budgets) > 1 or len(returns) > 1:
             sweep_out = out if out is not None else sweep_dir(target, setting, start_seed, episodes)

@@ -21,7 +21,7 @@ import math
 import os
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +70,7 @@ class TargetInfo:
     members: list[int] | None = None  # the ensemble members that act (None: a single model)
     ensemble_size: int = 1  # how many members the run has
     ensemble_action: str | None = None  # how the members' actions combine (None: a single model)
+    acting: dict[str, Any] = field(default_factory=dict)  # evaluate --act overrides
 
 
 # --------------------------------------------------------------------------------------------
@@ -84,10 +85,12 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _load_run_policy(run_dir: str, members: list[int] | None = None) -> Policy:
+def _load_run_policy(
+    run_dir: str, members: list[int] | None = None, acting: dict[str, Any] | None = None
+) -> Policy:
     from fusiondrive.algos import load_policy
 
-    policy, _ = load_policy(run_dir, device="cpu", members=members)
+    policy, _ = load_policy(run_dir, device="cpu", members=members, acting=acting)
     return policy
 
 
@@ -102,12 +105,20 @@ def _dataset_contexts(data_dir: str) -> tuple[dict[str, Any], set[int], str]:
     return dataset.env_config.to_dict(), {int(s) for s in dataset.scenario_seeds}, str(dataset.fingerprint)
 
 
-def resolve_target(target: str, data: str | None = None, members: list[int] | None = None) -> TargetInfo:
+def resolve_target(
+    target: str,
+    data: str | None = None,
+    members: list[int] | None = None,
+    acting: dict[str, Any] | None = None,
+) -> TargetInfo:
     """A run directory or ``expert:<level>`` -> ``TargetInfo``; UserError on anything unusable.
-    ``members`` picks the acting members of an ensemble run (default: its calibration's, or all)."""
+    ``members`` picks the acting members of an ensemble run (default: its calibration's, or all);
+    ``acting`` overrides the run's acting settings (``load_policy``)."""
     level = parse_expert_target(target)
     if level is not None and members is not None:
         raise UserError(f"--members selects members of an ensemble run; {target} is an expert")
+    if level is not None and acting:
+        raise UserError(f"--act sets how a trained run acts; {target} is an expert")
     if level is not None:
         if data is None:
             raise UserError(
@@ -134,7 +145,7 @@ def resolve_target(target: str, data: str | None = None, members: list[int] | No
     try:
         from fusiondrive.algos import load_policy
 
-        policy, run_info = load_policy(str(run_dir), device="cpu", members=members)
+        policy, run_info = load_policy(str(run_dir), device="cpu", members=members, acting=acting)
     except UserError:
         raise
     except (OSError, RuntimeError, KeyError, EOFError, ValueError) as err:
@@ -150,7 +161,7 @@ def resolve_target(target: str, data: str | None = None, members: list[int] | No
         training_seed=int(run_info.seed),
         env_config=dict(run_info.env_config),
         dataset_seeds=dataset_seeds,
-        policy_factory=functools.partial(_load_run_policy, str(run_dir), members),
+        policy_factory=functools.partial(_load_run_policy, str(run_dir), members, acting or None),
         checkpoint_fingerprint=f"sha256:{_sha256(run_dir / EVALUATED_CHECKPOINT)}",
         dataset_fingerprint=run_info.dataset_fingerprint,
         dataset_dir=run_info.dataset_path,
@@ -158,6 +169,7 @@ def resolve_target(target: str, data: str | None = None, members: list[int] | No
         members=None if policy.member_indices is None else list(policy.member_indices),
         ensemble_size=policy.ensemble_size,
         ensemble_action=policy.ensemble_action,
+        acting=dict(acting or {}),
     )
 
 
@@ -334,6 +346,7 @@ def _command(
     record_frames: bool,
     density_factor: float | None = None,
     members: list[int] | None = None,
+    acting: dict[str, Any] | None = None,
 ) -> str:
     parts = [
         "fusiondrive",
@@ -362,6 +375,8 @@ def _command(
     for flag, value in optional.items():
         if value is not None:
             parts += [flag, str(value)]
+    for key, value in (acting or {}).items():
+        parts += ["--act", f"{key}={'null' if value is None else value}"]
     if allow_seed_overlap:
         parts.append("--allow-seed-overlap")
     if record_frames:
@@ -445,6 +460,7 @@ def _evaluate(
     record_frames: bool = False,
     density_factor: float | None = None,
     members: list[int] | None = None,
+    acting: dict[str, Any] | None = None,
     in_process: bool = False,
     env_factory: Callable[[dict[str, Any]], Any] = make_safe_drive_env,
     target_info: TargetInfo | None = None,
@@ -475,7 +491,7 @@ def _evaluate(
         raise UserError("in-process evaluation runs one simulator here: use workers=1 and the local backend")
     check_episode_counts(episodes, start_seed)
     road_list = parse_roads(roads)
-    info = target_info or resolve_target(target, data, members)
+    info = target_info or resolve_target(target, data, members, acting)
     env_config = setting_env_config(info.env_config, setting, road_list, density_factor)
     plan = plan_episodes(start_seed, episodes, env_config["roads"])
     seeds = [seed for seed, _ in plan]
@@ -549,6 +565,8 @@ def _evaluate(
         "members": info.members,
         # How an ensemble combined its members' actions (FusionConfig.ensemble_action; None: one model).
         "ensemble_action": info.ensemble_action,
+        # Acting settings this evaluation overrode (evaluate --act; empty: the run's own).
+        "acting": info.acting,
         "horizon": horizon,
         "env_config": env_config,
         "backend": backend,
@@ -572,6 +590,7 @@ def _evaluate(
             record_frames,
             density_factor,
             members,
+            info.acting,
         ),
         "frames_file": frames_path.name if frames_path else None,
         "policy_modalities": list(policy_modalities),

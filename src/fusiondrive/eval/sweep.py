@@ -109,11 +109,13 @@ def _check_same_evaluation(
         "episodes": episodes,
         "checkpoint_fingerprint": info.checkpoint_fingerprint,
         "members": info.members,
+        "acting": info.acting,
     }
     if len(info.members or ()) > 1:  # one acting member combines nothing
         expected["ensemble_action"] = info.ensemble_action
     for key, value in expected.items():
-        if config.get(key) != value:
+        found = (config.get(key) or {}) if key == "acting" else config.get(key)  # older files lack it
+        if found != value:
             raise UserError(
                 f"{path} holds another evaluation ({key} {config.get(key)!r}, this sweep's {value!r}); "
                 "choose a new --out for this sweep"
@@ -145,7 +147,12 @@ def run_sweep(
         if path.is_file():
             result = load_evaluation(path)  # a finished point of an interrupted sweep is kept
             if info is None:
-                info = resolve_target(target, evaluate_kwargs.get("data"), evaluate_kwargs.get("members"))
+                info = resolve_target(
+                    target,
+                    evaluate_kwargs.get("data"),
+                    evaluate_kwargs.get("members"),
+                    evaluate_kwargs.get("acting"),
+                )
             _check_same_evaluation(path, result["config"], setting, start_seed, episodes, info)
         else:
             out_dir.mkdir(parents=True, exist_ok=True)

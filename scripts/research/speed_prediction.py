@@ -1,0 +1,105 @@
+"""How well does a FUSION run's world model (CEWM's "state" dynamics head) predict the next speed?
+
+    python scripts/research/speed_prediction.py RUN [RUN ...]
+
+For every step of the run's own held-out episodes (``run.json`` ``validation_episodes``, never
+test scenarios), the window ending there goes through the model as in training and the dynamics
+head's mean next speed at the last step is compared with the real next speed, beside the
+predictor "the speed stays" (the current speed). "throttle response" is the predicted next speed
+at full throttle minus at full brake, the rest of the window unchanged: a head that ignores the
+action cannot tell a speed guard which throttle keeps the limit (``speed_guard_margin_kph``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fusiondrive.algos.fusion import THROTTLE
+from fusiondrive.algos.runs import load_algorithm
+from fusiondrive.algos.trainer import build_sampler, open_dataset
+from fusiondrive.spec import STATE_SPEED_INDEX, speed_kph_from_state
+
+BATCH = 256
+
+
+def next_speed(model, batch) -> np.ndarray:
+    """The dynamics head's next speed (km/h) at each window's last step."""
+    out = model(batch)
+    predicted = model.dynamics_heads["state"].mean(out.action_out[:, -1])[:, STATE_SPEED_INDEX]
+    if model.config.dynamics_target == "delta":
+        predicted = (
+            predicted
+            + model.normalizer.forward_some({"state": batch.obs["state"][:, -1]})["state"][
+                :, STATE_SPEED_INDEX
+            ]
+        )
+    index = STATE_SPEED_INDEX
+    raw = predicted * model.normalizer.std_state[index] + model.normalizer.mean_state[index]
+    return speed_kph_from_state(raw).numpy()
+
+
+def with_last_throttle(batch, value: float):
+    actions = batch.actions.clone()
+    actions[:, -1, THROTTLE] = value
+    return dataclasses.replace(batch, actions=actions)
+
+
+def probe(run: Path) -> None:
+    algo = load_algorithm(run, "cpu")
+    record = json.loads((run / "run.json").read_text())
+    dataset = open_dataset(record["dataset"]["path"])
+    held_out = np.asarray(record["validation_episodes"], dtype=np.int64)
+    if not len(held_out):
+        raise SystemExit(f"{run} has no held-out episodes; train it with --val-fraction")
+    sampler = build_sampler(dataset, type(algo), algo.config, held_out)
+    model = algo.model.eval()
+    columns: dict[str, list[np.ndarray]] = {k: [] for k in ("true", "stays", "head", "full", "brake")}
+    with torch.no_grad():
+        for start in range(0, len(sampler), BATCH):
+            items = [sampler[i] for i in range(start, min(start + BATCH, len(sampler)))]
+            batch = sampler.batch_type.collate(items)
+            columns["true"].append(
+                speed_kph_from_state(batch.next_obs["state"][:, -1, STATE_SPEED_INDEX]).numpy()
+            )
+            columns["stays"].append(
+                speed_kph_from_state(batch.obs["state"][:, -1, STATE_SPEED_INDEX]).numpy()
+            )
+            columns["head"].append(next_speed(model, batch))
+            columns["full"].append(next_speed(model, with_last_throttle(batch, 1.0)))
+            columns["brake"].append(next_speed(model, with_last_throttle(batch, -1.0)))
+    v = {k: np.concatenate(c) for k, c in columns.items()}
+    print(f"{run}  (dynamics_target: {algo.config.dynamics_target}, {len(v['true'])} held-out steps)")
+    print(
+        f"  {'steps':<22}{'n':>7}{'head |err|':>12}{'stays |err|':>13}{'head bias':>11}{'throttle resp.':>16}"
+    )
+    groups = {
+        "all": np.ones_like(v["true"], dtype=bool),
+        "next speed 35-40 km/h": (v["true"] > 35) & (v["true"] <= 40),
+        "next speed > 40 km/h": v["true"] > 40,
+    }
+    for name, rows in groups.items():
+        if not rows.any():
+            continue
+        head, stays = v["head"][rows] - v["true"][rows], v["stays"][rows] - v["true"][rows]
+        response = (v["full"][rows] - v["brake"][rows]).mean()
+        print(
+            f"  {name:<22}{rows.sum():>7}{np.abs(head).mean():>12.2f}{np.abs(stays).mean():>13.2f}"
+            f"{head.mean():>+11.2f}{response:>+16.2f}"
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path)
+    for run in parser.parse_args().runs:
+        probe(run)
+
+
+if __name__ == "__main__":
+    main()
