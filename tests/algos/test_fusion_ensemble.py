@@ -12,6 +12,7 @@ from fusiondrive.algos import load_policy
 from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig, FusionEnsemblePolicy, FusionPolicy
 from fusiondrive.algos.presets import build_config
 from fusiondrive.algos.registry import get_algorithm
+from fusiondrive.algos.runs import read_run_info
 from fusiondrive.algos.trainer import train
 from fusiondrive.errors import UserError
 from fusiondrive.eval.evaluate import recorded_calibration, resolve_target
@@ -213,3 +214,26 @@ def test_load_policy_acts_with_the_calibrated_members_unless_told_otherwise(ense
         resolve_target(str(single), members=[0])
     with pytest.raises(UserError, match="member indices"):
         resolve_target(str(run), members=[5])
+
+
+def test_acting_settings_override_a_trained_run_and_training_settings_are_refused(ensemble_run, tmp_path):
+    _, single = ensemble_run
+    policy, info = load_policy(single)
+    assert info.data_spec.speed_limit_kph == 40.0 and policy.speed_guard_limit is None
+    policy, _ = load_policy(single, acting={"speed_guard_margin_kph": 2.0, "budget_frontier": True})
+    assert policy.speed_guard_limit == 38.0 and policy.config.budget_frontier
+    target = resolve_target(str(single), acting={"speed_guard_margin_kph": 2.0})
+    assert target.acting == {"speed_guard_margin_kph": 2.0}
+    assert resolve_target(str(single)).acting == {}
+    with pytest.raises(UserError, match="embed_dim: not an acting setting of fusion"):
+        load_policy(single, acting={"embed_dim": 8})
+    with pytest.raises(UserError, match="is an expert"):
+        resolve_target("expert:cautious", acting={"speed_guard_margin_kph": 2.0})
+    # A run written before the spec recorded the speed limit takes it from its env config.
+    old = tmp_path / "old"
+    old.mkdir()
+    record = json.loads((single / "run.json").read_text())
+    del record["data_spec"]["speed_limit_kph"]
+    record["dataset"]["env_config"]["cost"] = {"speed_limit_kph": 35.0}
+    (old / "run.json").write_text(json.dumps(record))
+    assert read_run_info(old).data_spec.speed_limit_kph == 35.0

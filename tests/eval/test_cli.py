@@ -18,6 +18,8 @@ from fusiondrive.cli import main
         (["evaluate", "expert:normal", "--episodes", "0", "--data", "{tmp}"], "--episodes"),
         (["evaluate", "expert:normal", "--cost-budget", "0,,1", "--data", "{tmp}"], "--cost-budget"),
         (["evaluate", "expert:normal", "--target-return", "1,x", "--data", "{tmp}"], "--target-return"),
+        (["evaluate", "expert:normal", "--act", "speed_guard_margin_kph=2", "--data", "{tmp}"], "is an expert"),
+        (["evaluate", "expert:normal", "--act", "speed_guard_margin_kph", "--data", "{tmp}"], "--act expects"),
         (["report", "{missing}", "--out", "{tmp}/report"], "does not exist"),
         (["demo", "--workers", "0", "--out", "{tmp}/demo"], "--workers"),
     ],

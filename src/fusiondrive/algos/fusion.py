@@ -893,6 +893,15 @@ class FusionPolicy(BudgetConditionedPolicy):
         """``action [B, 2]`` after the speed guard (``FusionConfig.speed_guard_margin_kph``): the
         mode and the lower throttles of ``GUARD_THROTTLES`` are scored by ``predict_next_speed``."""
         size = action.shape[0]
+        # Most steps are well under the limit: the mode alone is read first (one row per env), the
+        # ladder only when some env's mode would break it.
+        if bool(
+            (
+                self.predict_next_speed(action.unsqueeze(1), cache, timestep, state) <= self.speed_guard_limit
+            ).all()
+        ):
+            self.guard_trace.append(np.zeros(size, dtype=bool))
+            return action
         own = action[:, THROTTLE : THROTTLE + 1]
         ladder = torch.tensor(GUARD_THROTTLES, dtype=action.dtype, device=action.device)
         throttles = torch.cat([own, torch.minimum(own, ladder)], dim=1)  # [B, K], highest first
