@@ -114,15 +114,37 @@ def test_weighted_batches_follow_the_weights_and_are_a_function_of_seed_and_step
         StepBatchSampler(3, 4, 0, 0, 1, weights=np.array([1.0, -1.0, 1.0]))
 
 
-def test_fusion_paper_is_the_papers_text_and_fusion_is_not():
+PRESET_DEPARTURES = {  # the switches only some presets turn on
+    "cpu-ensemble": {"ensemble_size"},
+    "cpu-safe": {"imitate_below_cost", "dynamics_target", "budget_frontier", "speed_guard_margin_kph"},
+}
+
+
+@pytest.mark.parametrize("preset", sorted(PRESET_DEPARTURES))
+def test_fusion_paper_is_the_papers_text_and_fusion_is_not(preset):
     paper = build_config(get_algorithm("fusion-paper"), "quick")
-    # The ensemble is a preset's departure (cpu-ensemble); the others are every preset's.
-    recipe = build_config(get_algorithm("fusion"), "cpu-ensemble")
-    assert build_config(get_algorithm("fusion-paper"), "cpu-ensemble").ensemble_size == 1
+    assert build_config(get_algorithm("fusion-paper"), preset) == dataclasses.replace(
+        build_config(get_algorithm("fusion"), preset), **PAPER_SWITCHES
+    )
+    recipe = build_config(get_algorithm("fusion"), preset)
+    others = set().union(*PRESET_DEPARTURES.values()) - PRESET_DEPARTURES[preset]
     for key, value in PAPER_SWITCHES.items():
         assert getattr(paper, key) == value
-        assert getattr(recipe, key) != value
+        if key in others:
+            assert getattr(recipe, key) == value  # another preset's departure, not this one's
+        else:
+            assert getattr(recipe, key) != value
     assert not hasattr(FusionAlgorithm(paper, tiny_spec()).model, "direct")
+
+
+def test_safe_preset_is_the_cpu_model_with_its_three_changes_and_no_cewm_drops_the_guard():
+    entry = get_algorithm("fusion")
+    cpu, safe = build_config(entry, "cpu"), build_config(entry, "cpu-safe")
+    changed = {"imitate_below_cost", "dynamics_target", "budget_frontier", "speed_guard_margin_kph"}
+    assert dataclasses.replace(safe, **{k: getattr(cpu, k) for k in changed}) == cpu
+    no_cewm = build_config(get_algorithm("fusion-no-cewm"), "cpu-safe")
+    assert not no_cewm.use_cewm and no_cewm.speed_guard_margin_kph is None
+    assert no_cewm.imitate_below_cost == 0.05
 
 
 def test_cpu_preset_is_the_quick_model_trained_longer():

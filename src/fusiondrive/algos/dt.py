@@ -28,7 +28,16 @@ class DTConfig(FusionConfig):
     target_return_quantile: float | None = None
 
 
-@register("dt")
+# A preset may turn on FUSION's departures (cpu-safe does); the plain DT keeps none of them.
+@register(
+    "dt",
+    overrides={
+        "imitate_below_cost": None,
+        "dynamics_target": "next",
+        "budget_frontier": False,
+        "speed_guard_margin_kph": None,
+    },
+)
 class DecisionTransformer(FusionAlgorithm):
     description = "Decision transformer (return-conditioned, MSE actions) of FUSION's size"
     config_cls = DTConfig

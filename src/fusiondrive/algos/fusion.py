@@ -93,6 +93,10 @@ PAPER_SWITCHES: dict[str, Any] = {
     "target_return_quantile": None,
     "ensemble_size": 1,
     "token_update": "auto",
+    "imitate_below_cost": None,
+    "dynamics_target": "next",
+    "budget_frontier": False,
+    "speed_guard_margin_kph": None,
 }
 
 
@@ -461,7 +465,8 @@ def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tenso
 @register(
     "fusion-no-cewm",
     description="FUSION ablation: behaviour-cloning term only (no world model: critics, dynamics)",
-    overrides={"use_cewm": False},
+    # The speed guard reads CEWM's dynamics head: without the world model there is none to read.
+    overrides={"use_cewm": False, "speed_guard_margin_kph": None},
 )
 @register("fusion-short", description="FUSION ablation: short context H=5", overrides={"context_length": 5})
 @register(

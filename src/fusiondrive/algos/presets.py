@@ -129,9 +129,10 @@ def build_config(
     entry: AlgoEntry, preset: str = "quick", overrides: dict[str, Any] | None = None, steps: int | None = None
 ) -> AlgoConfig:
     """Defaults -> preset -> the entry's switch -> caller overrides -> ``steps``."""
-    config = config_from_dict(entry.cls.config_cls, preset_values(entry, preset))
-    config = config_from_dict(entry.cls.config_cls, entry.overrides, base=config)
-    config = config_from_dict(entry.cls.config_cls, dict(overrides or {}), base=config)
+    # One construction of the merged values: a preset may set what the entry's switch then undoes
+    # (cpu-safe's speed guard under fusion-no-cewm), which no config in between could hold.
+    values = {**preset_values(entry, preset), **entry.overrides, **dict(overrides or {})}
+    config = config_from_dict(entry.cls.config_cls, values)
     if steps is not None:
         if steps <= 0:
             raise UserError(f"--steps must be positive, got {steps}")

@@ -18,7 +18,7 @@ quick:
   latent_dim: 32
   encoder_hidden: 64
   lidar_encoder: mlp  # ~0.3 ms cheaper per action than the 1-D conv at batch 1 on CPU
-cpu:
+cpu: &cpu
   # The CPU preset of docs/results_fusion_cpu.md: the quick model trained 2x longer with a
   # cosine lr decay, well under the hour of one core it may take (the measured times are in
   # docs/research/against-the-teachers.md).
@@ -37,6 +37,18 @@ cpu:
   latent_dim: 32
   encoder_hidden: 64
   lidar_encoder: mlp
+cpu-safe:
+  # The `cpu` model and schedule (about 8 minutes of one idle core) with the three changes of
+  # docs/research/speeding-cause.md: the policy imitates only the episodes that paid no cost (the
+  # world model and CBL still learn from all), CEWM's dynamics heads predict the change of the
+  # state, and online a one-step lookahead through that world model keeps the predicted next
+  # speed 1 km/h under the limit; a budget above the data's reward/cost frontier asks for the
+  # frontier's (no behaviour in the IDM data earns more return for more cost).
+  <<: *cpu
+  imitate_below_cost: 0.05
+  dynamics_target: delta
+  speed_guard_margin_kph: 1.0
+  budget_frontier: true
 cpu-ensemble:
   # Three `cpu` models in one run (docs/fusion.md, "Ensemble"): the members train round-robin,
   # so steps and warmup count all three together (4,000 and 300 per member, as in `cpu`),
