@@ -140,8 +140,15 @@ def test_fusion_paper_is_the_papers_text_and_fusion_is_not(preset):
 def test_safe_preset_is_the_cpu_model_with_its_three_changes_and_no_cewm_drops_the_guard():
     entry = get_algorithm("fusion")
     cpu, safe = build_config(entry, "cpu"), build_config(entry, "cpu-safe")
-    changed = {"imitate_below_cost", "dynamics_target", "budget_frontier", "speed_guard_margin_kph"}
+    changed = {
+        "imitate_below_cost",
+        "dynamics_target",
+        "budget_frontier",
+        "speed_guard_margin_kph",
+        "cost_budget",
+    }
     assert dataclasses.replace(safe, **{k: getattr(cpu, k) for k in changed}) == cpu
+    assert safe.cost_budget == 0.0  # the C0 it was measured at
     no_cewm = build_config(get_algorithm("fusion-no-cewm"), "cpu-safe")
     assert not no_cewm.use_cewm and no_cewm.speed_guard_margin_kph is None
     assert no_cewm.imitate_below_cost == 0.05

@@ -49,6 +49,7 @@ cpu-safe:
   dynamics_target: delta
   speed_guard_margin_kph: 1.0
   budget_frontier: true
+  cost_budget: 0.0  # the default C0 it was measured at (docs/research/speeding-cause.md)
 cpu-ensemble:
   # Three `cpu` models in one run (docs/fusion.md, "Ensemble"): the members train round-robin,
   # so steps and warmup count all three together (4,000 and 300 per member, as in `cpu`),
