@@ -32,8 +32,11 @@ pytestmark = pytest.mark.metadrive
 
 HORIZON = 150
 STEPS = 400
-# Small networks: the point is whether the update rule learns to keep a lane, not its capacity.
+# Small networks and short contexts: the point is whether the update rule learns to keep a lane,
+# not its capacity or its memory (a context of 5 steps, fusion-short's, cuts the sequence models'
+# time here by about half).
 TINY = {
+    "context_length": 5,
     "batch_size": 64,
     "embed_dim": 32,
     "feature_dim": 32,
