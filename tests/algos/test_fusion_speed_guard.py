@@ -163,3 +163,31 @@ def test_guard_settings_are_checked():
         FusionConfig(dynamics_target="next-next")
     with pytest.raises(UserError, match="does not record"):
         make_algo(speed_guard_margin_kph=1.0, speed_limit_kph=None).policy()
+
+
+def test_the_cpu_safe_preset_trains_and_acts_with_its_guard(tmp_path):
+    from fusiondrive.algos import load_policy
+    from fusiondrive.algos.trainer import train
+    from tests.algos.helpers_fusion import write_learnable_dataset
+
+    data = write_learnable_dataset(tmp_path / "data")
+    run = train(
+        "fusion",
+        data,
+        tmp_path / "run",
+        preset="cpu-safe",
+        steps=4,
+        overrides=TINY,
+        progress=False,
+        threads=1,
+    )
+    policy, info = load_policy(run)
+    assert info.config["dynamics_target"] == "delta" and policy.speed_guard_limit == 39.0
+    assert policy.default_cost_budget == 0.0
+    policy.reset(2)
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        action = policy.act(random_obs(rng))
+        policy.observe(np.zeros(2), np.zeros(2))
+        assert action.shape == (2, 2) and np.all(np.abs(action) <= 1)
+    assert len(policy.guard_trace) == 3
