@@ -22,8 +22,15 @@ STAGES = ("collect", "train", "calibrate", "evaluate")
 # Measured there: collecting 720 state+lidar episodes ran 325 steps/s on 2 workers; 60-episode
 # evaluations ran 110-260 env steps/s per job, and an episode lasted 150-230 of 1,000 steps.
 EST_COLLECT_STEPS_PER_S = {"bev": 60.0, "no_bev": 160.0}
-EST_TRAIN_UPDATES_PER_S = {("transition", "quick"): 35.0, ("sequence", "quick"): 12.0}
-EST_PAPER_SLOWDOWN = 4.0  # paper presets: bigger nets and batches
+# Updates per second of one job on one core. ("sequence", "paper"): FUSION's paper preset measured
+# at 1.08 s per update (fp32, one thread; docs/research/performance.md); the transition methods'
+# paper presets are not measured: their quick rate over EST_PAPER_SLOWDOWN.
+EST_TRAIN_UPDATES_PER_S = {
+    ("transition", "quick"): 35.0,
+    ("sequence", "quick"): 12.0,
+    ("sequence", "paper"): 1 / 1.08,
+}
+EST_PAPER_SLOWDOWN = 4.0  # unmeasured paper presets: bigger nets and batches
 EST_EVAL_STEPS_PER_S = 150.0
 EST_JOB_STARTUP_S = 8.0
 EST_EPISODE_FRACTION = 0.2  # an episode lasts about this fraction of the horizon
@@ -171,9 +178,10 @@ def _train_job(spec: StudySpec, out: Path, method: str, seed: int, dataset: Job)
     if variant == "main" and method in spec.curve_methods and seed in spec.curve_seeds:
         n = spec.curve_checkpoints
         points = sorted({max(1, round(budget.steps * i / n)) for i in range(1, n + 1)})
-    rate = EST_TRAIN_UPDATES_PER_S[(budget.sampler_kind, "quick")]
-    if budget.preset == "paper":
-        rate /= EST_PAPER_SLOWDOWN
+    preset = "paper" if budget.preset == "paper" else "quick"
+    rate = EST_TRAIN_UPDATES_PER_S.get((budget.sampler_kind, preset))
+    if rate is None:
+        rate = EST_TRAIN_UPDATES_PER_S[(budget.sampler_kind, "quick")] / EST_PAPER_SLOWDOWN
     return Job(
         f"train.{name}",
         "train",
