@@ -14,34 +14,20 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
+from _held_out import held_out
 
 from fusiondrive.algos.fusion import THROTTLE
-from fusiondrive.algos.runs import load_algorithm
-from fusiondrive.algos.trainer import build_sampler, open_dataset
 from fusiondrive.spec import STATE_SPEED_INDEX, speed_kph_from_state
-
-BATCH = 256
 
 
 def next_speed(model, batch) -> np.ndarray:
     """The dynamics head's next speed (km/h) at each window's last step."""
-    out = model(batch)
-    predicted = model.dynamics_heads["state"].mean(out.action_out[:, -1])[:, STATE_SPEED_INDEX]
-    if model.config.dynamics_target == "delta":
-        predicted = (
-            predicted
-            + model.normalizer.forward_some({"state": batch.obs["state"][:, -1]})["state"][
-                :, STATE_SPEED_INDEX
-            ]
-        )
-    index = STATE_SPEED_INDEX
-    raw = predicted * model.normalizer.std_state[index] + model.normalizer.mean_state[index]
-    return speed_kph_from_state(raw).numpy()
+    state = model.normalizer.forward_some({"state": batch.obs["state"][:, -1]})["state"]
+    return model.next_speed_kph(model(batch).action_out[:, -1], state).numpy()
 
 
 def with_last_throttle(batch, value: float):
@@ -51,19 +37,12 @@ def with_last_throttle(batch, value: float):
 
 
 def probe(run: Path) -> None:
-    algo = load_algorithm(run, "cpu")
-    record = json.loads((run / "run.json").read_text())
-    dataset = open_dataset(record["dataset"]["path"])
-    held_out = np.asarray(record["validation_episodes"], dtype=np.int64)
-    if not len(held_out):
-        raise SystemExit(f"{run} has no held-out episodes; train it with --val-fraction")
-    sampler = build_sampler(dataset, type(algo), algo.config, held_out)
+    windows = held_out(run)
+    algo = windows.algo
     model = algo.model.eval()
     columns: dict[str, list[np.ndarray]] = {k: [] for k in ("true", "stays", "head", "full", "brake")}
     with torch.no_grad():
-        for start in range(0, len(sampler), BATCH):
-            items = [sampler[i] for i in range(start, min(start + BATCH, len(sampler)))]
-            batch = sampler.batch_type.collate(items)
+        for batch in windows.batches():
             columns["true"].append(
                 speed_kph_from_state(batch.next_obs["state"][:, -1, STATE_SPEED_INDEX]).numpy()
             )

@@ -17,16 +17,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
-
-from fusiondrive.algos.runs import load_algorithm
-from fusiondrive.algos.trainer import build_sampler, open_dataset
-
-BATCH = 256
+from _held_out import held_out
 
 
 def throttles(model, batch) -> np.ndarray:
@@ -34,19 +29,12 @@ def throttles(model, batch) -> np.ndarray:
 
 
 def probe(run: Path) -> None:
-    algo = load_algorithm(run, "cpu")
-    record = json.loads((run / "run.json").read_text())
-    dataset = open_dataset(record["dataset"]["path"])
-    held_out = np.asarray(record["validation_episodes"], dtype=np.int64)
-    if not len(held_out):
-        raise SystemExit(f"{run} has no held-out episodes; train it with --val-fraction")
-    sampler = build_sampler(dataset, type(algo), algo.config, held_out)
+    windows = held_out(run)
+    algo, dataset, sampler = windows.algo, windows.dataset, windows.sampler
     model = algo.model.eval()
     columns: dict[str, list[np.ndarray]] = {k: [] for k in ("data", "as is", "C=0", "1 step", "1 step, C=0")}
     with torch.no_grad():
-        for start in range(0, len(sampler), BATCH):
-            items = [sampler[i] for i in range(start, min(start + BATCH, len(sampler)))]
-            batch = sampler.batch_type.collate(items)
+        for batch in windows.batches():
             zero = dataclasses.replace(batch, ctg=torch.zeros_like(batch.ctg))
             alone = batch.mask.clone()
             alone[:, :-1] = False
@@ -60,7 +48,7 @@ def probe(run: Path) -> None:
     config = algo.config
     print(
         f"\n{run}: action_likelihood={config.action_likelihood}, "
-        f"imitate_below_cost={config.imitate_below_cost}; {len(held_out)} held-out episodes, "
+        f"imitate_below_cost={config.imitate_below_cost}; {len(windows.episodes)} held-out episodes, "
         f"{len(levels)} steps; mean throttle (share above 0.9)"
     )
     print("| level | steps | " + " | ".join(values) + " |")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig
+from fusiondrive.algos.fusion import PAPER_SWITCHES, PRESET_SWITCHES, FusionAlgorithm, FusionConfig
 from fusiondrive.algos.registry import register
 
 
@@ -29,15 +29,7 @@ class DTConfig(FusionConfig):
 
 
 # A preset may turn on FUSION's departures (cpu-safe does); the plain DT keeps none of them.
-@register(
-    "dt",
-    overrides={
-        "imitate_below_cost": None,
-        "dynamics_target": "next",
-        "budget_frontier": False,
-        "speed_guard_margin_kph": None,
-    },
-)
+@register("dt", overrides={k: PAPER_SWITCHES[k] for k in PRESET_SWITCHES})
 class DecisionTransformer(FusionAlgorithm):
     description = "Decision transformer (return-conditioned, MSE actions) of FUSION's size"
     config_cls = DTConfig

@@ -98,6 +98,8 @@ PAPER_SWITCHES: dict[str, Any] = {
     "budget_frontier": False,
     "speed_guard_margin_kph": None,
 }
+# The departures only a preset turns on (cpu-safe); the plain DT undoes them as fusion-paper does.
+PRESET_SWITCHES = ("imitate_below_cost", "dynamics_target", "budget_frontier", "speed_guard_margin_kph")
 
 
 @dataclass
@@ -381,6 +383,17 @@ class FusionModel(nn.Module):
             if m in IMAGE_MODALITIES:
                 targets[m] = self._next_image_features(m, batch, out.features[m].detach(), mask)
         return targets, bases
+
+    def next_speed_kph(self, action_out: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The ego speed (km/h) the "state" dynamics head predicts for the next step, from
+        action-token outputs ``[..., W]`` and the normalized current states ``[..., dim]`` (what a
+        ``delta`` head's change adds to): the one reading of CEWM's speed, online and in probes."""
+        index = STATE_SPEED_INDEX
+        predicted = self.dynamics_heads["state"].mean(action_out)[..., index]
+        if self.config.dynamics_target == "delta":
+            predicted = predicted + state[..., index]
+        raw = predicted * self.normalizer.std_state[index] + self.normalizer.mean_state[index]
+        return speed_kph_from_state(raw)
 
     @torch.no_grad()
     def _next_image_features(
@@ -934,12 +947,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         )
         past = [(keys.repeat_interleave(count, 0), vals.repeat_interleave(count, 0)) for keys, vals in cache]
         hidden, _ = model.transformer.infer(tokens, past=past, keep_last=1)
-        index = STATE_SPEED_INDEX
-        predicted = model.dynamics_heads["state"].mean(hidden[:, -1])[:, index].view(size, count)
-        if self.config.dynamics_target == "delta":
-            predicted = predicted + state[:, index : index + 1]
-        raw = predicted * model.normalizer.std_state[index] + model.normalizer.mean_state[index]
-        return speed_kph_from_state(raw)
+        return model.next_speed_kph(hidden[:, -1], state.repeat_interleave(count, dim=0)).view(size, count)
 
 
 class FusionEnsemblePolicy(BudgetConditionedPolicy):
