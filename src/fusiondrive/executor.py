@@ -188,7 +188,13 @@ def _local_worker(
     while True:
         message = conn.recv()
         if message is None:
-            return
+            # Asked to stop with no task running: every result went out through the pipe and each
+            # task's files were written atomically, so the interpreter's teardown (torch's and
+            # MetaDrive's finalizers: 0.6-1 s a worker here, paid by every stage of a study and
+            # every evaluation) has nothing left to save.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(0)
         index, task = message
         try:
             result = task_fn(state, task)

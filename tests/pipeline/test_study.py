@@ -22,6 +22,7 @@ import yaml
 
 from fusiondrive.eval.registry import RESULTS_JSONL, comparable, read_jsonl
 from fusiondrive.pipeline import JOBS_DIR, run_study, study_status
+from tests.shared import built_once
 
 pytestmark = pytest.mark.metadrive
 
@@ -31,9 +32,22 @@ def dataset(tmp_path_factory):
     from fusiondrive.data.collect import build_spec, collect
     from fusiondrive.executor import ExecutorConfig
 
-    out = tmp_path_factory.mktemp("study-data") / "data"
-    collect(build_spec("smoke", episodes=2), out, executor=ExecutorConfig(workers=1), progress=False)
-    return out
+    def build(out: Path) -> None:
+        collect(build_spec("smoke", episodes=2), out, executor=ExecutorConfig(workers=1), progress=False)
+
+    return built_once(tmp_path_factory, "study-data", build)
+
+
+@pytest.fixture(scope="module")
+def finished_study(tmp_path_factory, dataset):
+    """The default spec's study run to its end once: what several tests compare against (read only)."""
+
+    def build(out: Path) -> None:
+        spec = write_spec(out.with_name("finished-spec.yaml"), dataset)
+        result = run_study(spec, out, workers=1)
+        assert result.exit_code == 0 and result.rows == 3
+
+    return built_once(tmp_path_factory, "finished-study", build)
 
 
 def write_spec(path: Path, dataset: Path, **changes) -> Path:
@@ -67,12 +81,10 @@ def results(out: Path) -> list[dict]:
     return [{k: v for k, v in row.items() if k not in UNSTABLE} for row in rows]
 
 
-def test_a_study_killed_with_sigkill_resumes_to_the_same_registry(tmp_path, dataset):
+def test_a_study_killed_with_sigkill_resumes_to_the_same_registry(tmp_path, dataset, finished_study):
     spec = write_spec(tmp_path / "spec.yaml", dataset)
-    whole = run_study(spec, tmp_path / "whole", workers=1)
-    assert whole.exit_code == 0 and whole.rows == 3
-    assert (tmp_path / "whole" / "results.csv").is_file()
-    assert (tmp_path / "whole" / "report" / "table1.md").is_file()
+    assert (finished_study / "results.csv").is_file()
+    assert (finished_study / "report" / "table1.md").is_file()
 
     killed = tmp_path / "killed"
     command = [sys.executable, "-m", "fusiondrive.cli", "study", "run", str(spec), "--out", str(killed)]
@@ -93,7 +105,7 @@ def test_a_study_killed_with_sigkill_resumes_to_the_same_registry(tmp_path, data
 
     resumed = run_study(spec, killed, workers=1)
     assert resumed.exit_code == 0
-    assert results(killed) == results(tmp_path / "whole")
+    assert results(killed) == results(finished_study)
     assert all(r["weights_fingerprint"].startswith("weights:") for r in results(killed) if r["steps"])
     after = states(killed)
     # Nothing that had finished ran again (same start time, first attempt).
@@ -147,41 +159,49 @@ def test_a_changed_config_reruns_only_the_jobs_that_depend_on_it(tmp_path, datas
     assert comparable([rows_after["bc-safe"]]) == comparable([rows_before["bc-safe"]])
 
 
-def test_a_fresh_clone_reruns_one_changed_method_and_keeps_the_others_rows(tmp_path, dataset):
+def test_a_fresh_clone_reruns_one_changed_method_and_keeps_the_others_rows(tmp_path, dataset, finished_study):
     """What a clone has of a committed study is its registry; ``methods`` re-runs one method
-    without redoing the rest, whose rows stay as they were."""
+    (here gsa: more steps, and learning curves it did not have) without redoing the rest, whose
+    rows stay as they were."""
     import shutil
 
     from fusiondrive.errors import UserError
     from fusiondrive.eval.registry import CURVES_JSONL, STUDY_FILE
 
-    curves = {"methods": ["bc-safe", "gsa"], "checkpoints": 1}
-    spec_a = write_spec(tmp_path / "a.yaml", dataset, curves=curves)
-    run_study(spec_a, tmp_path / "whole", workers=1)
     clone = tmp_path / "clone"
     clone.mkdir()
     for name in (RESULTS_JSONL, "results.csv", CURVES_JSONL, STUDY_FILE):
-        shutil.copy(tmp_path / "whole" / name, clone / name)
+        shutil.copy(finished_study / name, clone / name)
     before = {r["method"]: r for r in read_jsonl(clone / RESULTS_JSONL)}
+    curves_before = read_jsonl(clone / CURVES_JSONL)
+    assert {(c["method"], c["step"]) for c in curves_before} == {("bc-safe", 3), ("bc-safe", 6)}
 
     train = {"preset": "quick", "steps": 6, "overrides": {"batch_size": 8}, "methods": {"gsa": {"steps": 8}}}
+    curves = {"methods": ["bc-safe", "gsa"], "checkpoints": 2, "episodes": 1}
     spec_b = write_spec(tmp_path / "b.yaml", dataset, curves=curves, train=train)
     with pytest.raises(UserError, match="--methods: bcq is not a method of study tiny"):
         run_study(spec_b, clone, workers=1, methods=["bcq"])
     result = run_study(spec_b, clone, workers=1, methods=["gsa"])
     assert result.exit_code == 0
     ran = set(states(clone))
-    gsa_jobs = {"train.gsa-seed0", "evaluate.gsa-seed0.policy-mismatch", "curve.gsa-seed0.step8"}
+    gsa_curves = {"curve.gsa-seed0.step4", "curve.gsa-seed0.step8"}
+    gsa_jobs = {"train.gsa-seed0", "evaluate.gsa-seed0.policy-mismatch", *gsa_curves}
     assert ran == {"dataset.main", *gsa_jobs}
     after = read_jsonl(clone / RESULTS_JSONL)
-    whole = read_jsonl(tmp_path / "whole" / RESULTS_JSONL)
+    whole = read_jsonl(finished_study / RESULTS_JSONL)
     assert [r["method"] for r in after] == [r["method"] for r in whole]  # the plan's order
     after = {r["method"]: r for r in after}
     assert after["gsa"]["steps"] == 8 and after["gsa"]["config_hash"] != before["gsa"]["config_hash"]
     for method in ("bc-safe", "expert:normal"):
         assert after[method] == before[method]  # kept as they were, timings and paths included
     curves = read_jsonl(clone / CURVES_JSONL)
-    assert {(c["method"], c["step"]) for c in curves} == {("bc-safe", 6), ("gsa", 8)}
+    assert {(c["method"], c["step"]) for c in curves} == {
+        ("bc-safe", 3),
+        ("bc-safe", 6),
+        ("gsa", 4),
+        ("gsa", 8),
+    }
+    assert [c for c in curves if c["method"] == "bc-safe"] == curves_before  # kept as they were
     assert "--methods gsa" in json.loads((clone / STUDY_FILE).read_text())["commands"][-1]
 
 
@@ -243,7 +263,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.ray
-def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset):
+def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset, finished_study):
     pytest.importorskip("ray")
     ray_bin = Path(sys.executable).with_name("ray")
     if not ray_bin.exists():
@@ -266,12 +286,10 @@ def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset):
             assert head.poll() is None, "ray start --head exited"
             time.sleep(0.5)
         time.sleep(3)  # the GCS accepts connections before the raylet has registered
-        spec = write_spec(tmp_path / "spec.yaml", dataset, curves={"checkpoints": 0})
-        local = run_study(spec, tmp_path / "local", workers=1)
-        assert local.exit_code == 0
+        spec = write_spec(tmp_path / "spec.yaml", dataset)
         on_ray = run_study(spec, tmp_path / "ray", workers=2, backend="ray", address=f"127.0.0.1:{port}")
         assert on_ray.exit_code == 0 and on_ray.rows == 3
-        assert results(tmp_path / "ray") == results(tmp_path / "local")
+        assert results(tmp_path / "ray") == results(finished_study)  # the local backend's rows
     finally:
         # run_study leaves this process connected to the cluster (the GPU count it reads keeps the
         # connection for the tasks); drop it, so later Ray tests in this process start their own.

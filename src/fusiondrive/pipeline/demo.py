@@ -175,6 +175,9 @@ def _evaluate(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
             start_seed,
             roads=config.eval_roads,
             workers=workers,
+            # One worker: the episodes run in this process, so the six evaluations pay no
+            # simulator-worker start-up each (about 4 s apiece here); more workers run in a pool.
+            in_process=workers == 1,
             out=eval_out,
             data=str(paths.data) if target.startswith("expert:") else None,
             record_frames=record_frames,
