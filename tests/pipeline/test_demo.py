@@ -79,4 +79,4 @@ def test_the_verdict_points_to_the_preset_that_leads_only_when_fusion_trails(
     assert verdict.startswith("FUSION vs bc-safe: policy-mismatch success 0.90 (cost 0.20) vs 0.80")
     assert f"dynamics-mismatch success {fusion_dynamics_success:.2f}" in verdict
     assert ("trails bc-safe" in verdict) is trails
-    assert ("--preset cpu-ensemble" in verdict) is trails
+    assert ("--preset cpu-safe" in verdict) is trails

@@ -187,8 +187,8 @@ def _evaluate(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
 
 def demo_verdict(paths: DemoPaths) -> str:
     """One line: FUSION's success and cost against Safe-BC's in both settings, and what to do
-    if FUSION trails (the demo's budget is small; the cpu-ensemble preset on 720 episodes is the
-    one that beats Safe-BC and the experts, docs/results_fusion_cpu_ensemble_quick.md)."""
+    if FUSION trails (the demo's budget is small; the recipe the README recommends is the
+    cpu-safe preset on 720 episodes, docs/research/speeding-cause.md)."""
     from fusiondrive.eval.evaluate import load_evaluation
 
     def overall(name: str, setting: str) -> dict[str, Any]:
@@ -206,8 +206,8 @@ def demo_verdict(paths: DemoPaths) -> str:
     line = f"FUSION vs {DEMO_BASELINE}: " + "; ".join(parts)
     if trails:
         line += (
-            f" -- FUSION trails {DEMO_BASELINE} on the demo's 180 episodes; it leads only with 720 "
-            "(collect --episodes 720, train --preset cpu-ensemble, calibrate: "
-            "docs/results_fusion_cpu_ensemble_quick.md, docs/fusion.md)"
+            f" -- FUSION trails {DEMO_BASELINE} at the demo's quick preset on 180 episodes; the "
+            "recommended recipe is 720 episodes and the cpu-safe preset (collect --episodes 720, "
+            "train --preset cpu-safe: docs/research/speeding-cause.md, docs/fusion.md)"
         )
     return line
