@@ -263,7 +263,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.ray
-def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset, finished_study):
+def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset, request):
     pytest.importorskip("ray")
     ray_bin = Path(sys.executable).with_name("ray")
     if not ray_bin.exists():
@@ -289,7 +289,9 @@ def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset, finished_study):
         spec = write_spec(tmp_path / "spec.yaml", dataset)
         on_ray = run_study(spec, tmp_path / "ray", workers=2, backend="ray", address=f"127.0.0.1:{port}")
         assert on_ray.exit_code == 0 and on_ray.rows == 3
-        assert results(tmp_path / "ray") == results(finished_study)  # the local backend's rows
+        # The local backend's rows, asked for only now: the other worker builds them meanwhile.
+        finished_study = request.getfixturevalue("finished_study")
+        assert results(tmp_path / "ray") == results(finished_study)
     finally:
         # run_study leaves this process connected to the cluster (the GPU count it reads keeps the
         # connection for the tasks); drop it, so later Ray tests in this process start their own.
