@@ -14,14 +14,11 @@ the predicted next gap at full throttle minus at full brake (negative: throttle 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import numpy as np
-import torch
-from _held_out import held_out
+from _held_out import held_out, one_step_columns
 
-from fusiondrive.algos.fusion import THROTTLE
 from fusiondrive.envs import LIDAR_BEAMS
 
 LIDAR_RANGE_M = 50.0  # docs/env.md: each beam is the distance over 50 m
@@ -42,24 +39,15 @@ def predicted_gap_m(model, batch) -> np.ndarray:
     return front_gap_m((mean * normalizer.std_lidar + normalizer.mean_lidar).numpy())
 
 
-def with_last_throttle(batch, value: float):
-    actions = batch.actions.clone()
-    actions[:, -1, THROTTLE] = value
-    return dataclasses.replace(batch, actions=actions)
+def last_front_gap_m(obs) -> np.ndarray:
+    """The real gap ahead (m) at each window's last step of ``obs`` (current or next)."""
+    return front_gap_m(obs["lidar"][:, -1].numpy())
 
 
 def probe(run: Path) -> None:
     windows = held_out(run)
-    model = windows.algo.model.eval()
-    columns: dict[str, list[np.ndarray]] = {k: [] for k in ("true", "stays", "head", "full", "brake")}
-    with torch.no_grad():
-        for batch in windows.batches():
-            columns["true"].append(front_gap_m(batch.next_obs["lidar"][:, -1].numpy()))
-            columns["stays"].append(front_gap_m(batch.obs["lidar"][:, -1].numpy()))
-            columns["head"].append(predicted_gap_m(model, batch))
-            columns["full"].append(predicted_gap_m(model, with_last_throttle(batch, 1.0)))
-            columns["brake"].append(predicted_gap_m(model, with_last_throttle(batch, -1.0)))
-    v = {k: np.concatenate(c) for k, c in columns.items()}
+    model = windows.algo.model
+    v = one_step_columns(windows, last_front_gap_m, predicted_gap_m)
     print(f"{run}  (dynamics_target: {model.config.dynamics_target}, {len(v['true'])} held-out steps)")
     print(
         f"  {'steps':<30}{'n':>7}{'head |err| m':>14}{'stays |err| m':>15}{'closing corr.':>15}"

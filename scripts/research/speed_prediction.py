@@ -13,14 +13,11 @@ action cannot tell a speed guard which throttle keeps the limit (``speed_guard_m
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import numpy as np
-import torch
-from _held_out import held_out
+from _held_out import held_out, one_step_columns
 
-from fusiondrive.algos.fusion import THROTTLE
 from fusiondrive.spec import STATE_SPEED_INDEX, speed_kph_from_state
 
 
@@ -30,29 +27,15 @@ def next_speed(model, batch) -> np.ndarray:
     return model.next_speed_kph(model(batch).action_out[:, -1], state).numpy()
 
 
-def with_last_throttle(batch, value: float):
-    actions = batch.actions.clone()
-    actions[:, -1, THROTTLE] = value
-    return dataclasses.replace(batch, actions=actions)
+def last_speed_kph(obs) -> np.ndarray:
+    """The real ego speed (km/h) at each window's last step of ``obs`` (current or next)."""
+    return speed_kph_from_state(obs["state"][:, -1, STATE_SPEED_INDEX]).numpy()
 
 
 def probe(run: Path) -> None:
     windows = held_out(run)
     algo = windows.algo
-    model = algo.model.eval()
-    columns: dict[str, list[np.ndarray]] = {k: [] for k in ("true", "stays", "head", "full", "brake")}
-    with torch.no_grad():
-        for batch in windows.batches():
-            columns["true"].append(
-                speed_kph_from_state(batch.next_obs["state"][:, -1, STATE_SPEED_INDEX]).numpy()
-            )
-            columns["stays"].append(
-                speed_kph_from_state(batch.obs["state"][:, -1, STATE_SPEED_INDEX]).numpy()
-            )
-            columns["head"].append(next_speed(model, batch))
-            columns["full"].append(next_speed(model, with_last_throttle(batch, 1.0)))
-            columns["brake"].append(next_speed(model, with_last_throttle(batch, -1.0)))
-    v = {k: np.concatenate(c) for k, c in columns.items()}
+    v = one_step_columns(windows, last_speed_kph, next_speed)
     print(f"{run}  (dynamics_target: {algo.config.dynamics_target}, {len(v['true'])} held-out steps)")
     print(
         f"  {'steps':<22}{'n':>7}{'head |err|':>12}{'stays |err|':>13}{'head bias':>11}{'throttle resp.':>16}"
