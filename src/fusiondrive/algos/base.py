@@ -162,6 +162,11 @@ class Algorithm(abc.ABC):
         (no attention) has none."""
         return []
 
+    def after_training(self, train_set: Any, val_set: Any | None, seed: int) -> dict[str, float]:
+        """Work on the finished weights after the last update (FUSION fits its hazard head here);
+        returns metrics for the run's log. ``val_set``: the held-out episodes' sampler, or None."""
+        return {}
+
     @abc.abstractmethod
     def policy(self) -> Policy:
         """A policy acting with the current weights (CPU inference unless the algorithm says otherwise)."""

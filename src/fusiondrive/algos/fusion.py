@@ -55,6 +55,7 @@ from fusiondrive.models.heads import (
     bisimulation_loss,
     joint_forward,
 )
+from fusiondrive.models.mlp import mlp
 from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.models.optim import adamw, clip_and_step, scheduled_lr, set_lr
 from fusiondrive.models.transformer import CausalTransformer, KVCache
@@ -78,6 +79,12 @@ FRONTIER_RETURN_TOLERANCE = 0.01
 THROTTLE = ACTION_COMPONENTS.index("throttle")
 # The throttles the speed guard tries below the policy's own, highest first (-1: full brake).
 GUARD_THROTTLES = (0.5, 0.25, 0.0, -0.25, -0.5, -1.0)
+# The hazard head's fit (FusionConfig.hazard_horizon): hidden width, Adam step size, how many of
+# the last updates its reported training loss averages, and the held-out evaluation's batch.
+HAZARD_HIDDEN = 128
+HAZARD_LR = 1e-3
+HAZARD_REPORT_STEPS = 100
+HAZARD_EVAL_BATCH = 256
 ACTION_LOSSES = ("nll", "mse")
 BISIM_SCALES = ("per_dim", "sum")
 DYNAMICS_TARGETS = ("next", "delta")
@@ -208,6 +215,18 @@ class FusionConfig(TransformerConfig):
     # the one predicted slowest). Why: overspeed is the cost a trained model still pays
     # (docs/research/speeding-cause.md), and it is decided by the speed the action leads to.
     speed_guard_margin_kph: float | None = None
+    # The hazard head (None: none): after the last update, a small head on the frozen model's
+    # action-token output learns P(a collision or departure within the next hazard_horizon steps |
+    # history, this action) from every window of the training episodes (hazard_steps updates of the
+    # head alone). It reads the model and never changes it: the policy, critics and dynamics heads
+    # are the weights training ended with. Why: the cost left once speeding is gone is collisions
+    # in dense traffic, and no head of CEWM predicts one (docs/research/speeding-cause.md).
+    hazard_horizon: int | None = None
+    hazard_steps: int = 3000
+    # Online (needs the hazard head): when the mode action's predicted hazard is above this
+    # probability, the lower throttles of GUARD_THROTTLES (same steering) are scored too and the
+    # highest one at or under it is executed (none is: the least hazardous). None: off.
+    hazard_guard: float | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -255,6 +274,16 @@ class FusionConfig(TransformerConfig):
             (
                 self.speed_guard_margin_kph is None or (self.use_cewm and "state" in self.modalities),
                 "speed_guard_margin_kph needs use_cewm and the state modality (the dynamics head's speed)",
+            ),
+            (self.hazard_horizon is None or self.hazard_horizon >= 1, "hazard_horizon must be >= 1 or null"),
+            (self.hazard_steps >= 1, "hazard_steps must be >= 1"),
+            (
+                self.hazard_guard is None or 0.0 < self.hazard_guard < 1.0,
+                "hazard_guard must be a probability in (0, 1) or null",
+            ),
+            (
+                self.hazard_guard is None or self.hazard_horizon is not None,
+                "hazard_guard needs the hazard head (set hazard_horizon)",
             ),
         ]
         for ok, message in checks:
@@ -314,13 +343,27 @@ class FusionModel(nn.Module):
                 for m in self.modalities
             }
             self.dynamics_heads = nn.ModuleDict({m: GaussianHead(width, d) for m, d in dims.items()})
+        self.hazard_head: nn.Module | None = None
+        if config.hazard_horizon is not None:
+            # Drawn on a side stream, so the rest of the model and its training draw exactly what
+            # they draw without the head (the head is re-initialised and fitted after training).
+            with torch.random.fork_rng(devices=[]):
+                self.hazard_head = new_hazard_head(width)
 
     def encoder_parameters(self) -> list[nn.Parameter]:
         return list(self.encoder.parameters())
 
     def transformer_parameters(self) -> list[nn.Parameter]:
-        phi = {id(p) for p in self.encoder.parameters()}
-        return [p for p in self.parameters() if id(p) not in phi]
+        """What theta's optimizer trains: everything but phi and the hazard head (fitted after)."""
+        apart = {id(p) for p in self.encoder.parameters()}
+        if self.hazard_head is not None:
+            apart |= {id(p) for p in self.hazard_head.parameters()}
+        return [p for p in self.parameters() if id(p) not in apart]
+
+    def crash_probability(self, action_out: torch.Tensor) -> torch.Tensor:
+        """The hazard head's P(collision or departure within ``hazard_horizon`` steps) ``[...]``
+        from action-token outputs ``[..., W]``."""
+        return torch.sigmoid(self.hazard_head(action_out).squeeze(-1))
 
     def token_input(self, value: torch.Tensor) -> torch.Tensor:
         """What the network reads of a scaled return/cost token (Algorithm 2 works on the raw value)."""
@@ -466,6 +509,90 @@ class FusionModel(nn.Module):
         return (starts + torch.tensor([self.state_index, kinds - 1], device=device)).flatten()
 
 
+def new_hazard_head(width: int) -> nn.Module:
+    """The hazard head: action-token output ``[..., W]`` -> the logit of a crash within k steps."""
+    return mlp(width, (HAZARD_HIDDEN,), 1, activation=nn.GELU)
+
+
+def crash_labels(batch: SequenceBatch, horizon: int) -> torch.Tensor:
+    """``[B, H]``: 1 where a collision or departure happens within ``horizon`` steps from this one
+    (this step's own transition included, since the action taken here can cause it)."""
+    if batch.steps_to_crash is None:
+        raise ValueError("the hazard head needs the windows' steps_to_crash (sampler batches have it)")
+    return (batch.steps_to_crash < horizon).float()
+
+
+def fit_hazard_head(
+    model: FusionModel, train_set: Any, val_set: Any | None, seed: int, device: torch.device
+) -> dict[str, float]:
+    """Re-initialise and fit ``model.hazard_head`` on the frozen model (eval mode: no dropout),
+    ``hazard_steps`` Adam updates on uniformly drawn training windows, every real position a
+    labelled example. Its own generators: the same ``seed`` gives the same head, and the global
+    random streams are left alone. Returns the last updates' and the held-out fit."""
+    config = model.config
+    horizon = int(config.hazard_horizon)
+    head = model.hazard_head
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        for layer in head.modules():
+            if isinstance(layer, nn.Linear):
+                layer.reset_parameters()
+    model.eval()
+    optimizer = torch.optim.Adam(head.parameters(), lr=HAZARD_LR)
+    rng = np.random.default_rng(seed)
+    tail: list[float] = []
+    for step in range(config.hazard_steps):
+        items = rng.integers(len(train_set), size=config.batch_size)
+        batch = train_set.batch_type.collate([train_set[int(i)] for i in items]).to(device)
+        with torch.no_grad():
+            features = model(batch).action_out
+        logits = head(features).squeeze(-1)
+        weights = batch.mask.float()
+        loss = _masked_mean(
+            nn.functional.binary_cross_entropy_with_logits(
+                logits, crash_labels(batch, horizon), reduction="none"
+            ),
+            weights,
+            weights.sum().clamp_min(1.0),
+        )
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if step >= config.hazard_steps - HAZARD_REPORT_STEPS:
+            tail.append(float(loss.detach()))
+    metrics = {"hazard/train_bce": float(np.mean(tail))}
+    if val_set is not None and len(val_set):
+        metrics.update(_hazard_fit(model, val_set, horizon, device))
+    return metrics
+
+
+@torch.no_grad()
+def _hazard_fit(model: FusionModel, val_set: Any, horizon: int, device: torch.device) -> dict[str, float]:
+    """The hazard head on every held-out window's last step (each step once, with its context)."""
+    probabilities, labels = [], []
+    for start in range(0, len(val_set), HAZARD_EVAL_BATCH):
+        items = [val_set[i] for i in range(start, min(start + HAZARD_EVAL_BATCH, len(val_set)))]
+        batch = val_set.batch_type.collate(items).to(device)
+        probabilities.append(model.crash_probability(model(batch).action_out[:, -1]).cpu().numpy())
+        labels.append(crash_labels(batch, horizon)[:, -1].cpu().numpy())
+    p, y = np.concatenate(probabilities).astype(np.float64), np.concatenate(labels)
+    eps = 1e-7
+    bce = -np.mean(y * np.log(p + eps) + (1 - y) * np.log(1 - p + eps))
+    metrics = {"hazard/val_bce": float(bce), "hazard/val_positive_rate": float(y.mean())}
+    if 0 < y.sum() < len(y):
+        metrics["hazard/val_auc"] = roc_auc(y, p)
+    return metrics
+
+
+def roc_auc(labels: np.ndarray, scores: np.ndarray) -> float:
+    """The area under the ROC curve: P(a positive scores above a negative), ties counted half."""
+    positives, negatives = scores[labels == 1], scores[labels == 0]
+    order = np.sort(negatives)
+    below = np.searchsorted(order, positives, side="left")
+    ties = np.searchsorted(order, positives, side="right") - below
+    return float((below + 0.5 * ties).sum() / (len(positives) * len(negatives)))
+
+
 def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
     return (values * weights).sum() / count
 
@@ -520,6 +647,7 @@ class FusionAlgorithm(Algorithm):
         "ensemble_action",
         "token_update",
         "speed_guard_margin_kph",
+        "hazard_guard",
     )
 
     @classmethod
@@ -675,6 +803,19 @@ class FusionAlgorithm(Algorithm):
                 sums[f"loss/{key}"] = sums.get(f"loss/{key}", 0.0) + float(value) / len(self.members)
         return sums
 
+    # -- after training: the hazard head ---------------------------------------------------------
+    def after_training(self, train_set: Any, val_set: Any | None, seed: int) -> dict[str, float]:
+        """Fit each member's hazard head on its finished model (``FusionConfig.hazard_horizon``);
+        the held-out fit (``val_set``: the run's validation episodes) goes into the metrics."""
+        if self.config.hazard_horizon is None:
+            return {}
+        sums: dict[str, float] = {}
+        for index, member in enumerate(self.members):
+            metrics = fit_hazard_head(member.model, train_set, val_set, seed + index, self.device)
+            for key, value in metrics.items():
+                sums[key] = sums.get(key, 0.0) + value / len(self.members)
+        return sums
+
     # -- inspection -----------------------------------------------------------------------------
     @torch.no_grad()
     def attention_maps(self, batch: SequenceBatch) -> list[np.ndarray]:
@@ -803,7 +944,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         # What the tokens of each step were (for tests and debugging): lists of [B] arrays.
         self.rtg_trace: list[np.ndarray] = []
         self.ctg_trace: list[np.ndarray] = []
-        self.guard_trace: list[np.ndarray] = []  # per step [B] bool: the speed guard lowered the throttle
+        self.guard_trace: list[np.ndarray] = []  # per step [B] bool: a guard lowered the throttle
 
     def _outcomes(self, road: str | None) -> tuple[np.ndarray, np.ndarray]:
         """(costs, returns) of the data's episodes on ``road`` (all roads if unknown or absent)."""
@@ -895,8 +1036,8 @@ class FusionPolicy(BudgetConditionedPolicy):
         hidden, cache = model.transformer.infer(current, past=cache, keep_last=1)
         head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
         action = model.policy_head.mode(head_input)
-        if self.speed_guard_limit is not None:
-            action = self._guard_speed(action, cache, timestep, normalized["state"])
+        if self.speed_guard_limit is not None or self.config.hazard_guard is not None:
+            action = self._guard(action, cache, timestep, normalized.get("state"))
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))
         self.rtg_trace.append(self.rtg.squeeze(1).cpu().numpy() / self.config.reward_scale)
@@ -905,19 +1046,31 @@ class FusionPolicy(BudgetConditionedPolicy):
         self.awaiting_observe = True
         return action.cpu().numpy().astype(np.float32)
 
-    def _guard_speed(
-        self, action: torch.Tensor, cache: KVCache, timestep: torch.Tensor, state: torch.Tensor
+    def _guard(
+        self, action: torch.Tensor, cache: KVCache, timestep: torch.Tensor, state: torch.Tensor | None
     ) -> torch.Tensor:
-        """``action [B, 2]`` after the speed guard (``FusionConfig.speed_guard_margin_kph``): the
-        mode and the lower throttles of ``GUARD_THROTTLES`` are scored by ``predict_next_speed``."""
+        """``action [B, 2]`` after the guards: the speed guard (``speed_guard_margin_kph``: the
+        next speed ``predict_next_speed`` gives must stay under ``speed_guard_limit``) and the
+        hazard guard (``hazard_guard``: the crash probability ``predict_crash`` gives must stay at
+        or under it). The mode is judged first; only if some env's mode fails is the ladder of
+        lower throttles (``GUARD_THROTTLES``, same steering) judged, and the highest throttle that
+        passes both is executed. None passes: among those within the speed limit the least
+        hazardous, and if none is within it the one predicted slowest."""
         size = action.shape[0]
-        # Most steps are well under the limit: the mode alone is read first (one row per env), the
-        # ladder only when some env's mode would break it.
-        if bool(
-            (
-                self.predict_next_speed(action.unsqueeze(1), cache, timestep, state) <= self.speed_guard_limit
-            ).all()
-        ):
+
+        def judge(candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+            ok = torch.ones(candidates.shape[:2], dtype=torch.bool, device=action.device)
+            speed = crash = None
+            if self.speed_guard_limit is not None:
+                speed = self.predict_next_speed(candidates, cache, timestep, state)
+                ok &= speed <= self.speed_guard_limit
+            if self.config.hazard_guard is not None:
+                crash = self.predict_crash(candidates, cache, timestep)
+                ok &= crash <= self.config.hazard_guard
+            return ok, speed, crash
+
+        # Most steps pass: the mode alone is judged first (one row per env).
+        if bool(judge(action.unsqueeze(1))[0].all()):
             self.guard_trace.append(np.zeros(size, dtype=bool))
             return action
         own = action[:, THROTTLE : THROTTLE + 1]
@@ -925,21 +1078,25 @@ class FusionPolicy(BudgetConditionedPolicy):
         throttles = torch.cat([own, torch.minimum(own, ladder)], dim=1)  # [B, K], highest first
         candidates = action.unsqueeze(1).repeat(1, throttles.shape[1], 1)
         candidates[:, :, THROTTLE] = throttles
-        speed = self.predict_next_speed(candidates, cache, timestep, state)
-        allowed = speed <= self.speed_guard_limit
-        # The first allowed candidate is the highest throttle within the limit; none: the slowest.
-        choice = torch.where(allowed.any(dim=1), allowed.float().argmax(dim=1), speed.argmin(dim=1))
+        ok, speed, crash = judge(candidates)
+        if crash is None:
+            fallback = speed.argmin(dim=1)
+        else:
+            within = speed <= self.speed_guard_limit if speed is not None else torch.ones_like(ok)
+            safest = torch.where(within, crash, torch.full_like(crash, float("inf"))).argmin(dim=1)
+            fallback = (
+                safest if speed is None else torch.where(within.any(dim=1), safest, speed.argmin(dim=1))
+            )
+        choice = torch.where(ok.any(dim=1), ok.float().argmax(dim=1), fallback)
         self.guard_trace.append((choice != 0).cpu().numpy())
         return candidates[torch.arange(size, device=action.device), choice]
 
-    def predict_next_speed(
-        self, candidates: torch.Tensor, cache: KVCache, timestep: torch.Tensor, state: torch.Tensor
+    def _candidate_outputs(
+        self, candidates: torch.Tensor, cache: KVCache, timestep: torch.Tensor
     ) -> torch.Tensor:
-        """CEWM's next ego speed (km/h) ``[B, K]`` for each of ``candidates [B, K, 2]`` taken at this
-        step: each goes through the action token against the step's cached context ``cache`` (the
-        history and this step's C, R, s tokens), all in one batch of ``B * K`` rows; the "state"
-        dynamics head's mean is read at the speed component. ``state [B, dim]``: the normalized
-        current state (what a ``delta`` head's change adds to)."""
+        """The action-token outputs ``[B * K, W]`` of ``candidates [B, K, 2]`` taken at this step:
+        each goes through the action token against the step's cached context ``cache`` (the
+        history and this step's C, R, s tokens), all in one batch of ``B * K`` rows."""
         model = self.model
         size, count = candidates.shape[:2]
         tokens = model.embed_token(
@@ -947,7 +1104,24 @@ class FusionPolicy(BudgetConditionedPolicy):
         )
         past = [(keys.repeat_interleave(count, 0), vals.repeat_interleave(count, 0)) for keys, vals in cache]
         hidden, _ = model.transformer.infer(tokens, past=past, keep_last=1)
-        return model.next_speed_kph(hidden[:, -1], state.repeat_interleave(count, dim=0)).view(size, count)
+        return hidden[:, -1]
+
+    def predict_crash(self, candidates: torch.Tensor, cache: KVCache, timestep: torch.Tensor) -> torch.Tensor:
+        """The hazard head's crash probability ``[B, K]`` for each of ``candidates [B, K, 2]``."""
+        size, count = candidates.shape[:2]
+        return self.model.crash_probability(self._candidate_outputs(candidates, cache, timestep)).view(
+            size, count
+        )
+
+    def predict_next_speed(
+        self, candidates: torch.Tensor, cache: KVCache, timestep: torch.Tensor, state: torch.Tensor
+    ) -> torch.Tensor:
+        """CEWM's next ego speed (km/h) ``[B, K]`` for each of ``candidates [B, K, 2]`` taken at this
+        step (``_candidate_outputs``): the "state" dynamics head's mean at the speed component.
+        ``state [B, dim]``: the normalized current state (what a ``delta`` head's change adds to)."""
+        size, count = candidates.shape[:2]
+        hidden = self._candidate_outputs(candidates, cache, timestep)
+        return self.model.next_speed_kph(hidden, state.repeat_interleave(count, dim=0)).view(size, count)
 
 
 class FusionEnsemblePolicy(BudgetConditionedPolicy):

@@ -458,6 +458,15 @@ def _train(
                 if stop.requested and done != end:
                     checkpoint(done, last_path)  # between two updates the state is whole
                     raise KeyboardInterrupt  # train() says which step is kept
+            if end == config.steps:
+                # On the finished weights (FUSION's hazard head); it starts afresh each time, so
+                # resuming a finished run gives the same result.
+                finished = algo.after_training(train_set, val_set, seed)
+                if finished:
+                    log.write(json.dumps({"step": end, **finished}) + "\n")
+                    log.flush()
+                    for key, value in finished.items():
+                        writer.add_scalar(key, value, end)
         checkpoint(end, last_path)
         if end == config.steps:
             checkpoint(end, ckpt_dir / FINAL_CHECKPOINT)

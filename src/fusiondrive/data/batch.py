@@ -100,6 +100,9 @@ class SequenceBatch(_Batch):
     # None in a hand-made batch that has no episode behind it.
     episode_return: Tensor | None = None  # float [B]
     episode_cost: Tensor | None = None  # float [B]
+    # Steps from each step to the episode's next collision or departure (0: at this step; inf: none
+    # follows): FUSION's hazard head learns "a crash within k steps" from it.
+    steps_to_crash: Tensor | None = None  # float [B, H]
 
     @classmethod
     def from_sampler(cls, batch: Mapping[str, Tensor]) -> SequenceBatch:
@@ -124,6 +127,7 @@ class SequenceBatch(_Batch):
             timeouts=batch["timeouts"].float(),
             episode_return=optional("episode_return"),
             episode_cost=optional("episode_cost"),
+            steps_to_crash=optional("steps_to_crash"),
         )
 
     @classmethod

@@ -115,6 +115,8 @@ class OfflineDataset:
         self.step_episode = np.repeat(np.arange(self.num_episodes), self.episode_lengths)
         self.reward_to_go = _suffix_sums(self.steps["rewards"], self.episode_starts, self.episode_lengths)
         self.cost_to_go = _suffix_sums(self.steps["costs"], self.episode_starts, self.episode_lengths)
+        crashes = (self.steps["cost_collision"] > 0) | (self.steps["cost_out_of_road"] > 0)
+        self.steps_to_crash = _steps_to_next(crashes, self.step_episode)
 
     @property
     def env_config(self):  # -> fusiondrive.envs.EnvConfig (imported lazily: it pulls in the env package)
@@ -181,6 +183,20 @@ def _suffix_sums(values: np.ndarray, starts: np.ndarray, lengths: np.ndarray) ->
     for start, length in zip(starts, lengths, strict=True):
         segment = values[start : start + length].astype(np.float64)
         out[start : start + length] = np.cumsum(segment[::-1])[::-1]
+    return out
+
+
+def _steps_to_next(events: np.ndarray, step_episode: np.ndarray) -> np.ndarray:
+    """Per step, how many steps until the next ``events`` step of the same episode (0: this one);
+    ``inf`` if none follows."""
+    where = np.flatnonzero(events)
+    out = np.full(len(events), np.inf, dtype=np.float32)
+    if len(where) == 0:
+        return out
+    steps = np.arange(len(events))
+    following = where[np.minimum(np.searchsorted(where, steps), len(where) - 1)]
+    same_episode = (following >= steps) & (step_episode[following] == step_episode)
+    out[same_episode] = (following - steps)[same_episode]
     return out
 
 
@@ -301,6 +317,7 @@ class SequenceSampler(Dataset):
         batch["mask"] = torch.from_numpy(padded(np.ones(real, dtype=bool)))
         batch["dones"] = torch.from_numpy(padded(ds.steps["terminals"][steps]))
         batch["timeouts"] = torch.from_numpy(padded(ds.steps["timeouts"][steps]))
+        batch["steps_to_crash"] = torch.from_numpy(padded(ds.steps_to_crash[steps]))
         # The window's whole episode outcome (raw units): CDT relabels on the episodes' frontier.
         batch["episode_return"] = torch.tensor(float(ds.episode_returns[episode]), dtype=torch.float32)
         batch["episode_cost"] = torch.tensor(float(ds.episode_costs[episode]), dtype=torch.float32)
