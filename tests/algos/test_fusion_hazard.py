@@ -82,8 +82,11 @@ def test_the_head_is_fitted_after_training_and_leaves_every_other_weight_as_trai
     rows = [json.loads(line) for line in (with_head / "metrics.jsonl").read_text().splitlines()]
     fit = rows[-1]
     assert fit["step"] == 6 and {"hazard/train_bce", "hazard/val_bce", "hazard/val_positive_rate"} <= set(fit)
-    assert not any(k.startswith("hazard/") for line in (plain / "metrics.jsonl").read_text().splitlines()
-                   for k in json.loads(line))
+    assert not any(
+        k.startswith("hazard/")
+        for line in (plain / "metrics.jsonl").read_text().splitlines()
+        for k in json.loads(line)
+    )
     # Resuming the finished run fits the head again from its seed: the same head.
     train("fusion", data, tmp_path / "head", resume=True, progress=False, threads=1)
     again = load(with_head)["algo_state"]["model"]
@@ -114,7 +117,7 @@ def test_guard_executes_the_highest_throttle_predicted_at_or_under_the_hazard_li
     policy = algo.policy()
     seen = []
 
-    def hazard(candidates, cache, timestep):
+    def hazard(candidates, features):
         # A made-up head: the crash probability grows with the throttle, 0.3 at throttle 0.
         seen.append(candidates.clone())
         return 0.3 + 0.5 * candidates[:, :, THROTTLE]
@@ -132,7 +135,9 @@ def test_guard_executes_the_highest_throttle_predicted_at_or_under_the_hazard_li
             assert executed[env, 0] == pytest.approx(float(own[env, 0]))  # steering untouched
             assert policy.guard_trace[-1][env] == (mode > 0.0)
         token = algo.model.embed_token(
-            "action", torch.as_tensor(executed).unsqueeze(1), torch.full((2, 1), policy.t - 1, dtype=torch.long)
+            "action",
+            torch.as_tensor(executed).unsqueeze(1),
+            torch.full((2, 1), policy.t - 1, dtype=torch.long),
         )
         torch.testing.assert_close(policy.history[-1][:, -1:], token)
         policy.observe(np.zeros(2), np.zeros(2))
@@ -152,26 +157,27 @@ def test_with_both_guards_the_least_hazardous_throttle_within_the_speed_limit_wi
     assert executed[0, THROTTLE] == pytest.approx(-0.5)
 
 
-def test_online_crash_probability_equals_the_training_forward_of_the_same_step():
+def test_online_crash_probability_reads_this_steps_observation_and_the_candidate():
     algo = make_algo(hazard_horizon=5, hazard_guard=0.999)
     policy = algo.policy()
     recorded = []
     original = policy.predict_crash
-    policy.predict_crash = lambda candidates, cache, timestep: recorded.append(
-        original(candidates, cache, timestep)
-    ) or recorded[-1]
+
+    def recording(candidates, features):
+        recorded.append(original(candidates, features))
+        return recorded[-1]
+
+    policy.predict_crash = recording
     policy.reset(2, target_return=20.0, cost_budget=1.0)
-    obs = random_obs(np.random.default_rng(5))
-    action = policy.act(obs)
-    model, cfg = algo.model.eval(), algo.config
-    window = window_batch(
-        mask=torch.ones(2, 1, dtype=torch.bool),
-        obs={m: torch.as_tensor(obs[m]).unsqueeze(1) for m in ("state", "lidar")},
-        actions=torch.as_tensor(action).unsqueeze(1),
-        rtg=torch.as_tensor(policy.rtg_trace[0] * cfg.reward_scale, dtype=torch.float32).view(2, 1),
-        ctg=torch.as_tensor(policy.ctg_trace[0] * cfg.cost_scale, dtype=torch.float32).view(2, 1),
-        timesteps=torch.zeros(2, 1, dtype=torch.long),
-    )
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        obs = random_obs(rng)
+        action = policy.act(obs)
+        policy.observe(np.zeros(2), np.zeros(2))
+    model = algo.model
     with torch.no_grad():
-        expected = model.crash_probability(model(window).action_out[:, -1])
-    torch.testing.assert_close(recorded[0][:, 0], expected, atol=1e-5, rtol=1e-5)
+        normalized = model.normalizer({m: torch.as_tensor(obs[m]) for m in ("state", "lidar")})
+        expected = torch.sigmoid(
+            model.crash_logit(model.hazard_features(normalized), torch.as_tensor(action))
+        )
+    torch.testing.assert_close(recorded[-1][:, 0], expected, atol=1e-6, rtol=1e-6)

@@ -215,14 +215,17 @@ class FusionConfig(TransformerConfig):
     # the one predicted slowest). Why: overspeed is the cost a trained model still pays
     # (docs/research/speeding-cause.md), and it is decided by the speed the action leads to.
     speed_guard_margin_kph: float | None = None
-    # The hazard head (None: none): after the last update, a small head on the frozen model's
-    # action-token output learns P(a collision or departure within the next hazard_horizon steps |
-    # history, this action) from every window of the training episodes (hazard_steps updates of the
-    # head alone). It reads the model and never changes it: the policy, critics and dynamics heads
-    # are the weights training ended with. Why: the cost left once speeding is gone is collisions
-    # in dense traffic, and no head of CEWM predicts one (docs/research/speeding-cause.md).
+    # The hazard head (None: none): after the last update, a small network learns P(a collision or
+    # departure within the next hazard_horizon steps | this step's observation, this action) from
+    # every step of the training episodes (hazard_steps updates of the head alone). It reads the
+    # current observation only (normalized vectors, phi's image features), not the history: a
+    # head on the action-token output learned the crashing drivers' style from their history and
+    # predicted no crash of the model's own driving. It never changes the model: the policy,
+    # critics and dynamics heads are the weights training ended with. Why a hazard head at all: the
+    # cost left once speeding is gone is collisions in dense traffic, and no head of CEWM predicts
+    # one (docs/research/speeding-cause.md).
     hazard_horizon: int | None = None
-    hazard_steps: int = 3000
+    hazard_steps: int = 1000
     # Online (needs the hazard head): when the mode action's predicted hazard is above this
     # probability, the lower throttles of GUARD_THROTTLES (same steering) are scored too and the
     # highest one at or under it is executed (none is: the least hazardous). None: off.
@@ -345,10 +348,14 @@ class FusionModel(nn.Module):
             self.dynamics_heads = nn.ModuleDict({m: GaussianHead(width, d) for m, d in dims.items()})
         self.hazard_head: nn.Module | None = None
         if config.hazard_horizon is not None:
+            observed = sum(
+                config.feature_dim if m in IMAGE_MODALITIES else spec.obs_shapes[m][0]
+                for m in self.modalities
+            )
             # Drawn on a side stream, so the rest of the model and its training draw exactly what
             # they draw without the head (the head is re-initialised and fitted after training).
             with torch.random.fork_rng(devices=[]):
-                self.hazard_head = new_hazard_head(width)
+                self.hazard_head = new_hazard_head(observed + spec.action_dim)
 
     def encoder_parameters(self) -> list[nn.Parameter]:
         return list(self.encoder.parameters())
@@ -360,10 +367,20 @@ class FusionModel(nn.Module):
             apart |= {id(p) for p in self.hazard_head.parameters()}
         return [p for p in self.parameters() if id(p) not in apart]
 
-    def crash_probability(self, action_out: torch.Tensor) -> torch.Tensor:
-        """The hazard head's P(collision or departure within ``hazard_horizon`` steps) ``[...]``
-        from action-token outputs ``[..., W]``."""
-        return torch.sigmoid(self.hazard_head(action_out).squeeze(-1))
+    @torch.no_grad()
+    def hazard_features(self, normalized: dict[str, torch.Tensor]) -> torch.Tensor:
+        """What the hazard head reads of an observation: ``{m: [N, ...]}`` normalized -> ``[N, F]``
+        (vectors as they are, images as phi's features of them, which the head does not train)."""
+        parts = [
+            self.encoder.encoders[m](normalized[m]) if m in IMAGE_MODALITIES else normalized[m]
+            for m in self.modalities
+        ]
+        return torch.cat(parts, -1)
+
+    def crash_logit(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The hazard head's logit of a collision or departure within ``hazard_horizon`` steps,
+        from ``hazard_features [..., F]`` and actions ``[..., A]``: ``[...]``."""
+        return self.hazard_head(torch.cat([features, actions], -1)).squeeze(-1)
 
     def token_input(self, value: torch.Tensor) -> torch.Tensor:
         """What the network reads of a scaled return/cost token (Algorithm 2 works on the raw value)."""
@@ -509,9 +526,9 @@ class FusionModel(nn.Module):
         return (starts + torch.tensor([self.state_index, kinds - 1], device=device)).flatten()
 
 
-def new_hazard_head(width: int) -> nn.Module:
-    """The hazard head: action-token output ``[..., W]`` -> the logit of a crash within k steps."""
-    return mlp(width, (HAZARD_HIDDEN,), 1, activation=nn.GELU)
+def new_hazard_head(inputs: int) -> nn.Module:
+    """The hazard head: (observation features, action) -> the logit of a crash within k steps."""
+    return mlp(inputs, (HAZARD_HIDDEN, HAZARD_HIDDEN), 1, activation=nn.GELU)
 
 
 def crash_labels(batch: SequenceBatch, horizon: int) -> torch.Tensor:
@@ -525,10 +542,10 @@ def crash_labels(batch: SequenceBatch, horizon: int) -> torch.Tensor:
 def fit_hazard_head(
     model: FusionModel, train_set: Any, val_set: Any | None, seed: int, device: torch.device
 ) -> dict[str, float]:
-    """Re-initialise and fit ``model.hazard_head`` on the frozen model (eval mode: no dropout),
-    ``hazard_steps`` Adam updates on uniformly drawn training windows, every real position a
-    labelled example. Its own generators: the same ``seed`` gives the same head, and the global
-    random streams are left alone. Returns the last updates' and the held-out fit."""
+    """Re-initialise and fit ``model.hazard_head`` (the rest of the model frozen, in eval mode):
+    ``hazard_steps`` Adam updates on uniformly drawn training windows, every real step of a window
+    a labelled example. Its own generators: the same ``seed`` gives the same head, and the global
+    random streams are left alone. Returns the last updates' loss and the held-out fit."""
     config = model.config
     horizon = int(config.hazard_horizon)
     head = model.hazard_head
@@ -544,17 +561,8 @@ def fit_hazard_head(
     for step in range(config.hazard_steps):
         items = rng.integers(len(train_set), size=config.batch_size)
         batch = train_set.batch_type.collate([train_set[int(i)] for i in items]).to(device)
-        with torch.no_grad():
-            features = model(batch).action_out
-        logits = head(features).squeeze(-1)
-        weights = batch.mask.float()
-        loss = _masked_mean(
-            nn.functional.binary_cross_entropy_with_logits(
-                logits, crash_labels(batch, horizon), reduction="none"
-            ),
-            weights,
-            weights.sum().clamp_min(1.0),
-        )
+        features, actions, labels = _hazard_examples(model, batch, horizon, last_only=False)
+        loss = nn.functional.binary_cross_entropy_with_logits(model.crash_logit(features, actions), labels)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -566,15 +574,29 @@ def fit_hazard_head(
     return metrics
 
 
+def _hazard_examples(
+    model: FusionModel, batch: SequenceBatch, horizon: int, last_only: bool
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(features [N, F], actions [N, A], labels [N])`` of a batch's real steps (``last_only``:
+    each window's last step, which is always real)."""
+    keep = batch.mask.clone()
+    if last_only:
+        keep[:, :-1] = False
+    obs = {m: batch.obs[m][keep] for m in model.modalities}
+    features = model.hazard_features(model.normalizer(obs))
+    return features, batch.actions[keep], crash_labels(batch, horizon)[keep]
+
+
 @torch.no_grad()
 def _hazard_fit(model: FusionModel, val_set: Any, horizon: int, device: torch.device) -> dict[str, float]:
-    """The hazard head on every held-out window's last step (each step once, with its context)."""
+    """The hazard head on every held-out window's last step (so each held-out step once)."""
     probabilities, labels = [], []
     for start in range(0, len(val_set), HAZARD_EVAL_BATCH):
         items = [val_set[i] for i in range(start, min(start + HAZARD_EVAL_BATCH, len(val_set)))]
         batch = val_set.batch_type.collate(items).to(device)
-        probabilities.append(model.crash_probability(model(batch).action_out[:, -1]).cpu().numpy())
-        labels.append(crash_labels(batch, horizon)[:, -1].cpu().numpy())
+        features, actions, label = _hazard_examples(model, batch, horizon, last_only=True)
+        probabilities.append(torch.sigmoid(model.crash_logit(features, actions)).cpu().numpy())
+        labels.append(label.cpu().numpy())
     p, y = np.concatenate(probabilities).astype(np.float64), np.concatenate(labels)
     eps = 1e-7
     bce = -np.mean(y * np.log(p + eps) + (1 - y) * np.log(1 - p + eps))
@@ -1037,7 +1059,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
         action = model.policy_head.mode(head_input)
         if self.speed_guard_limit is not None or self.config.hazard_guard is not None:
-            action = self._guard(action, cache, timestep, normalized.get("state"))
+            action = self._guard(action, cache, timestep, normalized)
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))
         self.rtg_trace.append(self.rtg.squeeze(1).cpu().numpy() / self.config.reward_scale)
@@ -1047,7 +1069,11 @@ class FusionPolicy(BudgetConditionedPolicy):
         return action.cpu().numpy().astype(np.float32)
 
     def _guard(
-        self, action: torch.Tensor, cache: KVCache, timestep: torch.Tensor, state: torch.Tensor | None
+        self,
+        action: torch.Tensor,
+        cache: KVCache,
+        timestep: torch.Tensor,
+        normalized: dict[str, torch.Tensor],
     ) -> torch.Tensor:
         """``action [B, 2]`` after the guards: the speed guard (``speed_guard_margin_kph``: the
         next speed ``predict_next_speed`` gives must stay under ``speed_guard_limit``) and the
@@ -1055,17 +1081,19 @@ class FusionPolicy(BudgetConditionedPolicy):
         or under it). The mode is judged first; only if some env's mode fails is the ladder of
         lower throttles (``GUARD_THROTTLES``, same steering) judged, and the highest throttle that
         passes both is executed. None passes: among those within the speed limit the least
-        hazardous, and if none is within it the one predicted slowest."""
+        hazardous, and if none is within it the one predicted slowest. ``normalized``: this step's
+        normalized observation."""
         size = action.shape[0]
+        features = self.model.hazard_features(normalized) if self.config.hazard_guard is not None else None
 
         def judge(candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
             ok = torch.ones(candidates.shape[:2], dtype=torch.bool, device=action.device)
             speed = crash = None
             if self.speed_guard_limit is not None:
-                speed = self.predict_next_speed(candidates, cache, timestep, state)
+                speed = self.predict_next_speed(candidates, cache, timestep, normalized["state"])
                 ok &= speed <= self.speed_guard_limit
             if self.config.hazard_guard is not None:
-                crash = self.predict_crash(candidates, cache, timestep)
+                crash = self.predict_crash(candidates, features)
                 ok &= crash <= self.config.hazard_guard
             return ok, speed, crash
 
@@ -1106,12 +1134,13 @@ class FusionPolicy(BudgetConditionedPolicy):
         hidden, _ = model.transformer.infer(tokens, past=past, keep_last=1)
         return hidden[:, -1]
 
-    def predict_crash(self, candidates: torch.Tensor, cache: KVCache, timestep: torch.Tensor) -> torch.Tensor:
-        """The hazard head's crash probability ``[B, K]`` for each of ``candidates [B, K, 2]``."""
-        size, count = candidates.shape[:2]
-        return self.model.crash_probability(self._candidate_outputs(candidates, cache, timestep)).view(
-            size, count
-        )
+    def predict_crash(self, candidates: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """The hazard head's crash probability ``[B, K]`` for each of ``candidates [B, K, 2]`` taken
+        at this step, whose observation the head reads as ``features [B, F]``
+        (``FusionModel.hazard_features``)."""
+        count = candidates.shape[1]
+        expanded = features.unsqueeze(1).expand(-1, count, -1)
+        return torch.sigmoid(self.model.crash_logit(expanded, candidates))
 
     def predict_next_speed(
         self, candidates: torch.Tensor, cache: KVCache, timestep: torch.Tensor, state: torch.Tensor
