@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One-command entry points (see README):
-#   bash run.sh demo   install, then collect -> train FUSION -> evaluate -> report (quick preset)
+#   bash run.sh demo   install, then collect -> train FUSION and Safe-BC -> evaluate -> report (cpu-safe, 720 episodes)
 #   bash run.sh test   install, then run the whole test suite
 # Installs into ./.venv with Python 3.11. TORCH_SPEC overrides the torch requirement
 # (default: the CPU build torch==2.13.0; for a GPU use e.g. TORCH_SPEC="torch==2.13.0" with

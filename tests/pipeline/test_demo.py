@@ -51,8 +51,9 @@ def test_demo_runs_every_stage_then_reuses_them(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "already complete" in printed and printed.count("already trained") == 2
     assert printed.count("(already done)") == 6
-    # The verdict line compares FUSION with Safe-BC in both settings.
-    verdict = next(line for line in printed.splitlines() if line.startswith("FUSION vs bc-safe:"))
+    # The verdict line compares FUSION with Safe-BC and the cautious expert in both settings.
+    verdict = next(line for line in printed.splitlines() if line.startswith("FUSION (quick) vs bc-safe"))
+    assert "and expert:cautious, 1 test episodes per setting:" in verdict
     assert "policy-mismatch success" in verdict and "dynamics-mismatch success" in verdict
     assert json.loads((paths.evals / "fusion_policy-mismatch.json").read_text()) == first  # not re-run
     assert "the report is at" in printed
@@ -60,23 +61,35 @@ def test_demo_runs_every_stage_then_reuses_them(tmp_path, capsys):
 
 def write_overall(paths: DemoPaths, name: str, setting: str, success: float, cost: float) -> None:
     """An evaluation file holding only what the verdict reads."""
-    overall = {"success_rate": {"mean": success}, "cost": {"mean": cost}}
+    overall = {"success_rate": {"mean": success}, "cost": {"mean": cost}, "episodes": 18}
     paths.evals.mkdir(parents=True, exist_ok=True)
     record = {"schema": SCHEMA_NAME, "aggregates": {"overall": overall}}
     (paths.evals / f"{name}_{setting}.json").write_text(json.dumps(record))
 
 
-@pytest.mark.parametrize("fusion_dynamics_success, trails", [(0.5, True), (0.9, False)])
-def test_the_verdict_points_to_the_preset_that_leads_only_when_fusion_trails(
-    tmp_path, fusion_dynamics_success, trails
-):
+@pytest.mark.parametrize(
+    "fusion_dynamics_success, behind",
+    [
+        (0.5, "bc-safe in dynamics-mismatch and expert:cautious in dynamics-mismatch"),
+        (0.8, "expert:cautious in dynamics-mismatch"),
+        (0.9, None),
+    ],
+)
+def test_the_verdict_names_every_comparison_fusion_trails(tmp_path, fusion_dynamics_success, behind):
     paths = DemoPaths(tmp_path)
     write_overall(paths, "fusion", "policy-mismatch", 0.9, 0.2)
     write_overall(paths, "fusion", "dynamics-mismatch", fusion_dynamics_success, 0.3)
     for setting in ("policy-mismatch", "dynamics-mismatch"):
-        write_overall(paths, "bc-safe", setting, 0.8, 0.25)
-    verdict = demo_verdict(paths)
-    assert verdict.startswith("FUSION vs bc-safe: policy-mismatch success 0.90 (cost 0.20) vs 0.80")
-    assert f"dynamics-mismatch success {fusion_dynamics_success:.2f}" in verdict
-    assert ("trails bc-safe" in verdict) is trails
-    assert ("--preset cpu-safe" in verdict) is trails
+        write_overall(paths, "bc-safe", setting, 0.7, 0.25)
+        write_overall(paths, "expert", setting, 0.85, 0.15)
+    verdict = demo_verdict(paths, "cpu-safe", "expert:cautious")
+    assert verdict.startswith(
+        "FUSION (cpu-safe) vs bc-safe and expert:cautious, 18 test episodes per setting: "
+        "policy-mismatch success 0.90 (cost 0.20), bc-safe 0.70 (0.25), expert:cautious 0.85 (0.15); "
+        f"dynamics-mismatch success {fusion_dynamics_success:.2f} (cost 0.30)"
+    )
+    if behind is None:
+        assert "trails" not in verdict
+    else:
+        assert f"FUSION trails {behind} on these few episodes" in verdict
+        assert "docs/research/speeding-cause.md" in verdict

@@ -1,5 +1,5 @@
-"""``fusiondrive demo``: collect -> train FUSION and Safe-BC -> evaluate both settings beside the
-IDM expert -> report, and one verdict line.
+"""``fusiondrive demo``: collect -> train FUSION (the recommended ``cpu-safe`` preset) and Safe-BC
+-> evaluate both settings beside the cautious IDM expert -> report, and one verdict line.
 
 Each stage leaves its output under the demo directory and is skipped when rerun if that output
 is complete, so an interrupted demo continues where it stopped.
@@ -26,16 +26,19 @@ class DemoConfig:
     """What the demo runs; ``fusiondrive demo`` uses the defaults (tests shrink them)."""
 
     collect_preset: str = "quick"
-    collect_episodes: int | None = None  # None: the preset's
-    train_preset: str = "quick"  # FUSION's preset
+    # The recommended recipe's data size: at the quick preset's 180 episodes FUSION trails Safe-BC
+    # (docs/research/small-data.md). None: the preset's.
+    collect_episodes: int | None = 720
+    train_preset: str = "cpu-safe"  # FUSION's preset: the one the README recommends
     baseline_preset: str = "quick"  # Safe-BC's preset
     train_steps: int | None = None  # None: the preset's
     train_overrides: dict[str, Any] = field(default_factory=dict)
     baseline_steps: int | None = None  # None: the baseline's quick preset
-    # Two episodes per road per setting: every road exercised, small enough for 2 cores.
-    episodes_per_road: int = 2
+    # Three episodes per road per setting: every road exercised, small enough for 2 cores (a
+    # smoke-size comparison; the measured ones are over 180 paired scenarios, speeding-cause.md).
+    episodes_per_road: int = 3
     eval_roads: tuple[str, ...] | None = None  # None: the dataset's roads
-    expert: str = "expert:normal"
+    expert: str = "expert:cautious"  # the data's most careful driver: the teacher to beat
 
 
 @dataclass
@@ -98,7 +101,7 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     started = _stage(f"report -> {paths.report}")
     index = build_report([str(paths.run), str(paths.evals)], paths.report)
     _done("report", started)
-    print(demo_verdict(paths), flush=True)
+    print(demo_verdict(paths, config.train_preset, config.expert), flush=True)
     print(f"demo finished in {time.perf_counter() - total:.0f} s; the report is at {index}", flush=True)
     return index
 
@@ -185,29 +188,32 @@ def _evaluate(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
         _done("evaluate", started)
 
 
-def demo_verdict(paths: DemoPaths) -> str:
-    """One line: FUSION's success and cost against Safe-BC's in both settings, and what to do
-    if FUSION trails (the demo's budget is small; the recipe the README recommends is the
-    cpu-safe preset on 720 episodes, docs/research/speeding-cause.md)."""
+def demo_verdict(paths: DemoPaths, preset: str, expert: str) -> str:
+    """One line: FUSION's success and cost against Safe-BC's and the expert's in both settings,
+    on how many episodes, and where FUSION trails either (with where the measured comparison is)."""
     from fusiondrive.eval.evaluate import load_evaluation
 
     def overall(name: str, setting: str) -> dict[str, Any]:
         return load_evaluation(paths.evals / f"{name}_{setting}.json")["aggregates"]["overall"]
 
-    parts, trails = [], False
+    parts, behind = [], []
     for setting in ("policy-mismatch", "dynamics-mismatch"):
-        ours, theirs = overall("fusion", setting), overall(DEMO_BASELINE, setting)
-        ours_success, their_success = ours["success_rate"]["mean"], theirs["success_rate"]["mean"]
-        trails |= ours_success < their_success
-        parts.append(
-            f"{setting} success {ours_success:.2f} (cost {ours['cost']['mean']:.2f}) vs "
-            f"{their_success:.2f} (cost {theirs['cost']['mean']:.2f})"
-        )
-    line = f"FUSION vs {DEMO_BASELINE}: " + "; ".join(parts)
-    if trails:
+        ours = overall("fusion", setting)
+        row = [f"{setting} success {ours['success_rate']['mean']:.2f} (cost {ours['cost']['mean']:.2f})"]
+        for name, label in ((DEMO_BASELINE, DEMO_BASELINE), ("expert", expert)):
+            theirs = overall(name, setting)
+            row.append(f"{label} {theirs['success_rate']['mean']:.2f} ({theirs['cost']['mean']:.2f})")
+            if ours["success_rate"]["mean"] < theirs["success_rate"]["mean"]:
+                behind.append(f"{label} in {setting}")
+        parts.append(", ".join(row))
+    episodes = overall("fusion", "policy-mismatch")["episodes"]
+    line = (
+        f"FUSION ({preset}) vs {DEMO_BASELINE} and {expert}, {episodes} test episodes per setting: "
+        + "; ".join(parts)
+    )
+    if behind:
         line += (
-            f" -- FUSION trails {DEMO_BASELINE} at the demo's quick preset on 180 episodes; the "
-            "recommended recipe is 720 episodes and the cpu-safe preset (collect --episodes 720, "
-            "train --preset cpu-safe: docs/research/speeding-cause.md, docs/fusion.md)"
+            f" -- FUSION trails {' and '.join(behind)} on these few episodes; over 180 paired test "
+            "scenarios per setting the measured comparison is in docs/research/speeding-cause.md"
         )
     return line
