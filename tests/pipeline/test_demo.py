@@ -70,7 +70,7 @@ def write_overall(paths: DemoPaths, name: str, setting: str, success: float, cos
 @pytest.mark.parametrize(
     "fusion_dynamics_success, behind",
     [
-        (0.5, "bc-safe in dynamics-mismatch and expert:cautious in dynamics-mismatch"),
+        (0.5, "bc-safe and expert:cautious in dynamics-mismatch"),
         (0.8, "expert:cautious in dynamics-mismatch"),
         (0.9, None),
     ],

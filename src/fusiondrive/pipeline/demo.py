@@ -200,12 +200,15 @@ def demo_verdict(paths: DemoPaths, preset: str, expert: str) -> str:
     for setting in ("policy-mismatch", "dynamics-mismatch"):
         ours = overall("fusion", setting)
         row = [f"{setting} success {ours['success_rate']['mean']:.2f} (cost {ours['cost']['mean']:.2f})"]
+        ahead_of_us = []
         for name, label in ((DEMO_BASELINE, DEMO_BASELINE), ("expert", expert)):
             theirs = overall(name, setting)
             row.append(f"{label} {theirs['success_rate']['mean']:.2f} ({theirs['cost']['mean']:.2f})")
             if ours["success_rate"]["mean"] < theirs["success_rate"]["mean"]:
-                behind.append(f"{label} in {setting}")
+                ahead_of_us.append(label)
         parts.append(", ".join(row))
+        if ahead_of_us:
+            behind.append(f"{' and '.join(ahead_of_us)} in {setting}")
     episodes = overall("fusion", "policy-mismatch")["episodes"]
     line = (
         f"FUSION ({preset}) vs {DEMO_BASELINE} and {expert}, {episodes} test episodes per setting: "
@@ -213,7 +216,7 @@ def demo_verdict(paths: DemoPaths, preset: str, expert: str) -> str:
     )
     if behind:
         line += (
-            f" -- FUSION trails {' and '.join(behind)} on these few episodes; over 180 paired test "
+            f" -- FUSION trails {', '.join(behind)} on these few episodes; over 180 paired test "
             "scenarios per setting the measured comparison is in docs/research/speeding-cause.md"
         )
     return line
