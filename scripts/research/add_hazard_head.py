@@ -24,7 +24,7 @@ import torch
 from fusiondrive.algos import runs
 from fusiondrive.algos.presets import config_from_dict, config_to_dict
 from fusiondrive.algos.registry import get_algorithm
-from fusiondrive.algos.trainer import build_sampler
+from fusiondrive.algos.trainer import run_samplers
 from fusiondrive.spec import CHECKPOINT_DIR, FINAL_CHECKPOINT, LAST_CHECKPOINT, METRICS_FILE, RUN_FILE
 
 HAZARD_KEY = "hazard_head."
@@ -49,10 +49,7 @@ def main() -> None:
     config = config_from_dict(entry.cls.config_cls, settings)
     dataset = runs.open_run_dataset(info)
     val_eps = np.asarray(info.validation_episodes, dtype=np.int64)
-    base = np.setdiff1d(np.arange(dataset.num_episodes), val_eps)
-    train_eps = np.asarray(entry.cls.select_episodes(dataset, config, base), dtype=np.int64)
-    train_set = build_sampler(dataset, entry.cls, config, train_eps)
-    val_set = build_sampler(dataset, entry.cls, config, val_eps) if len(val_eps) else None
+    train_set, val_set = run_samplers(dataset, entry, config, val_eps)
 
     algo = entry.cls(config, info.data_spec, "cpu")
     payload = runs.load_checkpoint(args.run / CHECKPOINT_DIR / FINAL_CHECKPOINT)

@@ -121,6 +121,20 @@ def build_sampler(dataset: Any, algo_cls: type[Algorithm], config: AlgoConfig, e
     raise TypeError(f"{type(config).__name__} must subclass SequenceConfig or TransitionConfig")
 
 
+def run_samplers(
+    dataset: Any, entry: AlgoEntry, config: AlgoConfig, val_eps: np.ndarray
+) -> tuple[Any, Any | None]:
+    """A run's ``(training sampler, held-out sampler or None)``: it trains on every episode not
+    held out, as the algorithm's ``select_episodes`` keeps them, and validates on ``val_eps``."""
+    base = np.setdiff1d(np.arange(dataset.num_episodes), val_eps)
+    train_eps = np.asarray(entry.cls.select_episodes(dataset, config, base), dtype=np.int64)
+    if len(train_eps) == 0:
+        raise UserError(f"{entry.name} selects no training episodes from this dataset; collect more data")
+    train_set = build_sampler(dataset, entry.cls, config, train_eps)
+    val_set = build_sampler(dataset, entry.cls, config, val_eps) if len(val_eps) else None
+    return train_set, val_set
+
+
 def item_weights(
     dataset: Any, algo_cls: type[Algorithm], config: AlgoConfig, sampler: Any
 ) -> np.ndarray | None:
@@ -339,7 +353,6 @@ def _train(
             config = build_config(entry, overrides=config_to_dict(config), steps=steps)
         seed, preset, spec = info.seed, info.preset, info.data_spec
         val_eps = np.asarray(info.validation_episodes, dtype=np.int64)
-        train_eps = np.setdiff1d(np.arange(dataset.num_episodes), val_eps) if len(val_eps) else None
         record = json.loads((out_dir / RUN_FILE).read_text())
         record["config"] = config_to_dict(config)
     else:
@@ -350,17 +363,12 @@ def _train(
             from fusiondrive.data import split_episodes
 
             # Held-out trajectories of the training data, never the evaluation's test scenarios.
-            train_eps, val_eps = split_episodes(dataset, val_fraction, seed)
+            _, val_eps = split_episodes(dataset, val_fraction, seed)
         else:
-            train_eps, val_eps = None, np.zeros(0, dtype=np.int64)
+            val_eps = np.zeros(0, dtype=np.int64)
         record = _run_record(entry, config, preset, seed, spec, dataset, val_eps)
 
-    base = np.arange(dataset.num_episodes) if train_eps is None else train_eps
-    train_eps = np.asarray(entry.cls.select_episodes(dataset, config, base), dtype=np.int64)
-    if len(train_eps) == 0:
-        raise UserError(f"{entry.name} selects no training episodes from this dataset; collect more data")
-    train_set = build_sampler(dataset, entry.cls, config, train_eps)
-    val_set = build_sampler(dataset, entry.cls, config, val_eps) if len(val_eps) else None
+    train_set, val_set = run_samplers(dataset, entry, config, val_eps)
 
     seed_everything(seed)
     algo = entry.cls(config, spec, torch_device)
