@@ -8,7 +8,6 @@ import pytest
 import torch
 
 from fusiondrive.algos.fusion import (
-    GUARD_THROTTLES,
     THROTTLE,
     FusionConfig,
     crash_labels,
@@ -18,7 +17,7 @@ from fusiondrive.algos.trainer import train
 from fusiondrive.data.sampler import OfflineDataset, SequenceSampler
 from fusiondrive.errors import UserError
 from tests.algos.helpers_fusion import TINY, window_batch, write_learnable_dataset
-from tests.algos.test_fusion_speed_guard import make_algo, random_obs
+from tests.algos.test_fusion_speed_guard import check_ladder_steps, make_algo, random_obs
 
 
 def test_steps_to_crash_counts_to_the_next_collision_or_departure_of_the_same_episode(tmp_path):
@@ -123,25 +122,7 @@ def test_guard_executes_the_highest_throttle_predicted_at_or_under_the_hazard_li
         return 0.3 + 0.5 * candidates[:, :, THROTTLE]
 
     policy.predict_crash = hazard
-    policy.reset(2)
-    rng = np.random.default_rng(0)
-    for _ in range(3):
-        executed = policy.act(random_obs(rng))
-        own = seen[0][:, 0]  # the first call of a step judges the mode alone
-        for env in range(2):
-            mode = float(own[env, THROTTLE])
-            expected = mode if mode <= 0.0 else max(t for t in GUARD_THROTTLES if t <= 0.0)
-            assert executed[env, THROTTLE] == pytest.approx(expected)
-            assert executed[env, 0] == pytest.approx(float(own[env, 0]))  # steering untouched
-            assert policy.guard_trace[-1][env] == (mode > 0.0)
-        token = algo.model.embed_token(
-            "action",
-            torch.as_tensor(executed).unsqueeze(1),
-            torch.full((2, 1), policy.t - 1, dtype=torch.long),
-        )
-        torch.testing.assert_close(policy.history[-1][:, -1:], token)
-        policy.observe(np.zeros(2), np.zeros(2))
-        seen.clear()
+    check_ladder_steps(algo, policy, seen, limit=0.0)  # 0.3 + 0.5 * throttle <= 0.3
 
 
 def test_with_both_guards_the_least_hazardous_throttle_within_the_speed_limit_wins():

@@ -121,19 +121,26 @@ def test_guard_executes_the_highest_throttle_predicted_within_the_limit_and_reme
         return 30.0 + 10.0 * candidates[:, :, THROTTLE]
 
     policy.predict_next_speed = physics
+    check_ladder_steps(algo, policy, seen, limit=0.8)
+
+
+def check_ladder_steps(algo, policy, seen, limit, steps=3):
+    """Drive 2 envs ``steps`` steps with a made-up predictor that lets through throttles up to
+    ``limit``: each step must execute the mode's throttle if it is within, else the highest ladder
+    throttle within (steering untouched), flag that in ``guard_trace``, and leave the executed
+    action in the context. ``seen``: the candidates the predictor was given (the first of a step
+    holds the mode; candidate 0 of every call is the mode), cleared after each step."""
     policy.reset(2)
     rng = np.random.default_rng(0)
-    for _ in range(3):
-        obs = random_obs(rng)
-        executed = policy.act(obs)
-        own = seen[-1][:, 0]
-        ladder = [t for t in GUARD_THROTTLES]
+    for _ in range(steps):
+        executed = policy.act(random_obs(rng))
+        own = seen[0][:, 0]
         for env in range(2):
             mode = float(own[env, THROTTLE])
-            expected = mode if mode <= 0.8 else max(t for t in ladder if t <= 0.8)
+            expected = mode if mode <= limit else max(t for t in GUARD_THROTTLES if t <= limit)
             assert executed[env, THROTTLE] == pytest.approx(expected)
             assert executed[env, 0] == pytest.approx(float(own[env, 0]))  # steering untouched
-            assert policy.guard_trace[-1][env] == (mode > 0.8)
+            assert policy.guard_trace[-1][env] == (mode > limit)
         # The context remembers the executed action, not the proposal.
         token = algo.model.embed_token(
             "action",
@@ -142,6 +149,7 @@ def test_guard_executes_the_highest_throttle_predicted_within_the_limit_and_reme
         )
         torch.testing.assert_close(policy.history[-1][:, -1:], token)
         policy.observe(np.zeros(2), np.zeros(2))
+        seen.clear()
 
 
 def test_guard_brakes_hardest_when_no_throttle_keeps_the_limit():
