@@ -32,8 +32,11 @@ SMOKE_DEMO = DemoConfig(
 
 @pytest.mark.metadrive
 def test_demo_runs_every_stage_then_reuses_them(tmp_path, capsys):
-    index = run_demo(tmp_path / "demo", workers=1, config=SMOKE_DEMO)
+    # Two workers: FUSION trains in one while the other trains and evaluates Safe-BC and the expert.
+    index = run_demo(tmp_path / "demo", workers=2, config=SMOKE_DEMO)
     assert index.is_file() and "Table I form" in index.read_text()
+    printed = capsys.readouterr().out
+    assert "train FUSION beside the baseline and expert (two workers" in printed
     paths = DemoPaths(tmp_path / "demo")
     evaluations = sorted(p.name for p in paths.evals.glob("*.json"))
     assert evaluations == [
@@ -45,8 +48,8 @@ def test_demo_runs_every_stage_then_reuses_them(tmp_path, capsys):
         "fusion_policy-mismatch.json",
     ]
     first = json.loads((paths.evals / "fusion_policy-mismatch.json").read_text())
-    capsys.readouterr()
 
+    # One worker runs the same stages in this process, one after another: here all of them are done.
     run_demo(tmp_path / "demo", workers=1, config=SMOKE_DEMO)
     printed = capsys.readouterr().out
     assert "already complete" in printed and printed.count("already trained") == 2

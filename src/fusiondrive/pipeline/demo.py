@@ -2,7 +2,10 @@
 -> evaluate both settings beside the cautious IDM expert -> report, and one verdict line.
 
 Each stage leaves its output under the demo directory and is skipped when rerun if that output
-is complete, so an interrupted demo continues where it stopped.
+is complete, so an interrupted demo continues where it stopped. With two or more workers FUSION
+trains on one core while the other trains Safe-BC and evaluates it and the expert (nothing there
+waits for FUSION), each with one torch thread: one thread trains as fast as two on this model, so
+the side work costs no FUSION time.
 """
 
 from __future__ import annotations
@@ -96,14 +99,21 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     paths.root.mkdir(parents=True, exist_ok=True)
     total = time.perf_counter()
     _collect(paths, config, workers)
-    _train(paths, config)
-    _evaluate(paths, config, workers)
+    _train_fusion_beside_the_others(paths, config, workers)
+    for setting in SETTINGS:
+        _evaluate_one(paths, config, str(paths.run), "fusion", setting, workers, verbose=True)
     started = _stage(f"report -> {paths.report}")
     index = build_report([str(paths.run), str(paths.evals)], paths.report)
     _done("report", started)
     print(demo_verdict(paths, config.train_preset, config.expert), flush=True)
     print(f"demo finished in {time.perf_counter() - total:.0f} s; the report is at {index}", flush=True)
     return index
+
+
+SETTINGS = ("policy-mismatch", "dynamics-mismatch")
+# The two halves of the work between collecting and evaluating FUSION: they share nothing.
+FUSION_BRANCH = "fusion"
+OTHERS_BRANCH = "baseline and expert"
 
 
 def _collect(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
@@ -120,72 +130,111 @@ def _collect(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
     _done("collect", started, " (already complete)" if result.units_run == 0 else "")
 
 
-def _train(paths: DemoPaths, config: DemoConfig) -> None:
-    """FUSION and the baseline, each resumed from its last checkpoint if one is there."""
+def _train_fusion_beside_the_others(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
+    """FUSION's training and the baseline's training and evaluations (and the expert's): side by
+    side in two single-threaded workers when there are two, one after the other in this process
+    otherwise."""
+    from fusiondrive.executor import ExecutorConfig, run_tasks
+
+    branches = [(FUSION_BRANCH, str(paths.root), config), (OTHERS_BRANCH, str(paths.root), config)]
+    if workers == 1:
+        for branch in branches:
+            _run_branch({"side_by_side": False}, branch)
+        return
+    print(f"== train FUSION beside the {OTHERS_BRANCH} (two workers, one torch thread each)", flush=True)
+    with run_tasks(_init_branch_worker, _run_branch, branches, ExecutorConfig(workers=2)) as run:
+        for _ in run:
+            pass
+
+
+def _init_branch_worker() -> dict[str, Any]:
+    from fusiondrive.pipeline.runners import init_job_worker
+
+    return {**init_job_worker(threads=1), "side_by_side": True}
+
+
+def _run_branch(worker: dict[str, Any], branch: tuple[str, str, DemoConfig]) -> None:
+    """Executor task (or a plain call): one branch of ``_train_fusion_beside_the_others``."""
+    name, root, config = branch
+    paths = DemoPaths(Path(root))
+    side_by_side = worker["side_by_side"]
+    if name == FUSION_BRANCH:
+        _train_one(paths, DEMO_ALGORITHM, config.train_preset, config.train_steps, config.train_overrides)
+        return
+    # Its progress bar and episode counters would break the FUSION bar's line; the stage lines say enough.
+    verbose = not side_by_side
+    _train_one(paths, DEMO_BASELINE, config.baseline_preset, config.baseline_steps, {}, progress=verbose)
+    baseline = str(paths.run_of(DEMO_BASELINE))
+    for target, name in ((baseline, DEMO_BASELINE), (config.expert, "expert")):
+        for setting in SETTINGS:
+            _evaluate_one(paths, config, target, name, setting, 1, verbose)
+
+
+def _train_one(
+    paths: DemoPaths,
+    algorithm: str,
+    preset: str,
+    steps: int | None,
+    overrides: dict[str, Any],
+    progress: bool = True,
+) -> None:
+    """Train one run, resumed from its last checkpoint if one is there."""
     from fusiondrive.algos.trainer import train
 
-    for algorithm, preset, steps, overrides in (
-        (DEMO_ALGORITHM, config.train_preset, config.train_steps, config.train_overrides),
-        (DEMO_BASELINE, config.baseline_preset, config.baseline_steps, {}),
-    ):
-        run_dir = paths.run_of(algorithm)
-        started = _stage(f"train {algorithm} ({preset} preset) -> {run_dir}")
-        if (run_dir / CHECKPOINT_DIR / FINAL_CHECKPOINT).is_file():
-            _done("train", started, " (already trained)")
-            continue
-        resume = (run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT).is_file()
-        train(
-            algorithm,
-            paths.data,
-            run_dir,
-            preset=preset,
-            steps=steps,
-            seed=DEMO_TRAINING_SEED,
-            device="cpu",
-            resume=resume,
-            overrides=None if resume else dict(overrides),
-        )
-        _done("train", started, " (resumed)" if resume else "")
+    run_dir = paths.run_of(algorithm)
+    started = _stage(f"train {algorithm} ({preset} preset) -> {run_dir}")
+    if (run_dir / CHECKPOINT_DIR / FINAL_CHECKPOINT).is_file():
+        _done(f"train {algorithm}", started, " (already trained)")
+        return
+    resume = (run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT).is_file()
+    train(
+        algorithm,
+        paths.data,
+        run_dir,
+        preset=preset,
+        steps=steps,
+        seed=DEMO_TRAINING_SEED,
+        device="cpu",
+        resume=resume,
+        overrides=None if resume else dict(overrides),
+        progress=progress,
+    )
+    _done(f"train {algorithm}", started, " (resumed)" if resume else "")
 
 
-def _evaluate(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
-    """FUSION, the baseline and the expert in both settings, on the same test seeds."""
+def _evaluate_one(
+    paths: DemoPaths, config: DemoConfig, target: str, name: str, setting: str, workers: int, verbose: bool
+) -> None:
+    """One target in one setting on the demo's test seeds (the same for every target), written to
+    ``evals/<name>_<setting>.json``; skipped when that file is a finished evaluation."""
     from fusiondrive.data import OfflineDataset
     from fusiondrive.eval.evaluate import evaluate
 
-    dataset = OfflineDataset(paths.data)
-    roads = config.eval_roads or tuple(dataset.env_config.roads)
+    roads = config.eval_roads or tuple(OfflineDataset(paths.data).env_config.roads)
     episodes = config.episodes_per_road * len(roads)
-    start_seed = EVAL_SEED_START  # above every collected seed; the same for every evaluation
-    baseline = str(paths.run_of(DEMO_BASELINE))
-    evaluations = [
-        (str(paths.run), "policy-mismatch", paths.evals / "fusion_policy-mismatch.json", True),
-        (str(paths.run), "dynamics-mismatch", paths.evals / "fusion_dynamics-mismatch.json", False),
-        (baseline, "policy-mismatch", paths.evals / f"{DEMO_BASELINE}_policy-mismatch.json", False),
-        (baseline, "dynamics-mismatch", paths.evals / f"{DEMO_BASELINE}_dynamics-mismatch.json", False),
-        (config.expert, "policy-mismatch", paths.evals / "expert_policy-mismatch.json", False),
-        (config.expert, "dynamics-mismatch", paths.evals / "expert_dynamics-mismatch.json", False),
-    ]
-    for target, setting, eval_out, record_frames in evaluations:
-        started = _stage(f"evaluate {target} ({setting}, {episodes} episodes) -> {eval_out}")
-        if _finished_evaluation(eval_out):
-            _done("evaluate", started, " (already done)")
-            continue
-        evaluate(
-            target,
-            setting,
-            episodes,
-            start_seed,
-            roads=config.eval_roads,
-            workers=workers,
-            # One worker: the episodes run in this process, so the six evaluations pay no
-            # simulator-worker start-up each (about 4 s apiece here); more workers run in a pool.
-            in_process=workers == 1,
-            out=eval_out,
-            data=str(paths.data) if target.startswith("expert:") else None,
-            record_frames=record_frames,
-        )
-        _done("evaluate", started)
+    eval_out = paths.evals / f"{name}_{setting}.json"
+    started = _stage(f"evaluate {target} ({setting}, {episodes} episodes) -> {eval_out}")
+    if _finished_evaluation(eval_out):
+        _done("evaluate", started, " (already done)")
+        return
+    result = evaluate(
+        target,
+        setting,
+        episodes,
+        EVAL_SEED_START,  # above every collected seed
+        roads=config.eval_roads,
+        workers=workers,
+        # One worker: the episodes run in this process, so the evaluations pay no simulator-worker
+        # start-up each (about 4 s apiece here); more workers run in a pool.
+        in_process=workers == 1,
+        out=eval_out,
+        data=str(paths.data) if target.startswith("expert:") else None,
+        record_frames=name == "fusion" and setting == SETTINGS[0],
+        verbose=verbose,
+    )
+    overall = result["aggregates"]["overall"]
+    note = f" (success {overall['success_rate']['mean']:.2f}, cost {overall['cost']['mean']:.2f})"
+    _done(f"evaluate {name} {setting}", started, note)
 
 
 def demo_verdict(paths: DemoPaths, preset: str, expert: str) -> str:
