@@ -337,9 +337,15 @@ def _window_batch(policy, obs_list, actions, start, end):
     )
 
 
-def test_first_action_comes_from_the_true_initial_context_and_later_ones_match_training_windows():
-    algo = make_algo()
+# "dt": the history and the current step go through the transformer in one pass; "fusion": the
+# critics read the history first, then the current step runs against its keys/values.
+@pytest.mark.parametrize("token_update", ["dt", "fusion"])
+def test_first_action_comes_from_the_true_initial_context_and_later_ones_match_training_windows(
+    token_update,
+):
+    algo = make_algo(token_update=token_update)
     policy = algo.policy()
+    assert policy.use_critics == (token_update == "fusion")
     horizon = algo.config.context_length
     policy.reset(2, target_return=20.0, cost_budget=1.0)
     rng = np.random.default_rng(3)

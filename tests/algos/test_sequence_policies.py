@@ -31,17 +31,17 @@ def _record_window_lengths(policy) -> list[int]:
     seen: list[int] = []
     model = policy.model
     if isinstance(policy, FusionPolicy):
-        # act runs the cached complete steps (4 or 3 tokens each), then the current step's tokens
-        # (all but its action) against their keys/values: count the tokens of both calls.
+        # act runs the cached complete steps (4 or 3 tokens each) and the current step's tokens (all
+        # but its action): in one call, or (when the critics set the tokens) the current step against
+        # the cached steps' keys/values. The call whose context ends one token short of a whole step
+        # is the window.
         kinds = len(model.token_kinds)
         infer = model.transformer.infer
-        tokens_this_step: list[int] = []
 
         def counting_infer(tokens, past=None, keep_last=None):
-            tokens_this_step.append(tokens.shape[1])
-            if tokens.shape[1] == kinds - 1:  # the current step: the last call of this act
-                seen.append((sum(tokens_this_step) + 1) // kinds)
-                tokens_this_step.clear()
+            context = tokens.shape[1] + (past[0][0].shape[2] if past else 0)
+            if context % kinds == kinds - 1:
+                seen.append((context + 1) // kinds)
             return infer(tokens, past=past, keep_last=keep_last)
 
         model.transformer.infer = counting_infer

@@ -31,12 +31,15 @@ SMOKE_DEMO = DemoConfig(
 
 
 @pytest.mark.metadrive
-def test_demo_runs_every_stage_then_reuses_them(tmp_path, capsys):
+def test_demo_runs_every_stage_then_reuses_them(tmp_path, capfd):
     # Two workers: FUSION trains in one while the other trains and evaluates Safe-BC and the expert.
     index = run_demo(tmp_path / "demo", workers=2, config=SMOKE_DEMO)
     assert index.is_file() and "Table I form" in index.read_text()
-    printed = capsys.readouterr().out
+    printed = capfd.readouterr().out  # the file descriptor: the two workers print there too
     assert "train FUSION beside the baseline and expert (two workers" in printed
+    # Side by side, training reports whole lines (no bars), and the workers' evaluations their outcome.
+    assert "   fusion: 2/2 updates\n" in printed and "   bc-safe: 2/2 updates\n" in printed
+    assert "evaluate expert policy-mismatch: " in printed and "(success " in printed
     paths = DemoPaths(tmp_path / "demo")
     evaluations = sorted(p.name for p in paths.evals.glob("*.json"))
     assert evaluations == [
@@ -51,7 +54,7 @@ def test_demo_runs_every_stage_then_reuses_them(tmp_path, capsys):
 
     # One worker runs the same stages in this process, one after another: here all of them are done.
     run_demo(tmp_path / "demo", workers=1, config=SMOKE_DEMO)
-    printed = capsys.readouterr().out
+    printed = capfd.readouterr().out
     assert "already complete" in printed and printed.count("already trained") == 2
     assert printed.count("(already done)") == 6
     # The verdict line compares FUSION with Safe-BC and the cautious expert in both settings.

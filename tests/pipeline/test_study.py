@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -262,29 +263,47 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _start_ray_head(ray_bin: Path, temp_dir: str) -> tuple[subprocess.Popen, int]:
+    """A local Ray head (``--block``) accepting connections: ``(process, port)``. Once in a full
+    suite on this 2-core box ``ray start --head`` exited with status 1 and started alone at once,
+    so a head that exits is started again once, on a new port, with the first one's log shown."""
+    failures = []
+    for _attempt in range(2):
+        port = _free_port()
+        log = Path(temp_dir) / f"head-{port}.log"
+        with log.open("w") as sink:
+            head = subprocess.Popen(
+                [str(ray_bin), "start", "--head", "--port", str(port), "--node-ip-address", "127.0.0.1",
+                 "--num-cpus", "2", "--object-store-memory", "100000000", "--include-dashboard", "false",
+                 "--temp-dir", temp_dir, "--block"],
+                stdout=sink,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )  # fmt: skip
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and head.poll() is None:
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+                return head, port
+            time.sleep(0.5)
+        if head.poll() is None:  # not listening after two minutes: stop its whole session
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(head.pid, signal.SIGTERM)
+            head.wait(timeout=30)
+        tail = log.read_text()[-1500:]
+        failures.append(f"ray start --head (port {port}) exited with {head.poll()}:\n{tail}")
+        warnings.warn(failures[-1], stacklevel=1)
+    pytest.fail("\n\n".join(failures))
+
+
 @pytest.mark.ray
 def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset, request):
     pytest.importorskip("ray")
     ray_bin = Path(sys.executable).with_name("ray")
     if not ray_bin.exists():
         pytest.skip("the ray command is not installed next to this Python")
-    port = _free_port()
     temp_dir = tempfile.mkdtemp(prefix="/tmp/rt")  # short: Ray's socket paths have a length limit
-    head = subprocess.Popen(
-        [str(ray_bin), "start", "--head", "--port", str(port), "--node-ip-address", "127.0.0.1",
-         "--num-cpus", "2", "--object-store-memory", "100000000", "--include-dashboard", "false",
-         "--temp-dir", temp_dir, "--block"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )  # fmt: skip
+    head, port = _start_ray_head(ray_bin, temp_dir)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
-                break
-            assert head.poll() is None, "ray start --head exited"
-            time.sleep(0.5)
         time.sleep(3)  # the GCS accepts connections before the raylet has registered
         spec = write_spec(tmp_path / "spec.yaml", dataset)
         on_ray = run_study(spec, tmp_path / "ray", workers=2, backend="ray", address=f"127.0.0.1:{port}")

@@ -14,14 +14,23 @@ dates, process ids, the git commit, the sha256 of ``torch.save`` bytes, and the 
 directory, which is written as ``<tmp>``. A change that is meant to change these numbers (new
 training code, another simulator version) rewrites the golden file from the text this test
 leaves beside the study on failure.
+
+The numbers depend on the CPU kernels torch picks: an AVX2 machine (an AMD EPYC here) trains
+weights that differ from an AVX-512 machine's in the last bits, and the tiny policies' episodes
+then differ too. So there is one golden copy per CPU capability (``tiny_study.<capability>.txt``,
+``torch.backends.cpu.get_cpu_capability()``), each matched byte for byte. On a capability with
+no copy, everything but the numbers and the weight-derived fingerprints must still match a
+recorded copy (``masked``), and the test says which file to add.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from fusiondrive.eval.registry import CONSTRAINTS_JSONL, CURVES_JSONL, RESULTS_JSONL, STUDY_FILE
@@ -30,7 +39,9 @@ from fusiondrive.pipeline.progress import read_progress
 
 pytestmark = pytest.mark.metadrive
 
-GOLDEN = Path(__file__).with_name("golden") / "tiny_study.txt"
+GOLDEN_DIR = Path(__file__).with_name("golden")
+CAPABILITY = torch.backends.cpu.get_cpu_capability()  # e.g. AVX2, AVX512
+GOLDEN = GOLDEN_DIR / f"tiny_study.{CAPABILITY}.txt"
 
 SPEC = {
     "name": "golden",
@@ -80,6 +91,22 @@ def normalized_study(out: Path, tmp: Path) -> str:
     return "\n".join(sections).replace(str(tmp), "<tmp>") + "\n"
 
 
+# Numbers, and the hex digests derived from weights or from inputs that name them.
+_NUMBER = re.compile(r"-?\d+\.\d+(?:e-?\d+)?")
+_DIGEST = re.compile(r"(weights:)?[0-9a-f]{16,64}")
+
+
+def masked(text: str) -> str:
+    """``text`` with every decimal number and every hex digest replaced by a placeholder."""
+    return _DIGEST.sub("<digest>", _NUMBER.sub("<number>", text))
+
+
+def test_masking_hides_numbers_and_digests_but_not_structure():
+    row = '{"cost": 0.25, "step": 4, "target": "weights:0bf333caa98e6354", "id": "calibrate.cdt-seed0"}'
+    assert masked(row) == '{"cost": <number>, "step": 4, "target": "<digest>", "id": "calibrate.cdt-seed0"}'
+    assert masked(row) != masked(row.replace('"step": 4', '"step": 5'))
+
+
 def test_a_small_studys_registry_and_job_states_match_the_golden_copy(tmp_path):
     spec = tmp_path / "golden.yaml"
     spec.write_text(yaml.safe_dump(SPEC))
@@ -87,10 +114,22 @@ def test_a_small_studys_registry_and_job_states_match_the_golden_copy(tmp_path):
     result = run_study(spec, out, workers=1, report=False)
     assert result.exit_code == 0
     text = normalized_study(out, tmp_path)
-    if text != GOLDEN.read_text():
-        actual = out / "normalized.txt"
+    actual = out / "normalized.txt"
+    if GOLDEN.is_file():
+        if text != GOLDEN.read_text():
+            actual.write_text(text)
+            pytest.fail(f"the study's normalized output differs from {GOLDEN}; this run's is {actual}")
+    else:
+        recorded = sorted(GOLDEN_DIR.glob("tiny_study.*.txt"))
+        assert recorded, f"no golden copy in {GOLDEN_DIR}"
+        if masked(text) != masked(recorded[0].read_text()):
+            actual.write_text(text)
+            pytest.fail(
+                f"the study's output differs from {recorded[0]} in more than its numbers; this run's "
+                f"is {actual}"
+            )
         actual.write_text(text)
-        pytest.fail(f"the study's normalized output differs from {GOLDEN}; this run's is {actual}")
+        print(f"no golden copy for CPU capability {CAPABILITY}, numbers unchecked: add {actual} as {GOLDEN}")
     # Every training and evaluation job reported its progress, to its end; collection none.
     expected = {"train": "4/4 updates", "calibrate": "2/2 episodes", "evaluate": "2/2 episodes"}
     expected["curve"] = "1/1 episodes"

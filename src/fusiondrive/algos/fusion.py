@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from fusiondrive.algos.base import (
     LR_DECAYS,
@@ -396,12 +397,17 @@ class FusionModel(nn.Module):
         """The tokens of ``kinds`` (default: all) of each step: ``{kind: [B, T, size]}`` ->
         ``[B, T, kinds, W]``. The time embedding is looked up once and one LayerNorm call covers
         every kind (the numbers of one call per kind, with a fraction of the calls)."""
-        time = self.embed_time(timesteps.long().clamp(0, self.max_timestep))
+        # Functional calls: the modules' own forwards, without their call overhead (online acting
+        # embeds a few tokens per step at batch 1, where that overhead is most of the cost).
+        time = F.embedding(timesteps.long().clamp(0, self.max_timestep), self.embed_time.weight)
         embedded = []
         for kind in self.token_kinds if kinds is None else kinds:
             value = self.token_input(values[kind]) if kind in self.return_kinds else values[kind]
-            embedded.append(self.embed[kind](value))
-        return self.embed_ln(torch.stack(embedded, dim=2) + time.unsqueeze(2))
+            embedded.append(F.linear(value, self.embed[kind].weight, self.embed[kind].bias))
+        ln = self.embed_ln
+        return F.layer_norm(
+            torch.stack(embedded, dim=2) + time.unsqueeze(2), ln.normalized_shape, ln.weight, ln.bias, ln.eps
+        )
 
     def policy(self, out: ModelOutput, batch: SequenceBatch):
         """``p(a_t | ...)`` at every position of a training-style window (a ``TanhGaussian``)."""
@@ -1005,7 +1011,9 @@ class FusionPolicy(BudgetConditionedPolicy):
         self.last_cost = torch.as_tensor(np.asarray(costs, np.float32), device=self.device).view(-1, 1)
         self.awaiting_observe = False
 
-    def _update_tokens(self, cache_out: torch.Tensor) -> None:
+    def _update_tokens(self, cache_out: torch.Tensor | None) -> None:
+        """This step's C and R tokens from the last ones; ``cache_out``: the prefix output at the
+        action token of step ``t - 1``, which only the critics read (None without them)."""
         cfg = self.config
         decremented_rtg = self.rtg - self.last_reward * cfg.reward_scale
         decremented_ctg = self.ctg - self.last_cost * cfg.cost_scale
@@ -1045,17 +1053,24 @@ class FusionPolicy(BudgetConditionedPolicy):
             raise ValueError(f"observations have batch {size} but reset() was called with {self.batch_size}")
         latent, normalized = model.encode(tensors)
         timestep = torch.full((size, 1), self.t, dtype=torch.long, device=self.device)
+        prefix = torch.cat(list(self.history), dim=1) if self.history else None
         cache: KVCache | None = None
-        if self.history:
-            prefix = torch.cat(list(self.history), dim=1)
-            # Only the last prefix output (the action token of step t-1) is read: the critics.
+        if prefix is not None and self.use_critics:
+            # Only the last prefix output (the action token of step t-1) is read: the critics,
+            # which this step's C and R tokens need before they exist.
             hidden, cache = model.transformer.infer(prefix, keep_last=1)
             self._update_tokens(hidden[:, -1])
+        elif prefix is not None:
+            self._update_tokens(None)
         # [B, 1 step, features] like one step of a training window.
         values = {"ctg": self.ctg.unsqueeze(1), "rtg": self.rtg.unsqueeze(1), "state": latent.unsqueeze(1)}
         kinds = model.token_kinds[:-1]
         current = model.embed_step(values, timestep, kinds).flatten(1, 2)
-        hidden, cache = model.transformer.infer(current, past=cache, keep_last=1)
+        if prefix is not None and cache is None:
+            # The tokens do not read the critics: the history and this step go through in one pass.
+            hidden, cache = model.transformer.infer(torch.cat([prefix, current], dim=1), keep_last=1)
+        else:
+            hidden, cache = model.transformer.infer(current, past=cache, keep_last=1)
         head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
         action = model.policy_head.mode(head_input)
         if self.speed_guard_limit is not None or self.config.hazard_guard is not None:
@@ -1130,7 +1145,11 @@ class FusionPolicy(BudgetConditionedPolicy):
         tokens = model.embed_token(
             "action", candidates.reshape(size * count, 1, -1), timestep.repeat_interleave(count, dim=0)
         )
-        past = [(keys.repeat_interleave(count, 0), vals.repeat_interleave(count, 0)) for keys, vals in cache]
+        past = (
+            cache
+            if count == 1  # the mode alone, judged on most steps: no copies of the context
+            else [(k.repeat_interleave(count, 0), v.repeat_interleave(count, 0)) for k, v in cache]
+        )
         hidden, _ = model.transformer.infer(tokens, past=past, keep_last=1)
         return hidden[:, -1]
 

@@ -2,10 +2,10 @@
 -> evaluate both settings beside the cautious IDM expert -> report, and one verdict line.
 
 Each stage leaves its output under the demo directory and is skipped when rerun if that output
-is complete, so an interrupted demo continues where it stopped. With two or more workers FUSION
-trains on one core while the other trains Safe-BC and evaluates it and the expert (nothing there
-waits for FUSION), each with one torch thread: one thread trains as fast as two on this model, so
-the side work costs no FUSION time.
+is complete, so an interrupted demo continues where it stopped. With two or more workers the
+stages after collecting run in two single-threaded worker processes: FUSION trains in one while
+the other trains Safe-BC and evaluates it and the expert (nothing there waits for FUSION), then
+each evaluates FUSION in one setting. With one worker they run in turn in this process.
 """
 
 from __future__ import annotations
@@ -99,9 +99,11 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     paths.root.mkdir(parents=True, exist_ok=True)
     total = time.perf_counter()
     _collect(paths, config, workers)
-    _train_fusion_beside_the_others(paths, config, workers)
-    for setting in SETTINGS:
-        _evaluate_one(paths, config, str(paths.run), "fusion", setting, workers, verbose=True)
+    side_by_side = workers > 1
+    if side_by_side:
+        print(f"== train FUSION beside the {OTHERS_BRANCH} (two workers, one torch thread each)", flush=True)
+    _run_branches([FUSION_BRANCH, OTHERS_BRANCH], paths, config, side_by_side)
+    _run_branches([f"{EVALUATE_FUSION}{setting}" for setting in SETTINGS], paths, config, side_by_side)
     started = _stage(f"report -> {paths.report}")
     index = build_report([str(paths.run), str(paths.evals)], paths.report)
     _done("report", started)
@@ -111,9 +113,12 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
 
 
 SETTINGS = ("policy-mismatch", "dynamics-mismatch")
-# The two halves of the work between collecting and evaluating FUSION: they share nothing.
+# The branches of the demo after collecting: FUSION's training and the rest (the baseline's
+# training and evaluations, the expert's), which shares nothing with it; then FUSION's two
+# evaluations (EVALUATE_FUSION + setting), one per worker.
 FUSION_BRANCH = "fusion"
 OTHERS_BRANCH = "baseline and expert"
+EVALUATE_FUSION = "evaluate fusion in "
 
 
 def _collect(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
@@ -130,18 +135,17 @@ def _collect(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
     _done("collect", started, " (already complete)" if result.units_run == 0 else "")
 
 
-def _train_fusion_beside_the_others(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
-    """FUSION's training and the baseline's training and evaluations (and the expert's): side by
-    side in two single-threaded workers when there are two, one after the other in this process
-    otherwise."""
+def _run_branches(names: list[str], paths: DemoPaths, config: DemoConfig, side_by_side: bool) -> None:
+    """Run the branches ``names``: side by side in two single-threaded workers (each evaluation in
+    its worker's process, so no simulator pool starts per evaluation), or one after the other in
+    this process."""
     from fusiondrive.executor import ExecutorConfig, run_tasks
 
-    branches = [(FUSION_BRANCH, str(paths.root), config), (OTHERS_BRANCH, str(paths.root), config)]
-    if workers == 1:
+    branches = [(name, str(paths.root), config) for name in names]
+    if not side_by_side:
         for branch in branches:
             _run_branch({"side_by_side": False}, branch)
         return
-    print(f"== train FUSION beside the {OTHERS_BRANCH} (two workers, one torch thread each)", flush=True)
     with run_tasks(_init_branch_worker, _run_branch, branches, ExecutorConfig(workers=2)) as run:
         for _ in run:
             pass
@@ -158,16 +162,22 @@ def _run_branch(worker: dict[str, Any], branch: tuple[str, str, DemoConfig]) -> 
     name, root, config = branch
     paths = DemoPaths(Path(root))
     side_by_side = worker["side_by_side"]
-    if name == FUSION_BRANCH:
-        _train_one(paths, DEMO_ALGORITHM, config.train_preset, config.train_steps, config.train_overrides)
-        return
-    # Its progress bar and episode counters would break the FUSION bar's line; the stage lines say enough.
+    # Side by side, two processes share the terminal: progress bars and episode counters (which
+    # redraw one line) would break each other's lines, so each prints whole lines only.
     verbose = not side_by_side
+    if name == FUSION_BRANCH:
+        _train_one(
+            paths, DEMO_ALGORITHM, config.train_preset, config.train_steps, config.train_overrides, verbose
+        )
+        return
+    if name.startswith(EVALUATE_FUSION):
+        _evaluate_one(paths, config, str(paths.run), "fusion", name.removeprefix(EVALUATE_FUSION), verbose)
+        return
     _train_one(paths, DEMO_BASELINE, config.baseline_preset, config.baseline_steps, {}, progress=verbose)
     baseline = str(paths.run_of(DEMO_BASELINE))
     for target, name in ((baseline, DEMO_BASELINE), (config.expert, "expert")):
         for setting in SETTINGS:
-            _evaluate_one(paths, config, target, name, setting, 1, verbose)
+            _evaluate_one(paths, config, target, name, setting, verbose)
 
 
 def _train_one(
@@ -187,6 +197,14 @@ def _train_one(
         _done(f"train {algorithm}", started, " (already trained)")
         return
     resume = (run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT).is_file()
+    tenths_printed = -1
+
+    def print_tenths(done: int, total: int) -> None:  # progress as lines, when there is no bar
+        nonlocal tenths_printed
+        if not progress and done * 10 // total > tenths_printed:
+            tenths_printed = done * 10 // total
+            print(f"   {algorithm}: {done}/{total} updates", flush=True)
+
     train(
         algorithm,
         paths.data,
@@ -198,15 +216,17 @@ def _train_one(
         resume=resume,
         overrides=None if resume else dict(overrides),
         progress=progress,
+        on_progress=print_tenths,
     )
     _done(f"train {algorithm}", started, " (resumed)" if resume else "")
 
 
 def _evaluate_one(
-    paths: DemoPaths, config: DemoConfig, target: str, name: str, setting: str, workers: int, verbose: bool
+    paths: DemoPaths, config: DemoConfig, target: str, name: str, setting: str, verbose: bool
 ) -> None:
     """One target in one setting on the demo's test seeds (the same for every target), written to
-    ``evals/<name>_<setting>.json``; skipped when that file is a finished evaluation."""
+    ``evals/<name>_<setting>.json``; skipped when that file is a finished evaluation. The episodes
+    run in this process: no simulator-worker start-up per evaluation (about 4 s apiece here)."""
     from fusiondrive.data import OfflineDataset
     from fusiondrive.eval.evaluate import evaluate
 
@@ -223,10 +243,7 @@ def _evaluate_one(
         episodes,
         EVAL_SEED_START,  # above every collected seed
         roads=config.eval_roads,
-        workers=workers,
-        # One worker: the episodes run in this process, so the evaluations pay no simulator-worker
-        # start-up each (about 4 s apiece here); more workers run in a pool.
-        in_process=workers == 1,
+        in_process=True,
         out=eval_out,
         data=str(paths.data) if target.startswith("expert:") else None,
         record_frames=name == "fusion" and setting == SETTINGS[0],
