@@ -131,6 +131,22 @@ def test_stop_at_segments_keep_the_runs_lr_schedule(data_dir, tmp_path):
         resume(segmented, 10, stop_at=12)
 
 
+def test_a_run_validated_at_each_stop_trains_on_like_the_run_uninterrupted(data_dir, tmp_path):
+    # Held-out validation at a segment's end draws from its own random stream: with it drawing from
+    # the training stream, the segmented run's later updates differed from the straight run's.
+    held_out = {"val_fraction": 0.25}
+    straight = run(data_dir, tmp_path / "straight", steps=8, checkpoint_every=100, **held_out)
+    segmented = run(data_dir, tmp_path / "segmented", steps=8, stop_at=3, **held_out)
+    train("fusion", data_dir, segmented, steps=8, device="cpu", resume=True, progress=False, **held_out)
+    assert_same_state(weights(straight), weights(segmented))
+
+    def last_validation(out):
+        rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        return {k: v for k, v in rows[-1].items() if k.startswith("val/")}
+
+    assert last_validation(straight) and last_validation(straight) == last_validation(segmented)
+
+
 def test_resume_from_a_mid_run_checkpoint(data_dir, tmp_path):
     straight = run(data_dir, tmp_path / "straight", steps=9)
     crashed = run(data_dir, tmp_path / "crashed", steps=9, checkpoint_every=4)

@@ -231,6 +231,12 @@ class FusionConfig(TransformerConfig):
     # probability, the lower throttles of GUARD_THROTTLES (same steering) are scored too and the
     # highest one at or under it is executed (none is: the least hazardous). None: off.
     hazard_guard: float | None = None
+    # Training: keep an exponential moving average of each member's weights (this decay per
+    # update; the first updates use min(decay, (1 + t) / (10 + t)) so the random start fades at
+    # once) and act with it: training ends on the average, not on the last update's weights,
+    # which may land anywhere in the noise of the last few hundred updates. Held-out losses
+    # during training are the live weights'. None: off (the last weights act).
+    ema_decay: float | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -289,6 +295,7 @@ class FusionConfig(TransformerConfig):
                 self.hazard_guard is None or self.hazard_horizon is not None,
                 "hazard_guard needs the hazard head (set hazard_horizon)",
             ),
+            (self.ema_decay is None or 0.0 < self.ema_decay < 1.0, "ema_decay must be in (0, 1) or null"),
         ]
         for ok, message in checks:
             if not ok:
@@ -805,6 +812,7 @@ class FusionAlgorithm(Algorithm):
         size = cfg.ensemble_size
         index, member_step = step % size, step // size
         member = self.members[index]
+        member.train_on_live_weights()
         member.model.train()
         warmup, total = cfg.warmup_steps // size, -(-cfg.steps // size)  # ceil: the longest member's
         lr = scheduled_lr(cfg.lr, member_step, warmup, total, cfg.lr_decay)
@@ -816,6 +824,8 @@ class FusionAlgorithm(Algorithm):
         # theta's gradient holds only L_traj (the bisim target is detached); phi's holds both.
         theta_norm = clip_and_step(member.opt_theta, cfg.grad_clip)
         phi_norm = clip_and_step(member.opt_phi, cfg.grad_clip)
+        if cfg.ema_decay is not None:
+            member.update_average(min(cfg.ema_decay, (1 + member_step) / (10 + member_step)))
         metrics = {f"loss/{k}": float(v.detach()) for k, v in losses.items()}
         metrics.update({"lr": lr, "grad_norm/theta": theta_norm, "grad_norm/phi": phi_norm})
         return metrics
@@ -833,8 +843,12 @@ class FusionAlgorithm(Algorithm):
 
     # -- after training: the hazard head ---------------------------------------------------------
     def after_training(self, train_set: Any, val_set: Any | None, seed: int) -> dict[str, float]:
-        """Fit each member's hazard head on its finished model (``FusionConfig.hazard_horizon``);
-        the held-out fit (``val_set``: the run's validation episodes) goes into the metrics."""
+        """With ``ema_decay``, each member's model takes its averaged weights (what it acts with);
+        then each member's hazard head is fitted on its finished model (``hazard_horizon``); the
+        held-out fit (``val_set``: the run's validation episodes) goes into the metrics."""
+        if self.config.ema_decay is not None:
+            for member in self.members:
+                member.act_with_average()
         if self.config.hazard_horizon is None:
             return {}
         sums: dict[str, float] = {}
@@ -883,18 +897,60 @@ class EnsembleMember:
     model: FusionModel
     opt_theta: torch.optim.Optimizer
     opt_phi: torch.optim.Optimizer
+    # ``ema_decay``'s moving average of the trained parameters (by name); None: not averaging.
+    averaged: dict[str, torch.Tensor] | None = None
+    # The last update's parameters while the model holds the average (a finished run): a run
+    # resumed with more steps trains on from these, as an uninterrupted longer run would.
+    live: dict[str, torch.Tensor] | None = None
+
+    @torch.no_grad()
+    def update_average(self, decay: float) -> None:
+        """``averaged = decay * averaged + (1 - decay) * weights``, starting from the weights."""
+        weights = {name: p.detach() for name, p in self.model.named_parameters()}
+        if self.averaged is None:
+            self.averaged = {name: w.clone() for name, w in weights.items()}
+            return
+        for name, w in weights.items():
+            self.averaged[name].lerp_(w, 1.0 - decay)
+
+    @torch.no_grad()
+    def act_with_average(self) -> None:
+        """Put the averaged parameters into the model (the end of training), keeping the live ones."""
+        if self.averaged is None:
+            return
+        self.live = {}
+        for name, p in self.model.named_parameters():
+            self.live[name] = p.detach().clone()
+            p.copy_(self.averaged[name])
+
+    @torch.no_grad()
+    def train_on_live_weights(self) -> None:
+        """Before an update: if the model holds the average, put the live parameters back."""
+        if self.live is None:
+            return
+        for name, p in self.model.named_parameters():
+            p.copy_(self.live[name])
+        self.live = None
 
     def state_dict(self) -> dict[str, Any]:
-        return {
+        state = {
             "model": self.model.state_dict(),
             "opt_theta": self.opt_theta.state_dict(),
             "opt_phi": self.opt_phi.state_dict(),
         }
+        for key in ("averaged", "live"):
+            kept = getattr(self, key)
+            if kept is not None:
+                state[key] = {name: w.clone() for name, w in kept.items()}
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.model.load_state_dict(state["model"])
         self.opt_theta.load_state_dict(state["opt_theta"])
         self.opt_phi.load_state_dict(state["opt_phi"])
+        for key in ("averaged", "live"):
+            kept = state.get(key)
+            setattr(self, key, None if kept is None else {name: w.clone() for name, w in kept.items()})
 
 
 class FusionPolicy(BudgetConditionedPolicy):

@@ -488,14 +488,20 @@ def _train(
 def _validate(
     algo: Algorithm, val_set: Any, batch_size: int, seed: int, device: torch.device
 ) -> dict[str, float]:
-    """Mean held-out loss on fixed batches of the validation trajectories (never test scenarios)."""
+    """Mean held-out loss on fixed batches of the validation trajectories (never test scenarios).
+
+    It runs on its own random stream, seeded the same each time: building the loader's iterator
+    and some losses (FUSION's bisimulation pairs) draw from torch's generator, and a draw from
+    the training stream would make a run that validates at a stop (``stop_at``, the end of a
+    study's curve segment) train on differently from the same run uninterrupted."""
     if type(algo).validation_losses is Algorithm.validation_losses:
-        return {}  # the base's no-op: skip the loader (building its iterator draws from the torch RNG)
+        return {}  # the base's no-op: nothing to compute
     sampler = StepBatchSampler(len(val_set), batch_size, seed + 1, 0, VALIDATION_BATCHES)
-    loader = DataLoader(val_set, batch_sampler=sampler)
     sums: dict[str, float] = {}
-    for raw in loader:
-        batch = val_set.batch_type.from_sampler(raw).to(device)
-        for key, value in algo.validation_losses(batch).items():
-            sums[f"val/{key}"] = sums.get(f"val/{key}", 0.0) + value / VALIDATION_BATCHES
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(seed + 1)
+        for raw in DataLoader(val_set, batch_sampler=sampler):
+            batch = val_set.batch_type.from_sampler(raw).to(device)
+            for key, value in algo.validation_losses(batch).items():
+                sums[f"val/{key}"] = sums.get(f"val/{key}", 0.0) + value / VALIDATION_BATCHES
     return sums
