@@ -158,7 +158,7 @@ def _init_branch_worker() -> dict[str, Any]:
 
 
 def _run_branch(worker: dict[str, Any], branch: tuple[str, str, DemoConfig]) -> None:
-    """Executor task (or a plain call): one branch of ``_train_fusion_beside_the_others``."""
+    """Executor task (or a plain call from ``_run_branches``): one branch, by its name."""
     name, root, config = branch
     paths = DemoPaths(Path(root))
     side_by_side = worker["side_by_side"]
@@ -175,9 +175,9 @@ def _run_branch(worker: dict[str, Any], branch: tuple[str, str, DemoConfig]) -> 
         return
     _train_one(paths, DEMO_BASELINE, config.baseline_preset, config.baseline_steps, {}, progress=verbose)
     baseline = str(paths.run_of(DEMO_BASELINE))
-    for target, name in ((baseline, DEMO_BASELINE), (config.expert, "expert")):
+    for target, label in ((baseline, DEMO_BASELINE), (config.expert, "expert")):
         for setting in SETTINGS:
-            _evaluate_one(paths, config, target, name, setting, verbose)
+            _evaluate_one(paths, config, target, label, setting, verbose)
 
 
 def _train_one(
