@@ -149,11 +149,11 @@ def test_the_ensemble_executes_its_combined_action_and_every_member_remembers_it
     # The next step is what lone members act once told the executed action.
     second = policy.act(obs[1])
     for member in alone:
-        member.replace_last_action(executed)
+        member.executed(executed)
         member.observe(np.ones(2), np.zeros(2))
     np.testing.assert_allclose(second, combined([m.act(obs[1]) for m in alone], rule), atol=1e-6)
     with pytest.raises(RuntimeError, match="between act"):
-        alone[0].observe(np.ones(2), np.zeros(2)) or alone[0].replace_last_action(executed)
+        alone[0].observe(np.ones(2), np.zeros(2)) or alone[0].executed(executed)
 
 
 def test_selected_members_act_alone_and_bad_selections_are_user_errors():

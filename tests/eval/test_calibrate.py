@@ -92,7 +92,7 @@ def _fake_ensemble(monkeypatch, policy_factory):
     """Resolve every target to a fake three-member cautious ensemble; returns the members asked for."""
     asked: list = []
 
-    def fake_resolve(target, data=None, members=None, acting=None):
+    def fake_resolve(target, data=None, members=None, acting=None, ensemble_action=None):
         asked.append(members)
         factory = functools.partial(policy_factory, members)
         changes = dict(members=members, ensemble_size=3, ensemble_action="cautious")

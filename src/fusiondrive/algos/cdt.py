@@ -593,6 +593,17 @@ class CDTPolicy(BudgetConditionedPolicy):
         self.t = 0
         self.history: deque[dict[str, torch.Tensor]] = context_history(self.config.context_length)
 
+    remembers_actions = True
+
+    def executed(self, actions: np.ndarray) -> None:
+        """The actions ``[B, A]`` taken at the step just acted (an ensemble's combination): the
+        context's last action is set to them."""
+        if self.history.maxlen == 0:
+            return  # a context of one step holds no past action
+        if not self.history or self.history[-1]["timestep"][0] != self.t - 1:
+            raise RuntimeError("executed() belongs between act() and observe()")
+        self.history[-1]["action"] = torch.as_tensor(np.asarray(actions, np.float32), device=self.device)
+
     def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:
         self.rtg = (
             self.rtg

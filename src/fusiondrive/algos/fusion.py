@@ -60,7 +60,12 @@ from fusiondrive.models.mlp import mlp
 from fusiondrive.models.normalize import ObsNormalizer
 from fusiondrive.models.optim import adamw, clip_and_step, scheduled_lr, set_lr
 from fusiondrive.models.transformer import CausalTransformer, KVCache
-from fusiondrive.policy import BudgetConditionedPolicy
+from fusiondrive.policy import (
+    DEFAULT_ENSEMBLE_ACTION,
+    ENSEMBLE_ACTIONS,
+    BudgetConditionedPolicy,
+    EnsemblePolicy,
+)
 from fusiondrive.spec import (
     ACTION_COMPONENTS,
     IMAGE_MODALITIES,
@@ -73,7 +78,6 @@ from fusiondrive.spec import (
 # (full brake), so the likelihood is taken at actions pulled this far inside.
 ACTION_LIKELIHOOD_LIMIT = 0.999
 TOKEN_UPDATES = ("auto", "fusion", "dt")
-ENSEMBLE_ACTIONS = ("mean", "cautious")
 PRECISIONS = ("fp32", "bf16")
 # A budget's data target return counts as the frontier's best when within this share of it.
 FRONTIER_RETURN_TOLERANCE = 0.01
@@ -202,7 +206,7 @@ class FusionConfig(TransformerConfig):
     # and disagree where it is thin (e.g. denser traffic than the data's); there, driving as slowly
     # as the most careful member is the pessimistic choice, as offline RL takes the minimum over a
     # critic ensemble. Chosen on validation seeds: docs/fusion.md, "Ensemble".
-    ensemble_action: str = "cautious"
+    ensemble_action: str = DEFAULT_ENSEMBLE_ACTION
     # How the online policy moves its tokens: "dt" subtracts the reward and cost just received;
     # "fusion" (Algorithm 2) takes max/min with the critics' predictions; "auto": fusion iff CEWM.
     # At C0 = 0 both hold C at 0; Algorithm 2 also never lets R fall below the reward critic's
@@ -1081,15 +1085,17 @@ class FusionPolicy(BudgetConditionedPolicy):
         else:
             self.rtg, self.ctg = decremented_rtg, decremented_ctg
 
+    remembers_actions = True
+
     @torch.inference_mode()
-    def replace_last_action(self, action: np.ndarray) -> None:
-        """Make the action token of the step just acted ``action`` ``[B, 2]``: an ensemble executes
-        the members' mean, and each member's context must show what was really done."""
+    def executed(self, actions: np.ndarray) -> None:
+        """Make the action token of the step just acted ``actions`` ``[B, 2]``: an ensemble executes
+        a combination of its members' proposals, and each member's context must show what was done."""
         if not self.awaiting_observe:
-            raise RuntimeError("replace_last_action() belongs between act() and observe()")
-        executed = torch.as_tensor(np.asarray(action, np.float32), device=self.device).unsqueeze(1)
-        timestep = torch.full((executed.shape[0], 1), self.t - 1, dtype=torch.long, device=self.device)
-        token = self.model.embed_token("action", executed, timestep)
+            raise RuntimeError("executed() belongs between act() and observe()")
+        done = torch.as_tensor(np.asarray(actions, np.float32), device=self.device).unsqueeze(1)
+        timestep = torch.full((done.shape[0], 1), self.t - 1, dtype=torch.long, device=self.device)
+        token = self.model.embed_token("action", done, timestep)
         last = self.history[-1]  # [B, tokens of one step, W]; the action token is the last one
         self.history[-1] = torch.cat([last[:, :-1], token], dim=1)
 
@@ -1228,42 +1234,23 @@ class FusionPolicy(BudgetConditionedPolicy):
         return self.model.next_speed_kph(hidden, state.repeat_interleave(count, dim=0)).view(size, count)
 
 
-class FusionEnsemblePolicy(BudgetConditionedPolicy):
-    """The members of an ensemble run acting together, batched like ``FusionPolicy``.
+class FusionEnsemblePolicy(EnsemblePolicy, BudgetConditionedPolicy):
+    """The members of an ensemble run acting together (``EnsemblePolicy``), batched like
+    ``FusionPolicy``.
 
     Each member keeps its own tokens and context. Per step every member proposes an action, the
     executed action combines them (``ensemble_action``: ``mean``, or ``cautious``: the mean steering
     with the members' lowest throttle), and every member's context receives the executed action
-    (as if it had chosen it), so no member conditions on an action that never happened.
-    ``select_members`` restricts acting to a subset (``fusiondrive calibrate`` screens members on
-    validation seeds; ``evaluate --members`` picks them by hand).
+    (as if it had chosen it). ``select_members`` restricts acting to a subset (``fusiondrive
+    calibrate`` screens members on validation seeds; ``evaluate --members`` picks them by hand).
     """
 
     def __init__(self, members: Sequence[FusionPolicy], ensemble_action: str):
-        if not members:
-            raise ValueError("an ensemble needs at least one member")
-        if ensemble_action not in ENSEMBLE_ACTIONS:
-            raise ValueError(f"ensemble_action must be one of {ENSEMBLE_ACTIONS}, got {ensemble_action!r}")
-        self.ensemble_action = ensemble_action
-        self.all_members = list(members)
-        self.ensemble_size = len(members)
-        self.member_indices = tuple(range(len(members)))
+        super().__init__(members, ensemble_action)
         self.default_cost_budget = members[0].default_cost_budget
 
-    @property
-    def members(self) -> list[FusionPolicy]:
-        """The members that act."""
-        return [self.all_members[i] for i in self.member_indices]
-
-    def select_members(self, indices: Sequence[int]) -> None:
-        chosen = tuple(int(i) for i in indices)
-        size = self.ensemble_size
-        if not chosen or len(set(chosen)) != len(chosen) or not all(0 <= i < size for i in chosen):
-            raise UserError(
-                f"members {list(chosen)} are not a non-empty set of distinct member indices of this "
-                f"ensemble of {size}; choose from 0..{size - 1}, e.g. --members 0,2"
-            )
-        self.member_indices = chosen
+    def set_default_cost_budget(self, cost_budget: float) -> None:
+        self.default_cost_budget = float(cost_budget)
 
     def reset(
         self,
@@ -1274,24 +1261,9 @@ class FusionEnsemblePolicy(BudgetConditionedPolicy):
         envs: Sequence[Any] | None = None,
     ) -> None:
         budget = self.default_cost_budget if cost_budget is None else float(cost_budget)
-        for member in self.members:
-            member.reset(batch_size, target_return=target_return, cost_budget=budget, envs=envs)
+        super().reset(batch_size, target_return=target_return, cost_budget=budget, envs=envs)
 
     @property
     def target_returns(self) -> np.ndarray:
         return self.members[0].target_returns  # every member derives R0 from the same data
 
-    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        members = self.members
-        proposals = np.stack([member.act(obs) for member in members])  # [members, B, 2]
-        executed = proposals.mean(axis=0)
-        if self.ensemble_action == "cautious":
-            executed[:, THROTTLE] = proposals[:, :, THROTTLE].min(axis=0)
-        executed = executed.astype(np.float32)
-        for member in members:
-            member.replace_last_action(executed)
-        return executed
-
-    def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:
-        for member in self.members:
-            member.observe(rewards, costs)

@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from fusiondrive.policy import DEFAULT_ENSEMBLE_ACTION
 from fusiondrive.spec import EVAL_SEED_START, VALIDATION_SEED_START
 
 
@@ -16,7 +17,11 @@ def register(app: typer.Typer) -> None:
     @app.command("evaluate")
     def evaluate_command(
         target: Annotated[
-            str, typer.Argument(help="A training run directory, or expert:<level> (needs --data).")
+            str,
+            typer.Argument(
+                help="A training run directory, a comma-separated list of them (an ensemble of those "
+                "runs), or expert:<level> (needs --data)."
+            ),
         ],
         setting: Annotated[
             str,
@@ -74,8 +79,16 @@ def register(app: typer.Typer) -> None:
                 "--act speed_guard_margin_kph=2; training settings are refused.",
             ),
         ] = None,
+        ensemble_action: Annotated[
+            str,
+            typer.Option(
+                help="How an ensemble of runs (TARGET = RUN_A,RUN_B,...) combines its members' "
+                "actions: cautious (mean steering, lowest throttle) or mean."
+            ),
+        ] = DEFAULT_ENSEMBLE_ACTION,
     ) -> None:
-        """Evaluate a trained run or the IDM expert online, on new scenario seeds."""
+        """Evaluate a trained run, an ensemble of runs (RUN_A,RUN_B,...) or the IDM expert online,
+        on new scenario seeds."""
         from fusiondrive.algos.presets import parse_overrides
         from fusiondrive.eval.evaluate import evaluate, parse_members
         from fusiondrive.eval.sweep import parse_values, run_sweep, sweep_dir
@@ -92,6 +105,7 @@ def register(app: typer.Typer) -> None:
             density_factor=density_factor,
             members=parse_members(members),
             acting=parse_overrides(act or [], flag="--act"),
+            ensemble_action=ensemble_action,
         )
         if len(budgets) > 1 or len(returns) > 1:
             sweep_out = out if out is not None else sweep_dir(target, setting, start_seed, episodes)

@@ -41,7 +41,7 @@ from fusiondrive.eval.rollout import (
 )
 from fusiondrive.executor import BACKENDS, ExecutorConfig
 from fusiondrive.fsio import WriteFailure, check_writable, describe, write_bytes_atomic
-from fusiondrive.policy import Policy
+from fusiondrive.policy import DEFAULT_ENSEMBLE_ACTION, ENSEMBLE_ACTIONS, EnsemblePolicy, Policy
 from fusiondrive.spec import CHECKPOINT_DIR, FINAL_CHECKPOINT
 
 SCHEMA_VERSION = 1
@@ -71,6 +71,9 @@ class TargetInfo:
     ensemble_size: int = 1  # how many members the run has
     ensemble_action: str | None = None  # how the members' actions combine (None: a single model)
     acting: dict[str, Any] = field(default_factory=dict)  # evaluate --act overrides
+    # An ensemble of independently trained runs (kind "ensemble"): each run's directory, training
+    # seed and checkpoint fingerprint, in the order of the target's list.
+    member_runs: list[dict[str, Any]] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------------------------
@@ -94,6 +97,74 @@ def _load_run_policy(
     return policy
 
 
+def _load_run_ensemble_policy(
+    run_dirs: list[str], rule: str, members: list[int] | None, acting: dict[str, Any] | None
+) -> Policy:
+    policy = EnsemblePolicy([_load_run_policy(run, None, acting) for run in run_dirs], rule)
+    if members is not None:
+        policy.select_members(members)
+    return policy
+
+
+def split_run_list(target: str) -> list[str] | None:
+    """``RUN_A,RUN_B,...`` -> the run directories of an ensemble of runs; None for one target."""
+    if "," not in target:
+        return None
+    runs = [part.strip() for part in target.split(",")]
+    if any(not run for run in runs) or len(set(runs)) != len(runs):
+        raise UserError(
+            f"{target!r} is not a list of distinct run directories; write e.g. runs/a-s0,runs/a-s1,runs/a-s2"
+        )
+    return runs
+
+
+def _resolve_run_ensemble(
+    runs: list[str],
+    data: str | None,
+    members: list[int] | None,
+    acting: dict[str, Any] | None,
+    rule: str,
+) -> TargetInfo:
+    """An ensemble of independently trained runs acting as one (``EnsemblePolicy``)."""
+    if rule not in ENSEMBLE_ACTIONS:
+        raise UserError(f"unknown ensemble action {rule!r}; choose one of {', '.join(ENSEMBLE_ACTIONS)}")
+    if any(parse_expert_target(run) is not None for run in runs):
+        raise UserError(f"an ensemble is made of trained runs; {','.join(runs)} names an expert")
+    infos = [resolve_target(run, data, None, acting) for run in runs]
+    if len({info.dataset_fingerprint for info in infos}) > 1 or any(
+        info.env_config != infos[0].env_config for info in infos
+    ):
+        raise UserError(
+            "the runs of an ensemble must be trained on one dataset (the same fingerprint and env "
+            "config), so they share the contexts and the seeds to avoid; "
+            + ", ".join(f"{info.target}: {info.dataset_fingerprint}" for info in infos)
+        )
+    probe = _load_run_ensemble_policy(runs, rule, members, acting)  # checks --members now
+    methods = sorted({info.method for info in infos})
+    fingerprints = "".join(info.checkpoint_fingerprint or "" for info in infos)
+    return TargetInfo(
+        target=",".join(runs),
+        kind="ensemble",
+        method="+".join(methods),
+        training_seed=None,
+        env_config=dict(infos[0].env_config),
+        dataset_seeds=set().union(*(info.dataset_seeds for info in infos)),
+        policy_factory=functools.partial(_load_run_ensemble_policy, runs, rule, members, acting or None),
+        checkpoint_fingerprint="sha256:" + hashlib.sha256(fingerprints.encode()).hexdigest(),
+        dataset_fingerprint=infos[0].dataset_fingerprint,
+        dataset_dir=infos[0].dataset_dir,
+        members=list(probe.member_indices),
+        ensemble_size=probe.ensemble_size,
+        ensemble_action=rule,
+        acting=dict(acting or {}),
+        member_runs=[
+            {"run_dir": info.run_dir, "method": info.method, "training_seed": info.training_seed,
+             "checkpoint_fingerprint": info.checkpoint_fingerprint}
+            for info in infos
+        ],  # fmt: skip
+    )
+
+
 def _dataset_contexts(data_dir: str) -> tuple[dict[str, Any], set[int], str]:
     from fusiondrive.data import OfflineDataset
 
@@ -110,10 +181,15 @@ def resolve_target(
     data: str | None = None,
     members: list[int] | None = None,
     acting: dict[str, Any] | None = None,
+    ensemble_action: str = DEFAULT_ENSEMBLE_ACTION,
 ) -> TargetInfo:
-    """A run directory or ``expert:<level>`` -> ``TargetInfo``; UserError on anything unusable.
-    ``members`` picks the acting members of an ensemble run (default: its calibration's, or all);
-    ``acting`` overrides the run's acting settings (``load_policy``)."""
+    """A run directory, a comma-separated list of run directories (an ensemble of those runs,
+    combined by ``ensemble_action``) or ``expert:<level>`` -> ``TargetInfo``; UserError on anything
+    unusable. ``members`` picks the acting members of an ensemble (default: an ensemble run's
+    calibration's, or all); ``acting`` overrides the runs' acting settings (``load_policy``)."""
+    runs = split_run_list(target)
+    if runs is not None:
+        return _resolve_run_ensemble(runs, data, members, acting, ensemble_action)
     level = parse_expert_target(target)
     if level is not None and members is not None:
         raise UserError(f"--members selects members of an ensemble run; {target} is an expert")
@@ -326,6 +402,9 @@ def default_out_path(info: TargetInfo, setting: str, start_seed: int, episodes: 
     name = f"{setting}_seed{start_seed}_n{episodes}.json"
     if info.run_dir is not None:
         return Path(info.run_dir) / "eval" / name
+    if info.kind == "ensemble":  # named by its members' weights, so two ensembles never share a file
+        digest = (info.checkpoint_fingerprint or "").removeprefix("sha256:")[:12]
+        return Path("evals") / f"{info.method}-ensemble-{digest}" / name
     return Path("evals") / info.method.replace(":", "-") / name
 
 
@@ -347,6 +426,7 @@ def _command(
     density_factor: float | None = None,
     members: list[int] | None = None,
     acting: dict[str, Any] | None = None,
+    ensemble_action: str | None = None,
 ) -> str:
     parts = [
         "fusiondrive",
@@ -371,6 +451,7 @@ def _command(
         "--data": data,
         "--density-factor": density_factor,
         "--members": ",".join(str(m) for m in members) if members is not None else None,
+        "--ensemble-action": ensemble_action,
     }
     for flag, value in optional.items():
         if value is not None:
@@ -461,6 +542,7 @@ def _evaluate(
     density_factor: float | None = None,
     members: list[int] | None = None,
     acting: dict[str, Any] | None = None,
+    ensemble_action: str = DEFAULT_ENSEMBLE_ACTION,
     in_process: bool = False,
     env_factory: Callable[[dict[str, Any]], Any] = make_safe_drive_env,
     target_info: TargetInfo | None = None,
@@ -491,7 +573,7 @@ def _evaluate(
         raise UserError("in-process evaluation runs one simulator here: use workers=1 and the local backend")
     check_episode_counts(episodes, start_seed)
     road_list = parse_roads(roads)
-    info = target_info or resolve_target(target, data, members, acting)
+    info = target_info or resolve_target(target, data, members, acting, ensemble_action)
     env_config = setting_env_config(info.env_config, setting, road_list, density_factor)
     plan = plan_episodes(start_seed, episodes, env_config["roads"])
     seeds = [seed for seed, _ in plan]
@@ -567,6 +649,8 @@ def _evaluate(
         "ensemble_action": info.ensemble_action,
         # Acting settings this evaluation overrode (evaluate --act; empty: the run's own).
         "acting": info.acting,
+        # An ensemble of runs: each member run (directory, method, training seed, checkpoint).
+        "member_runs": info.member_runs,
         "horizon": horizon,
         "env_config": env_config,
         "backend": backend,
@@ -574,7 +658,7 @@ def _evaluate(
         "address": address,
         "package_version": fusiondrive.__version__,
         "command": _command(
-            info.target if info.kind == "run" else info.method,
+            info.method if info.kind == "expert" else info.target,
             setting,
             episodes,
             start_seed,
@@ -591,6 +675,7 @@ def _evaluate(
             density_factor,
             members,
             info.acting,
+            info.ensemble_action if info.kind == "ensemble" else None,
         ),
         "frames_file": frames_path.name if frames_path else None,
         "policy_modalities": list(policy_modalities),

@@ -19,6 +19,7 @@ import numpy as np
 from fusiondrive.errors import UserError
 from fusiondrive.eval.evaluate import TargetInfo, evaluate, load_evaluation, resolve_target
 from fusiondrive.fsio import write_json_atomic
+from fusiondrive.policy import DEFAULT_ENSEMBLE_ACTION
 
 SWEEP_SCHEMA = "fusiondrive.sweep"
 SWEEP_FILE = "sweep.json"
@@ -152,6 +153,7 @@ def run_sweep(
                     evaluate_kwargs.get("data"),
                     evaluate_kwargs.get("members"),
                     evaluate_kwargs.get("acting"),
+                    evaluate_kwargs.get("ensemble_action", DEFAULT_ENSEMBLE_ACTION),
                 )
             _check_same_evaluation(path, result["config"], setting, start_seed, episodes, info)
         else:
