@@ -4,6 +4,8 @@ remembers its actions what was executed, and the evaluator resolves a run list i
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -134,3 +136,32 @@ def test_a_bad_run_list_is_a_one_line_error(trained, make_target, message):
         resolve_target(make_target(trained))
     with pytest.raises(UserError, match="unknown ensemble action"):
         resolve_target(f"{trained['bc0']},{trained['bc1']}", ensemble_action="max")
+
+
+def test_an_ensemble_evaluation_is_recorded_whole_and_is_a_registry_method_of_its_own(tmp_path):
+    from fusiondrive.eval.evaluate import default_out_path, evaluate
+    from fusiondrive.eval.registry import registry_row
+    from fusiondrive.eval.tables import display_name
+    from tests.eval.fakes import make_fake_env
+    from tests.eval.test_evaluate import fake_target
+
+    member_runs = [
+        dict(run_dir=f"runs/bc-s{k}", method="bc-safe", training_seed=k, checkpoint_fingerprint=f"h{k}")
+        for k in (0, 1)
+    ]
+    info = dataclasses.replace(
+        fake_target(), target="runs/bc-s0,runs/bc-s1", kind="ensemble", method="bc-safe", training_seed=None,
+        members=[0, 1], ensemble_size=2, ensemble_action="cautious", member_runs=member_runs,
+    )  # fmt: skip
+    result = evaluate(
+        info.target, "policy-mismatch", 4, 100, workers=1, out=tmp_path / "ensemble.json",
+        env_factory=make_fake_env, target_info=info, verbose=False,
+    )  # fmt: skip
+    config = result["config"]
+    assert (config["kind"], config["training_seed"], config["member_runs"]) == ("ensemble", None, member_runs)
+    assert "evaluate runs/bc-s0,runs/bc-s1 " in config["command"]
+    assert "--ensemble-action cautious" in config["command"]
+    row = registry_row(result, "policy-mismatch", {})
+    assert (row["method"], row["algorithm"], row["training_seed"]) == ("bc-safe-ensemble", "bc-safe", None)
+    assert row["member_runs"] == member_runs and display_name(row["method"]) == "Safe BC (ensemble)"
+    assert default_out_path(info, "policy-mismatch", 100, 4).parts[:2] == ("evals", "bc-safe-ensemble-fake")

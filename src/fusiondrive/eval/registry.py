@@ -29,6 +29,7 @@ from typing import Any
 from fusiondrive.errors import UserError
 from fusiondrive.eval.metrics import SAFETY_METRICS, SUMMED_QUANTITIES, mean_std, ordered_roads
 from fusiondrive.eval.tables import (
+    ENSEMBLE_SUFFIX,
     TABLE_ONE_ORDER,
     TABLE_TWO_ORDER,
     build_table,
@@ -67,11 +68,14 @@ def _flatten_aggregate(agg: dict[str, Any]) -> dict[str, Any]:
 
 
 def registry_row(evaluation: dict[str, Any], setting: str, provenance: dict[str, Any]) -> dict[str, Any]:
-    """One registry row from an evaluation output; ``setting`` is the study setting's name."""
+    """One registry row from an evaluation output; ``setting`` is the study setting's name. An
+    ensemble of runs (``evaluate RUN_A,RUN_B``) is a method of its own, ``<algorithm>-ensemble``,
+    with one row per setting (no training seed) and its members' runs recorded."""
     config = evaluation["config"]
     seeds = config["seeds"]
+    ensemble = config.get("kind") == "ensemble"
     row: dict[str, Any] = {
-        "method": config["method"],
+        "method": config["method"] + ENSEMBLE_SUFFIX if ensemble else config["method"],
         "training_seed": config.get("training_seed"),
         "setting": setting,
         "evaluate_setting": config["setting"],
@@ -90,6 +94,10 @@ def registry_row(evaluation: dict[str, Any], setting: str, provenance: dict[str,
         "package_version": config.get("package_version"),
         **provenance,
     }
+    if ensemble:
+        row["algorithm"] = config["method"]
+        row["ensemble_action"] = config.get("ensemble_action")
+        row["member_runs"] = [dict(member) for member in config.get("member_runs", [])]
     row.update(_flatten_aggregate(evaluation["aggregates"]["overall"]))
     row["per_road"] = {
         road: _flatten_aggregate(agg) for road, agg in evaluation["aggregates"]["per_road"].items()

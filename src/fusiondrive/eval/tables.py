@@ -30,6 +30,8 @@ SETTING_LABELS = {
     "road-shift": "Road shift",
     "style-shift": "Style shift",
 }
+# A registry row of an ensemble of independently trained runs is the method "<algorithm>-ensemble".
+ENSEMBLE_SUFFIX = "-ensemble"
 # Paper display names; algorithms not listed show their registry name.
 DISPLAY_NAMES = {
     "bc-safe": "Safe BC",
@@ -58,6 +60,8 @@ TABLE_TWO_ORDER = ("fusion-short", "fusion-no-cewm", "fusion-no-cbl", "fusion")
 def display_name(method: str) -> str:
     if method.startswith(EXPERT_PREFIX):
         return f"Expert Policy ({method[len(EXPERT_PREFIX) :]})"
+    if method.endswith(ENSEMBLE_SUFFIX):  # an ensemble of runs (evaluate RUN_A,RUN_B,...)
+        return f"{display_name(method.removesuffix(ENSEMBLE_SUFFIX))} (ensemble)"
     return DISPLAY_NAMES.get(method, method)
 
 

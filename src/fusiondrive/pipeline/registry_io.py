@@ -293,6 +293,10 @@ def _evaluation_row(
             config_hash=inputs_hash(info.config),
         )
         commands.extend(run_commands(Path(run_dir), info))
+    for member in config.get("member_runs") or []:  # an ensemble of runs: each member's commands
+        member_dir = Path(member["run_dir"])
+        if (member_dir / RUN_FILE).is_file():
+            commands.extend(run_commands(member_dir, runs.read_run_info(member_dir)))
     if config.get("calibration"):
         commands.append(str(config["calibration"]["command"]))
     commands.append(config["command"])
