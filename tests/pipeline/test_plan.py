@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import pytest
+
 from fusiondrive.cli import main
+from fusiondrive.errors import UserError
 from fusiondrive.pipeline import BUILTIN_SPECS, load_spec, make_plan, parse_spec
 from fusiondrive.pipeline.spec import TEST_SEED_START
 from fusiondrive.spec import VALIDATION_SEED_START
@@ -79,6 +82,52 @@ def test_calibrated_methods_are_evaluated_after_their_calibration_job(tmp_path):
     assert jobs["evaluate.dt-seed0.policy-mismatch"].deps == ("train.dt-seed0",)
     assert jobs["evaluate.bc-safe-seed0.policy-mismatch"].deps == ("train.bc-safe-seed0",)
     assert not any(j.startswith("calibrate.dt") or j.startswith("calibrate.bc-safe") for j in jobs)
+
+
+def test_an_ensemble_of_each_methods_seeds_is_one_more_evaluation_per_setting(tmp_path):
+    from fusiondrive.pipeline.jobs import job_inputs
+
+    spec = parse_spec(
+        spec_with(
+            methods=["cdt", "bc-safe", "expert:normal"],
+            calibrate={"methods": ["cdt"], "budgets": [0, 1], "episodes": 4},
+            ensembles={"methods": "all", "action": "mean"},
+        )
+    )
+    assert (spec.ensemble_methods, spec.ensemble_action) == (("cdt", "bc-safe"), "mean")
+    jobs = {j.id: j for j in make_plan(spec, tmp_path)}
+    ensemble = jobs["evaluate.cdt-ensemble.policy-mismatch"]
+    assert ensemble.deps == ("calibrate.cdt-seed0", "calibrate.cdt-seed1")  # each member at its C0
+    runs = [jobs[f"train.cdt-seed{s}"].params["run_dir"] for s in (0, 1)]
+    assert ensemble.params["target"] == ",".join(runs) and ensemble.params["ensemble_action"] == "mean"
+    assert ensemble.params["training_seed"] is None and ensemble.params["out"].endswith(
+        "evals/cdt-ensemble/policy-mismatch.json"
+    )
+    bc_deps = jobs["evaluate.bc-safe-ensemble.policy-mismatch"].deps
+    assert bc_deps == ("train.bc-safe-seed0", "train.bc-safe-seed1")
+    # Its inputs hold every member's weights and C0, so retraining or recalibrating one reruns it.
+    outputs = [{"checkpoint_fingerprint": f"w{i}", "cost_budget": i} for i in range(2)]
+    states = {dep: {"output": output} for dep, output in zip(ensemble.deps, outputs, strict=True)}
+    inputs = job_inputs(ensemble, states)
+    assert (inputs["targets"], inputs["cost_budgets"]) == (["w0", "w1"], [0, 1])
+    assert inputs["ensemble_action"] == "mean"
+    plain = parse_spec(spec_with(methods=["cdt", "bc-safe"]))
+    assert plain.ensemble_methods == () and not any("ensemble" in j.id for j in make_plan(plain, tmp_path))
+
+
+@pytest.mark.parametrize(
+    "ensembles, message",
+    [
+        ({"methods": ["fusion"]}, "not a learned method of this study"),
+        ({"methods": ["bc-safe"], "action": "max"}, "ensembles.action must be one of"),
+        ({"methods": ["bc-safe"], "rule": "mean"}, "unknown key"),
+    ],
+)
+def test_a_bad_ensembles_section_is_a_one_line_error(ensembles, message):
+    with pytest.raises(UserError, match=message):
+        parse_spec(spec_with(ensembles=ensembles))
+    with pytest.raises(UserError, match="needs >= 2 seeds"):
+        parse_spec(spec_with(seeds=[0], ensembles={"methods": ["bc-safe"]}))
 
 
 def test_dry_run_prints_the_plan_and_an_estimate(tmp_path, capsys):

@@ -339,3 +339,23 @@ def test_the_recorded_command_is_relative_to_the_repository_holding_the_study(tm
     assert command == "fusiondrive study run specs/mine.yaml --out studies/mine --workers 2 --methods bc-safe"
     outside = study_command(spec, tmp_path / "study", 1, "local", None, None)
     assert outside.endswith(f"--out {tmp_path / 'study'} --workers 1")  # no repository: as given
+
+
+def test_an_ensemble_of_a_methods_seeds_gets_its_own_row_and_table_entry(tmp_path, dataset):
+    spec = write_spec(
+        tmp_path / "spec.yaml",
+        dataset,
+        methods=["bc-safe"],
+        seeds=[0, 1],
+        curves={"methods": []},
+        ensembles={"methods": ["bc-safe"], "action": "cautious"},
+    )
+    result = run_study(spec, tmp_path / "study", workers=1, report=False)
+    assert result.exit_code == 0 and result.rows == 3  # two seeds, and their ensemble
+    rows = {(r["method"], r["training_seed"]): r for r in read_jsonl(tmp_path / "study" / RESULTS_JSONL)}
+    ensemble = rows[("bc-safe-ensemble", None)]
+    assert ensemble["algorithm"] == "bc-safe" and ensemble["ensemble_action"] == "cautious"
+    members = [(m["training_seed"], m["checkpoint_fingerprint"]) for m in ensemble["member_runs"]]
+    assert [seed for seed, _ in members] == [0, 1] and all(f.startswith("sha256:") for _, f in members)
+    assert ensemble["train_job"] == "train.bc-safe-seed0,train.bc-safe-seed1"
+    assert ensemble["episodes"] == rows[("bc-safe", 0)]["episodes"] == 2  # the same test seeds

@@ -82,8 +82,18 @@ def job_inputs(job: Job, dep_states: dict[str, dict[str, Any]]) -> dict[str, Any
             "code": code,
         }
     if job.kind == "evaluate":
-        target = dep.get("checkpoint_fingerprint") or dep.get("dataset_fingerprint")
         keys = ("setting", "evaluate_setting", "density_factor", "roads", "episodes", "start_seed", "method")
+        if "ensemble_action" in p:  # an ensemble of runs: every member's weights and C0
+            members = [dep_states[d]["output"] for d in job.deps]
+            return {
+                "kind": "evaluate",
+                "targets": [m["checkpoint_fingerprint"] for m in members],
+                "cost_budgets": [m.get("cost_budget") for m in members],
+                "ensemble_action": p["ensemble_action"],
+                **{k: p[k] for k in keys},
+                "code": code,
+            }
+        target = dep.get("checkpoint_fingerprint") or dep.get("dataset_fingerprint")
         calibrated = {"cost_budget": dep["cost_budget"]} if "cost_budget" in dep else {}
         return {"kind": "evaluate", "target": target, **{k: p[k] for k in keys}, **calibrated, "code": code}
     if job.kind == "curve":

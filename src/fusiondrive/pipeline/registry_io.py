@@ -86,7 +86,8 @@ def write_results(
         known = _row_provenance(job, status, statuses, by_id, commit)
         rows.append(registry_row(evaluation, job.params["setting"], known))
     if methods is not None:
-        kept = [r for r in read_jsonl(out / RESULTS_JSONL) if r["method"] not in methods]
+        # An ensemble's rows (<algorithm>-ensemble) belong to their algorithm.
+        kept = [r for r in read_jsonl(out / RESULTS_JSONL) if r.get("algorithm", r["method"]) not in methods]
         order = {j.id: i for i, j in enumerate(plan)}
         rows = sorted(kept + rows, key=lambda r: order.get(r.get("job"), len(order)))
         curves += [c for c in read_jsonl(out / CURVES_JSONL) if c["method"] not in methods]
@@ -134,7 +135,9 @@ def _row_provenance(
         eval_file=status.state["output"]["eval_file"],
         recorded_at=status.state.get("finished"),
     )
-    if dep_job.kind == "train":
+    if len(job.deps) > 1:  # an ensemble of runs: its members' weights are in its member_runs
+        known.update(train_job=",".join(job.deps), data_variant=dep_job.params["variant"])
+    elif dep_job.kind == "train":
         known.update(
             weights_fingerprint=dep.state["output"]["checkpoint_fingerprint"],
             config_hash=dep_job.params["config_hash"],

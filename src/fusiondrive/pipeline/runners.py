@@ -31,6 +31,7 @@ from fusiondrive.pipeline.jobs import (
 )
 from fusiondrive.pipeline.plan import Job
 from fusiondrive.pipeline.progress import ProgressCallback, ProgressFile, RunningTotal, progress_path
+from fusiondrive.policy import DEFAULT_ENSEMBLE_ACTION
 from fusiondrive.spec import (
     CALIBRATION_DIR,
     CALIBRATION_FILE,
@@ -239,14 +240,15 @@ def run_evaluate(
     from fusiondrive.eval.evaluate import evaluate
 
     p = job.params
-    leftover = Path(p["target"]) / CALIBRATION_FILE
-    if p.get("uncalibrated") and leftover.is_file():
-        # load_policy would silently take its C0 although the spec no longer calibrates this method.
-        raise UserError(
-            f"{leftover} is left from an earlier calibration of {p['method']}, which the spec no longer "
-            f"calibrates; delete it (and {leftover.parent / CALIBRATION_DIR}) or add {p['method']} to "
-            "calibrate.methods"
-        )
+    for run in p["target"].split(",") if "ensemble_action" in p else [p["target"]]:
+        leftover = Path(run) / CALIBRATION_FILE
+        if p.get("uncalibrated") and leftover.is_file():
+            # load_policy would silently take its C0 although the spec no longer calibrates this method.
+            raise UserError(
+                f"{leftover} is left from an earlier calibration of {p['method']}, which the spec no "
+                f"longer calibrates; delete it (and {leftover.parent / CALIBRATION_DIR}) or add "
+                f"{p['method']} to calibrate.methods"
+            )
     evaluate(
         p["target"],
         p["evaluate_setting"],
@@ -257,6 +259,7 @@ def run_evaluate(
         out=p["out"],
         data=p["data"],
         density_factor=p["density_factor"],
+        ensemble_action=p.get("ensemble_action", DEFAULT_ENSEMBLE_ACTION),
         verbose=False,
         in_process=True,
         env_factory=cached_env,

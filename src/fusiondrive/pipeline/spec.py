@@ -61,6 +61,10 @@ class StudySpec:
     calibrate_budgets: tuple[float, ...]
     calibrate_episodes: int
     calibrate_start_seed: int
+    # Methods also evaluated as one ensemble of all their training seeds' runs (the same help for
+    # every method: fusiondrive.policy.EnsemblePolicy), combined by ensemble_action.
+    ensemble_methods: tuple[str, ...]
+    ensemble_action: str
     train_roads: tuple[str, ...]
     drop_level: str
     stress_density_factor: float
@@ -87,6 +91,7 @@ _TOP_KEYS = {
     "evaluate",
     "curves",
     "calibrate",
+    "ensembles",
     "shift",
     "workers",
 }
@@ -158,6 +163,7 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
     evaluation = _parse_evaluation(source, data.get("evaluate"))
     curves = _parse_curves(source, data.get("curves"), learned, seeds)
     calibration = _parse_calibration(source, data.get("calibrate"), learned, budgets)
+    ensembles = _parse_ensembles(source, data.get("ensembles"), learned, seeds)
     shift = _parse_shift(source, data.get("shift"), dataset, evaluation["settings"])
     workers = _count(source, "workers", data.get("workers", 2))
     _check_seed_ranges(
@@ -187,6 +193,7 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> StudySpec:
         **evaluation,
         **curves,
         **calibration,
+        **ensembles,
         **shift,
         workers=workers,
         source=source,
@@ -309,6 +316,27 @@ def _parse_curves(source: str, raw: Any, learned: list[str], seeds: list[int]) -
             source, "curves.start_seed", curves.get("start_seed", VALIDATION_SEED_START), 0
         ),
     }
+
+
+def _parse_ensembles(source: str, raw: Any, learned: list[str], seeds: list[int]) -> dict[str, Any]:
+    """Which methods are also evaluated as an ensemble of their training seeds' runs, and how."""
+    from fusiondrive.policy import DEFAULT_ENSEMBLE_ACTION, ENSEMBLE_ACTIONS
+
+    ensembles = _mapping(source, "ensembles", raw, {"methods", "action"})
+    methods = ensembles.get("methods", [])
+    methods = list(learned) if methods == "all" else list(methods or [])
+    for method in methods:
+        if method not in learned:
+            raise spec_error(
+                source, f"ensembles.methods names {method!r}, which is not a learned method of this study"
+            )
+    if methods and len(seeds) < 2:
+        raise spec_error(source, f"an ensemble of a method's training seeds needs >= 2 seeds, got {seeds}")
+    action = ensembles.get("action", DEFAULT_ENSEMBLE_ACTION)
+    if action not in ENSEMBLE_ACTIONS:
+        choices = ", ".join(ENSEMBLE_ACTIONS)
+        raise spec_error(source, f"ensembles.action must be one of {choices}, got {action!r}")
+    return {"ensemble_methods": tuple(methods), "ensemble_action": action}
 
 
 def _parse_calibration(
