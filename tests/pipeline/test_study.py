@@ -266,7 +266,9 @@ def _free_port() -> int:
 def _start_ray_head(ray_bin: Path, temp_dir: str) -> tuple[subprocess.Popen, int]:
     """A local Ray head (``--block``) accepting connections: ``(process, port)``. Once in a full
     suite on this 2-core box ``ray start --head`` exited with status 1 and started alone at once,
-    so a head that exits is started again once, on a new port, with the first one's log shown."""
+    so a head that exits is started again once, on a new port, with the first one's log shown.
+    From Ray 2.61 on a head starts only with an authentication token: the suite's
+    (``tests/conftest.py``), which this process, the head and its workers all read."""
     failures = []
     for _attempt in range(2):
         port = _free_port()
