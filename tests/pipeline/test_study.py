@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -327,6 +328,7 @@ def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset, request):
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(head.pid, signal.SIGKILL)
             head.wait(timeout=10)
+        shutil.rmtree(temp_dir, ignore_errors=True)  # the head's session files and logs
 
 
 def test_the_recorded_command_is_relative_to_the_repository_holding_the_study(tmp_path):
