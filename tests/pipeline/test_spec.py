@@ -91,3 +91,16 @@ def test_a_changed_budget_changes_only_that_methods_config_hash():
     assert before.budgets["bc-safe"].config_hash == after.budgets["bc-safe"].config_hash
     assert before.budgets["gsa"].config_hash != after.budgets["gsa"].config_hash
     assert after.budgets["gsa"].steps == 9
+
+
+def test_an_experts_key_beside_a_method_list_adds_those_experts():
+    listed = parse_spec(spec_with(methods=["bc-safe", "expert:normal"]))
+    assert listed.experts == ("expert:normal",)  # a list alone names its own experts
+    added = parse_spec(spec_with(methods=["bc-safe"], experts=["expert:cautious"]))
+    assert added.methods == ("bc-safe",) and added.experts == ("expert:cautious",)
+    both = parse_spec(
+        spec_with(methods=["bc-safe", "expert:cautious"], experts=["expert:cautious", "expert:normal"])
+    )
+    assert both.experts == ("expert:cautious", "expert:normal")  # once each
+    with pytest.raises(UserError, match="unknown expert 'expert:sleepy'"):
+        parse_spec(spec_with(methods=["bc-safe"], experts=["expert:sleepy"]))

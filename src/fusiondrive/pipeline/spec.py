@@ -234,7 +234,9 @@ def _parse_methods(
     if raw_methods == "all":
         names = list(algorithms) + list(experts)
     elif isinstance(raw_methods, list) and raw_methods:
-        names = [str(m) for m in raw_methods]
+        # A list names its experts itself; an experts key beside it adds them (it used to be
+        # dropped without a word, so a spec asking for experts ran none).
+        names = [str(m) for m in raw_methods] + (list(experts) if "experts" in data else [])
     else:
         raise spec_error(source, f"methods must be 'all' or a non-empty list, got {raw_methods!r}")
     exclude = data.get("exclude") or []
