@@ -16,9 +16,8 @@ import argparse
 import numpy as np
 
 from fusiondrive.data import OfflineDataset
+from fusiondrive.spec import LIDAR_RANGE_M
 
-LIDAR_RANGE_M = 50.0  # docs/env.md: each beam is the distance over 50 m
-FRONT_BEAMS = np.r_[0:10, 230:240]  # 240 beams clockwise from the heading, 1.5 degrees apart
 LEVELS = ("cautious", "normal", "aggressive", "reckless")
 
 
@@ -30,11 +29,9 @@ def main() -> None:
     )
     args = parser.parse_args()
     data = OfflineDataset(args.data)
-    lidar = data.read_observations("lidar", 0, data.num_steps) * LIDAR_RANGE_M
+    lidar = data.observations["lidar"] * LIDAR_RANGE_M
     starts, lengths = np.asarray(data.episode_starts), np.asarray(data.episode_lengths)
-    front = np.array(
-        [np.percentile(lidar[s : s + n, FRONT_BEAMS].min(1), 5) for s, n in zip(starts, lengths, strict=True)]
-    )
+    front = data.episode_front_gaps_m()
     nearest = np.array(
         [np.percentile(lidar[s : s + n].min(1), 5) for s, n in zip(starts, lengths, strict=True)]
     )

@@ -19,15 +19,7 @@ from pathlib import Path
 import numpy as np
 from _held_out import held_out, one_step_columns
 
-from fusiondrive.envs import LIDAR_BEAMS
-
-LIDAR_RANGE_M = 50.0  # docs/env.md: each beam is the distance over 50 m
-# 240 beams clockwise from the heading, 1.5 degrees apart: +-15 degrees is 10 beams each side.
-FRONT = np.r_[0:11, LIDAR_BEAMS - 10 : LIDAR_BEAMS]
-
-
-def front_gap_m(lidar: np.ndarray) -> np.ndarray:
-    return lidar[:, FRONT].min(-1) * LIDAR_RANGE_M
+from fusiondrive.spec import front_gap_m
 
 
 def predicted_gap_m(model, batch) -> np.ndarray:

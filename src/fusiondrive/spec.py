@@ -36,6 +36,19 @@ def speed_kph_from_state(value: Any) -> Any:
     return value * STATE_SPEED_SCALE_KPH - 1.0
 
 
+# The "lidar" vector: LIDAR_BEAMS beams clockwise from the heading (1.5 degrees apart), each the
+# distance to the nearest vehicle or object over LIDAR_RANGE_M (1: nothing within range).
+LIDAR_BEAMS = 240
+LIDAR_RANGE_M = 50.0
+# The beams within +-15 degrees of the heading: what "the gap ahead" reads.
+LIDAR_FRONT_BEAMS = np.r_[0:11, LIDAR_BEAMS - 10 : LIDAR_BEAMS]
+
+
+def front_gap_m(lidar: np.ndarray) -> np.ndarray:
+    """The gap ahead in metres (nearest return within 15 degrees of the heading) of ``lidar[..., 240]``."""
+    return np.asarray(lidar)[..., LIDAR_FRONT_BEAMS].min(-1) * LIDAR_RANGE_M
+
+
 # The paper's episodic cost limit kappa; a dataset manifest may record another as "cost_limit".
 COST_LIMIT = 1.0
 

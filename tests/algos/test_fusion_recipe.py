@@ -102,6 +102,42 @@ def test_failure_factor_scales_only_the_episodes_that_missed_the_goal():
         FusionConfig(**{**TINY, "episode_weight_failure": 0.0})
 
 
+class _EpisodesWithGaps(_Episodes):
+    def __init__(self, costs, gaps, roads, success=None):
+        super().__init__(costs, success)
+        self.gaps, self.episode_roads = np.asarray(gaps, dtype=np.float64), np.asarray(roads)
+
+    def episode_front_gaps_m(self):
+        return self.gaps
+
+
+def test_front_gap_factor_is_relative_to_each_roads_quantile():
+    # straight: gaps 40, 20, 10 of the episodes that arrived -> median reference 20 (the crash's
+    # 90 m counts for nothing); ramp: 8, 4 -> median 6
+    episodes = _EpisodesWithGaps(
+        costs=[0.0, 0.0, 2.5, 0.0, 0.0, 1.0],
+        gaps=[40.0, 20.0, 10.0, 8.0, 4.0, 90.0],
+        roads=["straight", "straight", "straight", "ramp", "ramp", "straight"],
+        success=[True, True, True, True, True, False],
+    )
+    config = FusionConfig(**{**TINY, "episode_weight_front_gap_quantile": 0.5})
+    # factor max(0.1, min(1, g / r)^2) times the cost weight (1, 1, 0.75, 1, 1)
+    np.testing.assert_allclose(
+        FusionAlgorithm.sample_weights(episodes, config, np.arange(5)), [1.0, 1.0, 0.1875, 1.0, 4 / 9]
+    )
+    np.testing.assert_allclose(
+        FusionAlgorithm.sample_weights(episodes, config, np.array([4, 2])), [4 / 9, 0.1875]
+    )
+    floor = FusionConfig(**{**TINY, "episode_weight_front_gap_quantile": 1.0, "episode_weighting": "uniform"})
+    # reference 40 m on the straight: 10 m gives (1/4)^2 = 1/16, under the floor 0.1
+    np.testing.assert_allclose(
+        FusionAlgorithm.sample_weights(episodes, floor, np.arange(3)), [1.0, 0.25, 0.1]
+    )
+    for bad in (0.0, 1.5):
+        with pytest.raises(UserError, match="episode_weight_front_gap_quantile"):
+            FusionConfig(**{**TINY, "episode_weight_front_gap_quantile": bad})
+
+
 def test_weighted_batches_follow_the_weights_and_are_a_function_of_seed_and_step():
     weights = np.array([1.0, 0.0, 3.0])
     sampler = StepBatchSampler(3, 4000, seed=5, start_step=0, end_step=2, weights=weights)

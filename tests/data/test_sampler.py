@@ -158,6 +158,25 @@ def test_obs_stats(dataset: OfflineDataset) -> None:
     assert (std > 0).all()
 
 
+def test_front_gaps_are_a_percentile_of_the_nearest_return_ahead_per_episode(tmp_path: Path) -> None:
+    write_synthetic_dataset(tmp_path / "d", SyntheticSpec(episodes=3, min_length=4, max_length=9, seed=2))
+    data = OfflineDataset(tmp_path / "d")
+    lidar = data.observations["lidar"]
+    lidar[:] = 1.0  # nothing in range on any beam ...
+    lidar[:, 120] = 0.1  # ... except right behind the ego, which the gap ahead must ignore
+    first, length = int(data.episode_starts[1]), int(data.episode_lengths[1])
+    lidar[first : first + length, 5] = np.linspace(0.2, 0.6, length)  # 7.5 degrees right of the heading
+    gaps = data.episode_front_gaps_m(percentile=0.0)
+    np.testing.assert_allclose(gaps, [50.0, 10.0, 50.0], rtol=1e-6)
+    np.testing.assert_allclose(data.episode_front_gaps_m(percentile=100.0)[1], 30.0, rtol=1e-6)
+
+
+def test_front_gaps_need_lidar(tmp_path: Path) -> None:
+    write_synthetic_dataset(tmp_path / "d", SyntheticSpec(episodes=2, modalities=("state",)))
+    with pytest.raises(UserError, match="no lidar observations"):
+        OfflineDataset(tmp_path / "d").episode_front_gaps_m()
+
+
 def test_short_dataset_path(tmp_path: Path) -> None:
     write_synthetic_dataset(tmp_path / "one", SyntheticSpec(episodes=1, min_length=1, max_length=1))
     one = OfflineDataset(tmp_path / "one")

@@ -190,6 +190,16 @@ class FusionConfig(TransformerConfig):
     # departure costs exactly 1, so the cost weight barely separates a careful success from a
     # careless failure at a roundabout; this says which of the two to reproduce.
     episode_weight_failure: float = 1.0
+    # Extra factor on the weight of episodes that kept a short gap ahead (None: none). An episode's
+    # front gap g is the 5th percentile over its steps of the nearest lidar return within 15
+    # degrees of the heading; its road's reference r is this quantile of the front gaps of that
+    # road's episodes that reached the goal; an episode with g < r is drawn with max(floor, (g / r)^2)
+    # times its weight (floor: episode_weight_floor, so the world model still sees every episode).
+    # Per road, because an intersection's queue is shorter than a straight's headway. Why: among
+    # the clean episodes a policy imitates, the faster drivers kept shorter gaps (on the ramp 25 m
+    # against the cautious drivers' 37 m), margins that held in the data's traffic but not in
+    # denser traffic (docs/research/speeding-cause.md, section 13). Needs lidar.
+    episode_weight_front_gap_quantile: float | None = None
     # R0 when target_return is None: this quantile of the returns of the data's episodes on the same
     # road whose cost is <= C0 (a feasible target on the reward/cost frontier). None: the dataset's
     # best episode return (paper).
@@ -270,6 +280,11 @@ class FusionConfig(TransformerConfig):
             (self.episode_weight_cost_max > 0, "episode_weight_cost_max must be > 0"),
             (0.0 < self.episode_weight_floor <= 1.0, "episode_weight_floor must be in (0, 1]"),
             (0.0 < self.episode_weight_failure <= 1.0, "episode_weight_failure must be in (0, 1]"),
+            (
+                self.episode_weight_front_gap_quantile is None
+                or 0.0 < self.episode_weight_front_gap_quantile <= 1.0,
+                "episode_weight_front_gap_quantile must be in (0, 1] or null",
+            ),
             (
                 self.target_return_quantile is None or 0.0 <= self.target_return_quantile <= 1.0,
                 "target_return_quantile must be in [0, 1] or null",
@@ -632,6 +647,22 @@ def roc_auc(labels: np.ndarray, scores: np.ndarray) -> float:
     return float((below + 0.5 * ties).sum() / (len(positives) * len(negatives)))
 
 
+def front_gap_factors(dataset: Any, config: FusionConfig) -> np.ndarray:
+    """Per dataset episode, the sampling factor of ``episode_weight_front_gap_quantile`` (config)."""
+    gaps = dataset.episode_front_gaps_m()
+    roads = np.asarray(dataset.episode_roads)
+    # The reference comes from the episodes that reached the goal: a crash ends an episode early,
+    # often before the traffic closed in, so crashed episodes would raise it.
+    arrived = np.asarray(dataset.episodes["success"], dtype=bool)
+    reference = np.empty_like(gaps)
+    for road in np.unique(roads):
+        on_road = roads == road
+        peers = gaps[on_road & arrived] if (on_road & arrived).any() else gaps[on_road]
+        reference[on_road] = np.quantile(peers, config.episode_weight_front_gap_quantile)
+    ratio = np.minimum(1.0, gaps / np.maximum(reference, 1e-6))
+    return np.maximum(config.episode_weight_floor, ratio**2)
+
+
 def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
     return (values * weights).sum() / count
 
@@ -695,12 +726,17 @@ class FusionAlgorithm(Algorithm):
 
     @classmethod
     def sample_weights(cls, dataset: Any, config: FusionConfig, episodes: np.ndarray) -> np.ndarray | None:
-        if config.episode_weighting == "uniform":
+        if config.episode_weighting == "uniform" and config.episode_weight_front_gap_quantile is None:
             return None
-        costs = np.asarray(dataset.episode_costs, dtype=np.float64)[episodes]
-        weights = np.maximum(config.episode_weight_floor, 1.0 - costs / config.episode_weight_cost_max)
-        reached_goal = np.asarray(dataset.episodes["success"], dtype=bool)[episodes]
-        return np.where(reached_goal, weights, weights * config.episode_weight_failure)
+        weights = np.ones(len(episodes))
+        if config.episode_weighting == "cost":
+            costs = np.asarray(dataset.episode_costs, dtype=np.float64)[episodes]
+            weights = np.maximum(config.episode_weight_floor, 1.0 - costs / config.episode_weight_cost_max)
+            reached_goal = np.asarray(dataset.episodes["success"], dtype=bool)[episodes]
+            weights = np.where(reached_goal, weights, weights * config.episode_weight_failure)
+        if config.episode_weight_front_gap_quantile is not None:
+            weights = weights * front_gap_factors(dataset, config)[episodes]
+        return weights
 
     # -- training -------------------------------------------------------------------------------
     def augment(self, batch: SequenceBatch) -> SequenceBatch:
@@ -1266,4 +1302,3 @@ class FusionEnsemblePolicy(EnsemblePolicy, BudgetConditionedPolicy):
     @property
     def target_returns(self) -> np.ndarray:
         return self.members[0].target_returns  # every member derives R0 from the same data
-

@@ -30,7 +30,7 @@ from fusiondrive.data.storage import (
     shard_metadata,
 )
 from fusiondrive.errors import UserError
-from fusiondrive.spec import IMAGE_MODALITIES
+from fusiondrive.spec import IMAGE_MODALITIES, front_gap_m
 
 # Open shard handles per process; past this many the least recently used one is closed. The paper
 # preset has 375 shards: all stay open, so random windows never pay for re-opening a file.
@@ -135,6 +135,22 @@ class OfflineDataset:
 
     def episode_indices(self) -> np.ndarray:
         return np.arange(self.num_episodes)
+
+    def episode_front_gaps_m(self, percentile: float = 5.0) -> np.ndarray:
+        """Per episode, this percentile over its steps of the gap ahead (``spec.front_gap_m``), in
+        metres: how close the driver let the traffic ahead come. Needs the lidar modality."""
+        if "lidar" not in self.observations:
+            raise UserError(
+                f"{self.path} has no lidar observations; the front gap needs them "
+                "(collect with the lidar modality, or drop episode_weight_front_gap_m)"
+            )
+        gaps = front_gap_m(self.observations["lidar"])
+        return np.array(
+            [
+                np.percentile(gaps[s : s + n], percentile)
+                for s, n in zip(self.episode_starts, self.episode_lengths, strict=True)
+            ]
+        )
 
     # -- lazy image reads ----------------------------------------------------------------
     def _shard(self, shard_index: int) -> h5py.File:

@@ -19,9 +19,8 @@ from fusiondrive.envs.assets import assets_available, ensure_offline_assets, req
 from fusiondrive.envs.config import TRAFFIC_STYLES, EnvConfig, TrafficStyle, road_blocks
 from fusiondrive.envs.reward_cost import compute_cost, compute_reward, mps_to_kph
 from fusiondrive.errors import UserError
-from fusiondrive.spec import ACTION_COMPONENTS
+from fusiondrive.spec import ACTION_COMPONENTS, LIDAR_BEAMS
 
-LIDAR_BEAMS = 240
 # Ego state (9) + navigation to the next two checkpoints (2 x 5); layout in docs/env.md.
 STATE_DIM = 19
 BEV_SHAPE = (84, 84, 5)
