@@ -1,6 +1,6 @@
 """Where does a method lose to another? Per road, over the scenario seeds both evaluated: each
 side's success rate, how many (run, seed) pairs A failed where B arrived and the reverse, and
-A's failure kinds there (collision, off road, timeout; overspeed steps counted apart).
+A's failure kinds there (collision, off road, timeout).
 
     python scripts/research/paired_roads.py "A-s?.json" B.json
 
@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 from collections import Counter
+
+from fusiondrive.errors import UserError
+from fusiondrive.eval import load_evaluation
 
 
 def episodes_by_seed(path: str) -> dict[int, dict]:
-    with open(path) as handle:
-        return {e["seed"]: e for e in json.load(handle)["episodes"]}
+    return {e["seed"]: e for e in load_evaluation(path)["episodes"]}
 
 
 def failure_kind(episode: dict) -> str:
@@ -60,4 +61,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except UserError as err:
+        raise SystemExit(f"error: {err}") from None
