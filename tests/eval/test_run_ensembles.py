@@ -165,3 +165,8 @@ def test_an_ensemble_evaluation_is_recorded_whole_and_is_a_registry_method_of_it
     assert (row["method"], row["algorithm"], row["training_seed"]) == ("bc-safe-ensemble", "bc-safe", None)
     assert row["member_runs"] == member_runs and display_name(row["method"]) == "Safe BC (ensemble)"
     assert default_out_path(info, "policy-mismatch", 100, 4).parts[:2] == ("evals", "bc-safe-ensemble-fake")
+    # The same evaluation under the other rule is another registry method, named by its rule.
+    mean = {**result, "config": {**config, "ensemble_action": "mean"}}
+    mean_row = registry_row(mean, "policy-mismatch", {})
+    assert (mean_row["method"], mean_row["ensemble_action"]) == ("bc-safe-ensemble-mean", "mean")
+    assert display_name(mean_row["method"]) == "Safe BC (ensemble, mean)"

@@ -94,16 +94,17 @@ def test_an_ensemble_of_each_methods_seeds_is_one_more_evaluation_per_setting(tm
             ensembles={"methods": "all", "action": "mean"},
         )
     )
-    assert (spec.ensemble_methods, spec.ensemble_action) == (("cdt", "bc-safe"), "mean")
+    assert (spec.ensemble_methods, spec.ensemble_actions) == (("cdt", "bc-safe"), ("mean",))
     jobs = {j.id: j for j in make_plan(spec, tmp_path)}
-    ensemble = jobs["evaluate.cdt-ensemble.policy-mismatch"]
+    # A rule other than the default (cautious) is named in the job, its output and its registry method.
+    ensemble = jobs["evaluate.cdt-ensemble-mean.policy-mismatch"]
     assert ensemble.deps == ("calibrate.cdt-seed0", "calibrate.cdt-seed1")  # each member at its C0
     runs = [jobs[f"train.cdt-seed{s}"].params["run_dir"] for s in (0, 1)]
     assert ensemble.params["target"] == ",".join(runs) and ensemble.params["ensemble_action"] == "mean"
     assert ensemble.params["training_seed"] is None and ensemble.params["out"].endswith(
-        "evals/cdt-ensemble/policy-mismatch.json"
+        "evals/cdt-ensemble-mean/policy-mismatch.json"
     )
-    bc_deps = jobs["evaluate.bc-safe-ensemble.policy-mismatch"].deps
+    bc_deps = jobs["evaluate.bc-safe-ensemble-mean.policy-mismatch"].deps
     assert bc_deps == ("train.bc-safe-seed0", "train.bc-safe-seed1")
     # Its inputs hold every member's weights and C0, so retraining or recalibrating one reruns it.
     outputs = [{"checkpoint_fingerprint": f"w{i}", "cost_budget": i} for i in range(2)]
@@ -115,11 +116,31 @@ def test_an_ensemble_of_each_methods_seeds_is_one_more_evaluation_per_setting(tm
     assert plain.ensemble_methods == () and not any("ensemble" in j.id for j in make_plan(plain, tmp_path))
 
 
+def test_a_list_of_rules_evaluates_each_ensemble_once_per_rule_on_the_same_runs(tmp_path):
+    from fusiondrive.pipeline.jobs import job_inputs
+
+    both = {"methods": ["bc-safe"], "action": ["cautious", "mean"]}
+    spec = parse_spec(spec_with(methods=["bc-safe"], ensembles=both))
+    assert spec.ensemble_actions == ("cautious", "mean")
+    jobs = {j.id: j for j in make_plan(spec, tmp_path)}
+    cautious = jobs["evaluate.bc-safe-ensemble.policy-mismatch"]  # the default rule keeps the plain id
+    mean = jobs["evaluate.bc-safe-ensemble-mean.policy-mismatch"]
+    assert cautious.deps == mean.deps and cautious.params["target"] == mean.params["target"]
+    assert (cautious.params["ensemble_action"], mean.params["ensemble_action"]) == ("cautious", "mean")
+    assert cautious.params["out"] != mean.params["out"]
+    states = {dep: {"output": {"checkpoint_fingerprint": dep}} for dep in cautious.deps}
+    assert job_inputs(cautious, states) != job_inputs(mean, states)
+    assert sum("ensemble" in job_id for job_id in jobs) == 2 * len(spec.settings)
+
+
 @pytest.mark.parametrize(
     "ensembles, message",
     [
         ({"methods": ["fusion"]}, "not a learned method of this study"),
         ({"methods": ["bc-safe"], "action": "max"}, "ensembles.action must be one of"),
+        ({"methods": ["bc-safe"], "action": ["mean", "max"]}, "ensembles.action must be one of"),
+        ({"methods": ["bc-safe"], "action": []}, "at least one rule"),
+        ({"methods": ["bc-safe"], "action": ["mean", "mean"]}, "names a rule twice"),
         ({"methods": ["bc-safe"], "rule": "mean"}, "unknown key"),
     ],
 )

@@ -29,11 +29,11 @@ from typing import Any
 from fusiondrive.errors import UserError
 from fusiondrive.eval.metrics import SAFETY_METRICS, SUMMED_QUANTITIES, mean_std, ordered_roads
 from fusiondrive.eval.tables import (
-    ENSEMBLE_SUFFIX,
     TABLE_ONE_ORDER,
     TABLE_TWO_ORDER,
     build_table,
     display_name,
+    ensemble_method,
     order_methods,
     to_csv,
     to_latex,
@@ -69,13 +69,16 @@ def _flatten_aggregate(agg: dict[str, Any]) -> dict[str, Any]:
 
 def registry_row(evaluation: dict[str, Any], setting: str, provenance: dict[str, Any]) -> dict[str, Any]:
     """One registry row from an evaluation output; ``setting`` is the study setting's name. An
-    ensemble of runs (``evaluate RUN_A,RUN_B``) is a method of its own, ``<algorithm>-ensemble``,
-    with one row per setting (no training seed) and its members' runs recorded."""
+    ensemble of runs (``evaluate RUN_A,RUN_B``) is a method of its own, ``<algorithm>-ensemble``
+    (``-ensemble-<rule>`` under a rule other than the default), with one row per setting (no
+    training seed) and its members' runs recorded."""
     config = evaluation["config"]
     seeds = config["seeds"]
     ensemble = config.get("kind") == "ensemble"
     row: dict[str, Any] = {
-        "method": config["method"] + ENSEMBLE_SUFFIX if ensemble else config["method"],
+        "method": ensemble_method(config["method"], config.get("ensemble_action"))
+        if ensemble
+        else config["method"],
         "training_seed": config.get("training_seed"),
         "setting": setting,
         "evaluate_setting": config["setting"],

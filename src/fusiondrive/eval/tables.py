@@ -16,6 +16,7 @@ from typing import Any
 
 from fusiondrive.eval.evaluate import SETTINGS
 from fusiondrive.eval.expert import EXPERT_PREFIX
+from fusiondrive.policy import DEFAULT_ENSEMBLE_ACTION, ENSEMBLE_ACTIONS
 
 TABLE_METRICS = (
     ("reward", "Reward (↑)", "max"),
@@ -30,7 +31,8 @@ SETTING_LABELS = {
     "road-shift": "Road shift",
     "style-shift": "Style shift",
 }
-# A registry row of an ensemble of independently trained runs is the method "<algorithm>-ensemble".
+# A registry row of an ensemble of independently trained runs is the method "<algorithm>-ensemble"
+# under the default rule and "<algorithm>-ensemble-<rule>" under any other (ensemble_method).
 ENSEMBLE_SUFFIX = "-ensemble"
 # Paper display names; algorithms not listed show their registry name.
 DISPLAY_NAMES = {
@@ -53,8 +55,16 @@ DISPLAY_NAMES = {
 # not in the paper, after the safe RL baselines).
 TABLE_ONE_ORDER = (
     "bc-safe", "icil", "bnn", "gsa", "bear-lag", "bcq-lag", "cpq", "fisor", "dt", "cdt", "fusion"
-)
+)  # fmt: skip
 TABLE_TWO_ORDER = ("fusion-short", "fusion-no-cewm", "fusion-no-cbl", "fusion")
+
+
+def ensemble_method(algorithm: str, rule: str | None) -> str:
+    """The registry method of an ensemble of ``algorithm``'s runs combined by ``rule``; the
+    default rule keeps the plain name, so a study's rows and job ids do not change with it."""
+    rule = rule or DEFAULT_ENSEMBLE_ACTION
+    suffix = ENSEMBLE_SUFFIX if rule == DEFAULT_ENSEMBLE_ACTION else f"{ENSEMBLE_SUFFIX}-{rule}"
+    return algorithm + suffix
 
 
 def display_name(method: str) -> str:
@@ -62,6 +72,9 @@ def display_name(method: str) -> str:
         return f"Expert Policy ({method[len(EXPERT_PREFIX) :]})"
     if method.endswith(ENSEMBLE_SUFFIX):  # an ensemble of runs (evaluate RUN_A,RUN_B,...)
         return f"{display_name(method.removesuffix(ENSEMBLE_SUFFIX))} (ensemble)"
+    for rule in ENSEMBLE_ACTIONS:
+        if method.endswith(f"{ENSEMBLE_SUFFIX}-{rule}"):
+            return f"{display_name(method.removesuffix(f'{ENSEMBLE_SUFFIX}-{rule}'))} (ensemble, {rule})"
     return DISPLAY_NAMES.get(method, method)
 
 

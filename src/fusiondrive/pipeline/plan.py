@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from fusiondrive.errors import UserError
+from fusiondrive.eval.tables import ensemble_method
 from fusiondrive.pipeline.spec import StudySpec, spec_error
 
 STAGES = ("collect", "train", "calibrate", "evaluate")
@@ -290,22 +291,25 @@ def _evaluate_jobs(
                 job_id = f"evaluate.{method}-seed{seed}.{setting}"
                 jobs.append(Job(job_id, "evaluate", "evaluate", (source.id,), params, estimate))
         for method in spec.ensemble_methods:
-            # All the method's training seeds acting as one policy (each at its own calibrated C0).
+            # All the method's training seeds acting as one policy (each at its own calibrated C0),
+            # once per combination rule.
             sources = [evaluated[(method, seed, _variant_of(setting))] for seed in spec.seeds]
-            params = {
-                **_evaluation_params(spec, setting, main_roads),
-                "method": method,
-                "training_seed": None,
-                "target": ",".join(source.params["run_dir"] for source in sources),
-                "ensemble_action": spec.ensemble_action,
-                "data": None,
-                "out": str(out / "evals" / f"{method}-ensemble" / f"{setting}.json"),
-            }
-            if spec.budgets[method].budget_conditioned and method not in spec.calibrate_methods:
-                params["uncalibrated"] = True
-            job_id = f"evaluate.{method}-ensemble.{setting}"
-            deps = tuple(source.id for source in sources)
-            jobs.append(Job(job_id, "evaluate", "evaluate", deps, params, len(sources) * estimate))
+            for rule in spec.ensemble_actions:
+                name = ensemble_method(method, rule)
+                params = {
+                    **_evaluation_params(spec, setting, main_roads),
+                    "method": method,
+                    "training_seed": None,
+                    "target": ",".join(source.params["run_dir"] for source in sources),
+                    "ensemble_action": rule,
+                    "data": None,
+                    "out": str(out / "evals" / name / f"{setting}.json"),
+                }
+                if spec.budgets[method].budget_conditioned and method not in spec.calibrate_methods:
+                    params["uncalibrated"] = True
+                deps = tuple(source.id for source in sources)
+                job_id = f"evaluate.{name}.{setting}"
+                jobs.append(Job(job_id, "evaluate", "evaluate", deps, params, len(sources) * estimate))
         for expert in spec.experts:
             dataset = datasets[_variant_of(setting)]
             params = {

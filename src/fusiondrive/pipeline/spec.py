@@ -62,9 +62,9 @@ class StudySpec:
     calibrate_episodes: int
     calibrate_start_seed: int
     # Methods also evaluated as one ensemble of all their training seeds' runs (the same help for
-    # every method: fusiondrive.policy.EnsemblePolicy), combined by ensemble_action.
+    # every method: fusiondrive.policy.EnsemblePolicy), once per rule in ensemble_actions.
     ensemble_methods: tuple[str, ...]
-    ensemble_action: str
+    ensemble_actions: tuple[str, ...]
     train_roads: tuple[str, ...]
     drop_level: str
     stress_density_factor: float
@@ -334,11 +334,22 @@ def _parse_ensembles(source: str, raw: Any, learned: list[str], seeds: list[int]
             )
     if methods and len(seeds) < 2:
         raise spec_error(source, f"an ensemble of a method's training seeds needs >= 2 seeds, got {seeds}")
+    # One rule, or a list: each listed method is then evaluated once per rule (one registry
+    # method per rule, fusiondrive.eval.tables.ensemble_method), so rules are compared on the
+    # same runs and seeds instead of one being picked for a method.
     action = ensembles.get("action", DEFAULT_ENSEMBLE_ACTION)
-    if action not in ENSEMBLE_ACTIONS:
-        choices = ", ".join(ENSEMBLE_ACTIONS)
-        raise spec_error(source, f"ensembles.action must be one of {choices}, got {action!r}")
-    return {"ensemble_methods": tuple(methods), "ensemble_action": action}
+    actions = list(action) if isinstance(action, list) else [action]
+    choices = ", ".join(ENSEMBLE_ACTIONS)
+    if not actions:
+        raise spec_error(source, f"ensembles.action must name at least one rule of {choices}")
+    for rule in actions:
+        if rule not in ENSEMBLE_ACTIONS:
+            raise spec_error(
+                source, f"ensembles.action must be one of {choices} (or a list of them), got {rule!r}"
+            )
+    if len(set(actions)) < len(actions):
+        raise spec_error(source, f"ensembles.action names a rule twice: {actions}")
+    return {"ensemble_methods": tuple(methods), "ensemble_actions": tuple(actions)}
 
 
 def _parse_calibration(
