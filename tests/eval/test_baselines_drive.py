@@ -51,12 +51,15 @@ TINY = {
 def straight_road_data(tmp_path_factory):
     from fusiondrive.data.collect import build_spec, collect
     from fusiondrive.executor import ExecutorConfig
+    from tests.shared import built_once
 
-    spec = build_spec("smoke", episodes=6, roads=["straight"], levels=["cautious", "normal"], bev=False)
-    spec = dataclasses.replace(spec, env_config={**spec.env_config, "horizon": HORIZON})
-    out = tmp_path_factory.mktemp("drive") / "data"
-    collect(spec, out, executor=ExecutorConfig(workers=1), progress=False)
-    return out
+    def build(out):
+        spec = build_spec("smoke", episodes=6, roads=["straight"], levels=["cautious", "normal"], bev=False)
+        spec = dataclasses.replace(spec, env_config={**spec.env_config, "horizon": HORIZON})
+        collect(spec, out, executor=ExecutorConfig(workers=1), progress=False)
+
+    # Both pytest-xdist workers drive methods of this file: one collection serves them both.
+    return built_once(tmp_path_factory, "straight-road-data", build)
 
 
 @pytest.mark.parametrize("method", list_algorithms())

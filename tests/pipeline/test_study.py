@@ -52,6 +52,8 @@ def finished_study(tmp_path_factory, dataset):
     return built_once(tmp_path_factory, "finished-study", build)
 
 
+# Only the shared finished study writes a report (and a test checks it); the other studies here
+# assert on their registry and job states, so they skip the report's figures (seconds each).
 def write_spec(path: Path, dataset: Path, **changes) -> Path:
     spec = {
         "name": "tiny",
@@ -105,7 +107,7 @@ def test_a_study_killed_with_sigkill_resumes_to_the_same_registry(tmp_path, data
     unfinished = [s for s in states(killed).values() if s["status"] != "done"]
     finished = {k for k, s in states(killed).items() if s["status"] == "done"}
 
-    resumed = run_study(spec, killed, workers=1)
+    resumed = run_study(spec, killed, workers=1, report=False)
     assert resumed.exit_code == 0
     assert results(killed) == results(finished_study)
     assert all(r["weights_fingerprint"].startswith("weights:") for r in results(killed) if r["steps"])
@@ -117,7 +119,7 @@ def test_a_study_killed_with_sigkill_resumes_to_the_same_registry(tmp_path, data
 
     # Rerunning a finished study redoes nothing.
     before = states(killed)
-    again = run_study(spec, killed, workers=1)
+    again = run_study(spec, killed, workers=1, report=False)
     assert again.exit_code == 0 and states(killed) == before
     assert "8 done" in study_status(killed)
 
@@ -133,7 +135,7 @@ def test_the_constraint_traces_live_in_the_registry_not_in_the_ignored_runs(tmp_
     spec = write_spec(
         tmp_path / "spec.yaml", dataset, methods=["bcq-lag", "bc-safe"], curves={"checkpoints": 0}
     )
-    assert run_study(spec, out, workers=1).exit_code == 0
+    assert run_study(spec, out, workers=1, report=False).exit_code == 0
     traces = read_jsonl(out / CONSTRAINTS_JSONL)
     assert traces and {t["method"] for t in traces} == {"bcq-lag"}
     assert traces[-1]["step"] == 6 and {"q_cost", "cost_threshold", "lagrangian"} <= set(traces[-1])
@@ -145,13 +147,14 @@ def test_the_constraint_traces_live_in_the_registry_not_in_the_ignored_runs(tmp_
 
 def test_a_changed_config_reruns_only_the_jobs_that_depend_on_it(tmp_path, dataset):
     out = tmp_path / "study"
-    run_study(write_spec(tmp_path / "a.yaml", dataset, curves={"checkpoints": 0}), out, workers=1)
+    first = write_spec(tmp_path / "a.yaml", dataset, curves={"checkpoints": 0})
+    run_study(first, out, workers=1, report=False)
     before = states(out)
     rows_before = {r["method"]: r for r in read_jsonl(out / RESULTS_JSONL)}
 
     train = {"preset": "quick", "steps": 6, "overrides": {"batch_size": 8}, "methods": {"gsa": {"steps": 8}}}
     spec = write_spec(tmp_path / "b.yaml", dataset, curves={"checkpoints": 0}, train=train)
-    assert run_study(spec, out, workers=1).exit_code == 0
+    assert run_study(spec, out, workers=1, report=False).exit_code == 0
     after = states(out)
     rerun = {job_id for job_id in after if after[job_id] != before[job_id]}
     assert rerun == {"train.gsa-seed0", "evaluate.gsa-seed0.policy-mismatch"}
@@ -182,8 +185,8 @@ def test_a_fresh_clone_reruns_one_changed_method_and_keeps_the_others_rows(tmp_p
     curves = {"methods": ["bc-safe", "gsa"], "checkpoints": 2, "episodes": 1}
     spec_b = write_spec(tmp_path / "b.yaml", dataset, curves=curves, train=train)
     with pytest.raises(UserError, match="--methods: bcq is not a method of study tiny"):
-        run_study(spec_b, clone, workers=1, methods=["bcq"])
-    result = run_study(spec_b, clone, workers=1, methods=["gsa"])
+        run_study(spec_b, clone, workers=1, methods=["bcq"], report=False)
+    result = run_study(spec_b, clone, workers=1, methods=["gsa"], report=False)
     assert result.exit_code == 0
     ran = set(states(clone))
     gsa_curves = {"curve.gsa-seed0.step4", "curve.gsa-seed0.step8"}
@@ -220,7 +223,7 @@ def test_a_calibrated_method_is_evaluated_at_the_budget_its_validation_seeds_cho
         curves={"checkpoints": 0},
         calibrate={"methods": ["fusion"], "budgets": [0, 2], "episodes": 1, "start_seed": 2_100_000},
     )
-    assert run_study(spec, out, workers=1).exit_code == 0
+    assert run_study(spec, out, workers=1, report=False).exit_code == 0
     calibration = json.loads((out / "runs" / "fusion-seed0" / "calibration.json").read_text())
     assert calibration["rule"] == RULE and calibration["seeds"] == [2_100_000, 2_100_000]
     assert calibration["cost_budget"] in (0.0, 2.0)
@@ -232,7 +235,7 @@ def test_a_calibrated_method_is_evaluated_at_the_budget_its_validation_seeds_cho
     assert evaluation["config"]["calibration"]["cost_budget"] == calibration["cost_budget"]
     # Finished: a rerun redoes nothing, calibration included.
     before = states(out)
-    assert run_study(spec, out, workers=1).exit_code == 0
+    assert run_study(spec, out, workers=1, report=False).exit_code == 0
     assert states(out) == before
 
 
@@ -241,7 +244,7 @@ def test_a_failing_job_does_not_stop_the_others(tmp_path, dataset):
     (out / "runs").mkdir(parents=True)
     (out / "runs" / "gsa-seed0").write_text("a file where the run directory goes")  # training fails
     spec = write_spec(tmp_path / "spec.yaml", dataset, curves={"checkpoints": 0})
-    result = run_study(spec, out, workers=2)
+    result = run_study(spec, out, workers=2, report=False)
     assert result.exit_code == 1
     assert result.failed == ["train.gsa-seed0"]
     assert result.blocked == ["evaluate.gsa-seed0.policy-mismatch"]
@@ -253,7 +256,7 @@ def test_a_failing_job_does_not_stop_the_others(tmp_path, dataset):
 
     (out / "runs" / "gsa-seed0").unlink()  # fix the cause; the rerun runs only what is missing
     done = states(out)["train.bc-safe-seed0"]
-    fixed = run_study(spec, out, workers=2)
+    fixed = run_study(spec, out, workers=2, report=False)
     assert fixed.exit_code == 0 and fixed.rows == 3
     assert states(out)["train.bc-safe-seed0"] == done
 
@@ -309,7 +312,8 @@ def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset, request):
     try:
         time.sleep(3)  # the GCS accepts connections before the raylet has registered
         spec = write_spec(tmp_path / "spec.yaml", dataset)
-        on_ray = run_study(spec, tmp_path / "ray", workers=2, backend="ray", address=f"127.0.0.1:{port}")
+        address = f"127.0.0.1:{port}"
+        on_ray = run_study(spec, tmp_path / "ray", workers=2, backend="ray", address=address, report=False)
         assert on_ray.exit_code == 0 and on_ray.rows == 3
         # The local backend's rows, asked for only now: the other worker builds them meanwhile.
         finished_study = request.getfixturevalue("finished_study")
