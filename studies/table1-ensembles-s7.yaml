@@ -1,7 +1,7 @@
 name: table1-ensembles-s7
-description: "Table I with ensembles for everyone: FUSION (cpu-safe) and Safe-BC, BCQ-Lag, CDT (quick), each also as one ensemble of its 3 seeds' runs (cautious action); the cautious expert; both paper settings; 60 test episodes; data-s7"
+description: "Table I with ensembles for everyone: FUSION (cpu-safe) and Safe-BC, BCQ-Lag, CDT (quick), each also as one ensemble of its 3 seeds' runs (cautious action), and FISOR (quick, Gaussian actor; single runs); the cautious expert; both paper settings; 60 test episodes; data-s7"
 dataset: {path: ../exp/data-s7}
-methods: [fusion, bc-safe, bcq-lag, cdt, expert:cautious]
+methods: [fusion, bc-safe, bcq-lag, cdt, fisor, expert:cautious]
 seeds: [0, 1, 2]
 train:
   preset: quick
