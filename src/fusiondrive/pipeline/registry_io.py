@@ -86,7 +86,7 @@ def write_results(
         known = _row_provenance(job, status, statuses, by_id, commit)
         rows.append(registry_row(evaluation, job.params["setting"], known))
     if methods is not None:
-        # An ensemble's rows (<algorithm>-ensemble) belong to their algorithm.
+        # An ensemble's rows (<algorithm>-ensemble[-<rule>]) belong to their algorithm.
         kept = [r for r in read_jsonl(out / RESULTS_JSONL) if r.get("algorithm", r["method"]) not in methods]
         order = {j.id: i for i, j in enumerate(plan)}
         rows = sorted(kept + rows, key=lambda r: order.get(r.get("job"), len(order)))
