@@ -57,6 +57,25 @@ def test_train_load_and_act(name, dataset_dir, tmp_path):
     assert actions.shape == (2, 2) and np.isfinite(actions).all()
 
 
+def test_fisor_acts_among_more_candidates_on_the_weights_it_was_trained_with(dataset_dir, tmp_path):
+    from fusiondrive.algos.runs import read_run_info
+    from fusiondrive.errors import UserError
+
+    run = _train("fisor", dataset_dir, tmp_path / "run", steps=3)
+    trained_with = read_run_info(run).config["act_candidates"]
+    assert trained_with != 16
+    trained = load_algorithm(run)
+    policy, info = load_policy(run, acting={"act_candidates": 16})
+    acting = policy.act_fn.__self__  # the FISOR algorithm behind the feed-forward policy
+    assert info.config["act_candidates"] == 16 and acting.act_noise.shape == (16, 2)
+    assert trained.act_noise.shape == (trained_with, 2)
+    for name, module in trained.modules().items():  # the same weights, only the acting differs
+        for key, value in module.state_dict().items():
+            torch.testing.assert_close(value, acting.modules()[name].state_dict()[key], msg=key)
+    with pytest.raises(UserError, match="violation_cost: not an acting setting of fisor"):
+        load_policy(run, acting={"violation_cost": 0.5})
+
+
 @pytest.mark.parametrize("name", ["bcq-lag", "bear-lag", "cdt"])
 def test_resume_matches_an_uninterrupted_run(name, dataset_dir, tmp_path):
     straight = load_algorithm(_train(name, dataset_dir, tmp_path / "straight", steps=4))

@@ -190,6 +190,9 @@ class FISOR(Algorithm):
         "FISOR: HJ feasibility value (reversed expectile), feasibility/advantage-weighted BC, Gaussian actor"
     )
     config_cls = FISORConfig
+    # How many actions Q_h chooses among changes only acting (the fixed noise is drawn at load),
+    # so one trained run can act either way (evaluate --act act_candidates=16).
+    acting_fields = ("act_candidates",)
 
     def __init__(self, config: FISORConfig, spec: DataSpec, device="cpu"):
         super().__init__(config, spec, device)
