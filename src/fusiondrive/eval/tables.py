@@ -55,7 +55,7 @@ DISPLAY_NAMES = {
 # not in the paper, after the safe RL baselines).
 TABLE_ONE_ORDER = (
     "bc-safe", "icil", "bnn", "gsa", "bear-lag", "bcq-lag", "cpq", "fisor", "dt", "cdt", "fusion"
-)  # fmt: skip
+)
 TABLE_TWO_ORDER = ("fusion-short", "fusion-no-cewm", "fusion-no-cbl", "fusion")
 
 
@@ -70,11 +70,11 @@ def ensemble_method(algorithm: str, rule: str | None) -> str:
 def display_name(method: str) -> str:
     if method.startswith(EXPERT_PREFIX):
         return f"Expert Policy ({method[len(EXPERT_PREFIX) :]})"
-    if method.endswith(ENSEMBLE_SUFFIX):  # an ensemble of runs (evaluate RUN_A,RUN_B,...)
-        return f"{display_name(method.removesuffix(ENSEMBLE_SUFFIX))} (ensemble)"
-    for rule in ENSEMBLE_ACTIONS:
-        if method.endswith(f"{ENSEMBLE_SUFFIX}-{rule}"):
-            return f"{display_name(method.removesuffix(f'{ENSEMBLE_SUFFIX}-{rule}'))} (ensemble, {rule})"
+    for rule in ENSEMBLE_ACTIONS:  # an ensemble of runs (evaluate RUN_A,RUN_B,...), named by ensemble_method
+        suffix = ensemble_method("", rule)
+        if method.endswith(suffix):
+            label = "ensemble" if rule == DEFAULT_ENSEMBLE_ACTION else f"ensemble, {rule}"
+            return f"{display_name(method.removesuffix(suffix))} ({label})"
     return DISPLAY_NAMES.get(method, method)
 
 

@@ -294,20 +294,21 @@ def _evaluate_jobs(
             # All the method's training seeds acting as one policy (each at its own calibrated C0),
             # once per combination rule.
             sources = [evaluated[(method, seed, _variant_of(setting))] for seed in spec.seeds]
+            target = ",".join(source.params["run_dir"] for source in sources)
+            deps = tuple(source.id for source in sources)
             for rule in spec.ensemble_actions:
                 name = ensemble_method(method, rule)
                 params = {
                     **_evaluation_params(spec, setting, main_roads),
                     "method": method,
                     "training_seed": None,
-                    "target": ",".join(source.params["run_dir"] for source in sources),
+                    "target": target,
                     "ensemble_action": rule,
                     "data": None,
                     "out": str(out / "evals" / name / f"{setting}.json"),
                 }
                 if spec.budgets[method].budget_conditioned and method not in spec.calibrate_methods:
                     params["uncalibrated"] = True
-                deps = tuple(source.id for source in sources)
                 job_id = f"evaluate.{name}.{setting}"
                 jobs.append(Job(job_id, "evaluate", "evaluate", deps, params, len(sources) * estimate))
         for expert in spec.experts:
