@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fusiondrive.errors import UserError
-from fusiondrive.executor import ExecutorConfig, TaskError, WorkerCrashError, run_tasks
+from fusiondrive.executor import ExecutorConfig, TaskError, WorkerCrashError, WorkerPool, run_tasks
 
 
 def init_offset() -> dict:
@@ -23,6 +24,11 @@ def square_task(state: dict, task: int) -> tuple[int, float]:
 
 
 def pid_task(state: dict, task: int) -> int:
+    return state["pid"]
+
+
+def slow_pid_task(state: dict, task: int) -> int:
+    time.sleep(0.5)  # long enough for the other worker to come up and take a task
     return state["pid"]
 
 
@@ -43,6 +49,21 @@ def raising_task(state: dict, task: int) -> int:
     raise ValueError(f"bad task {task}")
 
 
+def named_task(state: dict, task: tuple[str, object]) -> object:
+    """One task function for a pool that runs batches of different kinds."""
+    name, argument = task
+    return TASKS_BY_NAME[name](state, argument)
+
+
+TASKS_BY_NAME = {
+    "square": square_task,
+    "pid": pid_task,
+    "slow pid": slow_pid_task,
+    "raise": raising_task,
+    "crash": crash_once_task,
+}
+
+
 def expected_square(task: int) -> tuple[int, float]:
     return square_task({"offset": 1000}, task)
 
@@ -60,6 +81,40 @@ def test_two_workers_are_two_processes() -> None:
     pids = {pid for _, pid in run_tasks(init_offset, pid_task, range(8), ExecutorConfig(workers=2))}
     assert os.getpid() not in pids
     assert 1 <= len(pids) <= 2
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_a_pool_runs_later_batches_on_the_workers_of_the_first(tmp_path: Path) -> None:
+    with WorkerPool(init_offset, named_task, ExecutorConfig(workers=2, max_retries=1)) as pool:
+        first = {pid for _, pid in pool.run_tasks([("slow pid", i) for i in range(4)])}
+        assert len(first) == 2 and os.getpid() not in first
+        squares = dict(pool.run_tasks([("square", i) for i in range(5)]))
+        assert squares == {i: expected_square(i) for i in range(5)}
+        # A batch smaller than the pool keeps the idle worker for later.
+        assert {pid for _, pid in pool.run_tasks([("pid", 0)])} <= first
+        crashed = pool.run_tasks([("crash", (i, str(tmp_path))) for i in range(3)])
+        assert dict(crashed) == {0: 0, 1: 10, 2: 20}
+        assert sorted(r.task_index for r in crashed.retries) == [0, 2]
+        after_crashes = {pid for _, pid in pool.run_tasks([("slow pid", i) for i in range(4)])}
+        assert len(after_crashes) == 2 and after_crashes != first  # crashed workers were replaced
+    assert not any(_alive(pid) for pid in first | after_crashes)  # closing the pool stopped them
+
+
+def test_a_failed_batch_stops_the_pool_and_the_next_batch_starts_new_workers() -> None:
+    with WorkerPool(init_offset, named_task, ExecutorConfig(workers=2)) as pool:
+        first = {pid for _, pid in pool.run_tasks([("pid", i) for i in range(4)])}
+        with pytest.raises(TaskError, match="bad task 3"):
+            list(pool.run_tasks([("pid", 0), ("raise", 3), ("pid", 1)]))
+        assert not any(_alive(pid) for pid in first)
+        again = {pid for _, pid in pool.run_tasks([("pid", i) for i in range(4)])}
+        assert again and not again & first
 
 
 @pytest.mark.parametrize("workers", [1, 2])

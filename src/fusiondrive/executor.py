@@ -115,18 +115,75 @@ def run_tasks(
     tasks: Iterable[Any],
     config: ExecutorConfig | None = None,
 ) -> TaskRun:
-    """Run ``task_fn(state, task)`` for every task; yield ``(task_index, result)`` as tasks finish."""
-    config = config or ExecutorConfig()
-    config.validate()
+    """Run ``task_fn(state, task)`` for every task; yield ``(task_index, result)`` as tasks finish.
+    The workers start on the first ``next`` and stop when the iteration ends."""
+    pool = WorkerPool(init_fn, task_fn, config)
     task_list = list(tasks)
     retries: list[RetryRecord] = []
     startup: list[str] = []
-    if config.backend == "ray":
-        ray = _import_ray()
-        generator = _run_ray(ray, init_fn, task_fn, task_list, config, retries)
-    else:
-        generator = _run_local(init_fn, task_fn, task_list, config, retries, startup)
-    return TaskRun(generator, retries, startup)
+
+    def one_batch() -> Iterator[tuple[int, Any]]:
+        try:
+            yield from pool._run(task_list, retries, startup)
+        finally:
+            pool.close()
+
+    return TaskRun(one_batch(), retries, startup)
+
+
+class WorkerPool:
+    """Workers kept between several batches of tasks (a study's stages): each worker runs
+    ``init_fn`` once and then tasks of any batch, so a batch after the first pays no worker
+    start-up (a Python interpreter, torch and fusiondrive: 2-3 s each here) and keeps what
+    ``init_fn`` or earlier tasks cached in the worker (e.g. a simulator).
+
+    A batch starts at most ``min(config.workers, len(tasks))`` workers, more only when a later
+    batch needs them. A batch that ends early (an error, a worker that crashed too often, the
+    caller closing it) stops every worker, as ``run_tasks`` does; the next batch starts new ones.
+    """
+
+    def __init__(
+        self,
+        init_fn: Callable[[], Any],
+        task_fn: Callable[[Any, Any], Any],
+        config: ExecutorConfig | None = None,
+    ):
+        self.config = config or ExecutorConfig()
+        self.config.validate()
+        self._backend = (
+            _RayBackend(init_fn, task_fn, self.config)
+            if self.config.backend == "ray"
+            else _LocalBackend(init_fn, task_fn, self.config)
+        )
+
+    def run_tasks(self, tasks: Iterable[Any]) -> TaskRun:
+        """Like ``run_tasks``, on this pool's workers; closing the returned run early stops them."""
+        retries: list[RetryRecord] = []
+        startup: list[str] = []
+        return TaskRun(self._run(list(tasks), retries, startup), retries, startup)
+
+    def _run(
+        self, tasks: list[Any], retries: list[RetryRecord], startup: list[str]
+    ) -> Iterator[tuple[int, Any]]:
+        if not tasks:
+            return
+        finished = False
+        try:
+            yield from self._backend.run(tasks, retries, startup)
+            finished = True
+        finally:
+            if not finished:
+                self.close()
+
+    def close(self) -> None:
+        """Stop every worker: idle ones are asked to, busy ones killed (their output is atomic)."""
+        self._backend.close()
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def _record_retry(
@@ -229,30 +286,35 @@ class _LocalWorker:
         self.conn.close()
 
 
-def _run_local(
-    init_fn: Callable,
-    task_fn: Callable,
-    tasks: list[Any],
-    config: ExecutorConfig,
-    retries: list[RetryRecord],
-    startup_failures: list[str] | None = None,
-) -> Iterator[tuple[int, Any]]:
-    if not tasks:
-        return
-    startup_failures = [] if startup_failures is None else startup_failures
-    consecutive_startup_deaths = 0  # reset whenever a worker comes up
-    context = mp.get_context("spawn")  # one simulator engine per process; fork would copy engine state
-    pending: deque[tuple[int, Any]] = deque(enumerate(tasks))
-    attempts = [0] * len(tasks)
-    remaining = len(tasks)
-    workers = [_LocalWorker(context, init_fn, task_fn) for _ in range(min(config.workers, len(tasks)))]
+class _LocalBackend:
+    def __init__(self, init_fn: Callable, task_fn: Callable, config: ExecutorConfig):
+        self.init_fn, self.task_fn, self.config = init_fn, task_fn, config
+        # One simulator engine per process; fork would copy engine state.
+        self.context = mp.get_context("spawn")
+        self.workers: list[_LocalWorker] = []
 
-    def assign(worker: _LocalWorker) -> None:
-        if pending and worker.ready and worker.task is None:
-            worker.task = pending.popleft()
-            worker.conn.send(worker.task)
+    def _start_worker(self) -> _LocalWorker:
+        return _LocalWorker(self.context, self.init_fn, self.task_fn)
 
-    try:
+    def run(
+        self, tasks: list[Any], retries: list[RetryRecord], startup_failures: list[str]
+    ) -> Iterator[tuple[int, Any]]:
+        config = self.config
+        consecutive_startup_deaths = 0  # reset whenever a worker comes up
+        pending: deque[tuple[int, Any]] = deque(enumerate(tasks))
+        attempts = [0] * len(tasks)
+        remaining = len(tasks)
+        workers = self.workers
+        while len(workers) < min(config.workers, len(tasks)):
+            workers.append(self._start_worker())
+
+        def assign(worker: _LocalWorker) -> None:
+            if pending and worker.ready and worker.task is None:
+                worker.task = pending.popleft()
+                worker.conn.send(worker.task)
+
+        for worker in workers:  # those left ready by an earlier batch send nothing until asked
+            assign(worker)
         while remaining:
             ready = wait([w.conn for w in workers] + [w.process.sentinel for w in workers])
             for slot, worker in enumerate(list(workers)):
@@ -288,7 +350,7 @@ def _run_local(
                         _record_retry(retries, index, attempts[index], reason, config.max_retries)
                         pending.appendleft((index, task))
                     worker.stop()
-                    workers[slot] = _LocalWorker(context, init_fn, task_fn)
+                    workers[slot] = self._start_worker()
                     continue
                 if message is None:
                     continue
@@ -307,9 +369,11 @@ def _run_local(
                     remaining -= 1
                     yield index, payload
                 assign(worker)
-    finally:
+
+    def close(self) -> None:
         # Idle workers are asked to stop; busy ones (an interruption or error) are killed at once:
         # their task's output is atomic, so a killed task leaves nothing half-written.
+        workers, self.workers = self.workers, []
         for worker in workers:
             if worker.task is not None and worker.process.is_alive():
                 worker.process.kill()
@@ -349,34 +413,41 @@ def _connect_ray(ray: Any, address: str | None) -> bool:
     return True
 
 
-def _run_ray(
-    ray: Any,
-    init_fn: Callable,
-    task_fn: Callable,
-    tasks: list[Any],
-    config: ExecutorConfig,
-    retries: list[RetryRecord],
-) -> Iterator[tuple[int, Any]]:
-    if not tasks:
-        return
-    started_here = _connect_ray(ray, config.address)
+class _RayBackend:
+    def __init__(self, init_fn: Callable, task_fn: Callable, config: ExecutorConfig):
+        self.init_fn, self.task_fn, self.config = init_fn, task_fn, config
+        self.actor_class: Any = None
+        self.idle: list[Any] = []  # actors kept between batches
+        self.in_flight: dict[Any, tuple[int, Any, Any]] = {}  # ref -> (index, task, actor)
+        self.started_here = False
 
-    @ray.remote(num_cpus=config.cpus_per_worker, num_gpus=config.gpus_per_worker, max_restarts=0)
-    class _Actor:
-        def __init__(self, init_fn_: Callable, task_fn_: Callable):
-            self.state = init_fn_()
-            self.task_fn = task_fn_
+    def _start_actor(self) -> Any:
+        return self.actor_class.remote(self.init_fn, self.task_fn)
 
-        def run(self, task: Any) -> Any:
-            return self.task_fn(self.state, task)
+    def run(
+        self, tasks: list[Any], retries: list[RetryRecord], startup_failures: list[str]
+    ) -> Iterator[tuple[int, Any]]:
+        ray = _import_ray()
+        config = self.config
+        if self.actor_class is None:
+            self.started_here = _connect_ray(ray, config.address)
 
-    pending: deque[tuple[int, Any]] = deque(enumerate(tasks))
-    attempts = [0] * len(tasks)
-    actors = [_Actor.remote(init_fn, task_fn) for _ in range(min(config.workers, len(tasks)))]
-    in_flight: dict[Any, tuple[int, Any, Any]] = {}  # ref -> (index, task, actor)
-    idle = list(actors)
+            @ray.remote(num_cpus=config.cpus_per_worker, num_gpus=config.gpus_per_worker, max_restarts=0)
+            class _Actor:
+                def __init__(self, init_fn_: Callable, task_fn_: Callable):
+                    self.state = init_fn_()
+                    self.task_fn = task_fn_
 
-    try:
+                def run(self, task: Any) -> Any:
+                    return self.task_fn(self.state, task)
+
+            self.actor_class = _Actor
+        pending: deque[tuple[int, Any]] = deque(enumerate(tasks))
+        attempts = [0] * len(tasks)
+        idle = self.idle
+        while len(idle) < min(config.workers, len(tasks)):
+            idle.append(self._start_actor())
+        in_flight = self.in_flight
         while pending or in_flight:
             while pending and idle:
                 actor = idle.pop()
@@ -389,6 +460,7 @@ def _run_ray(
                 result = ray.get(ref)
             except ray.exceptions.RayActorError as err:
                 attempts[index] += 1
+                ray.kill(actor, no_restart=True)
                 _record_retry(
                     retries,
                     index,
@@ -397,19 +469,27 @@ def _run_ray(
                     config.max_retries,
                 )
                 pending.appendleft((index, task))
-                ray.kill(actor, no_restart=True)
-                idle.append(_Actor.remote(init_fn, task_fn))
+                idle.append(self._start_actor())
                 continue
             except ray.exceptions.RayTaskError as err:
+                idle.append(actor)
                 cause = getattr(err, "cause", None)
                 if isinstance(cause, UserError):
                     raise cause from None
                 raise TaskError(f"task {index} raised:\n{err}") from err
             idle.append(actor)
             yield index, result
-    finally:
-        for actor in actors + idle:
+
+    def close(self) -> None:
+        if self.actor_class is None:
+            return
+        ray = _import_ray()
+        actors = self.idle + [actor for _, _, actor in self.in_flight.values()]
+        self.idle, self.in_flight = [], {}
+        for actor in actors:
             with contextlib.suppress(Exception):  # an actor that already died cannot be killed again
                 ray.kill(actor, no_restart=True)
-        if started_here:
+        self.actor_class = None
+        if self.started_here:
             ray.shutdown()
+            self.started_here = False

@@ -249,6 +249,8 @@ def test_a_failing_job_does_not_stop_the_others(tmp_path, dataset):
     assert result.failed == ["train.gsa-seed0"]
     assert result.blocked == ["evaluate.gsa-seed0.policy-mismatch"]
     assert {r["method"] for r in read_jsonl(out / RESULTS_JSONL)} == {"bc-safe", "expert:normal"}
+    # Every stage ran on the same two job workers (one pool for the study, not one per stage).
+    assert len({s["pid"] for s in states(out).values()}) <= 2 < len(states(out))
     status = study_status(out)
     failed_line = next(line for line in status.splitlines() if line.startswith("train.gsa-seed0"))
     assert " failed " in failed_line and "NotADirectoryError" in failed_line

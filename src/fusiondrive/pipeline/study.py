@@ -21,6 +21,7 @@ from typing import Any
 
 from fusiondrive.errors import UserError
 from fusiondrive.eval.registry import RESULTS_JSONL, STUDY_FILE
+from fusiondrive.executor import WorkerPool
 from fusiondrive.pipeline.jobs import (
     JobStatus,
     inputs_hash,
@@ -155,11 +156,34 @@ def run_study(
         if train_gpus > 0:
             print(f"training jobs ask Ray for {train_gpus:g} GPU each and train on cuda", flush=True)
         worker = {"threads": threads, "device": device}
-        for stage in STAGES:
-            gpus = train_gpus if stage == "train" else 0.0
-            stage_worker = {**worker, "device": "cuda"} if gpus > 0 else worker
-            run_stage(stage, jobs, out, workers, backend, address, stage_worker, gpus)
+        # One pool of job workers for every stage that asks for the same resources: a stage
+        # after the first starts no workers, and its evaluations reuse a simulator a calibration
+        # built. Training on GPUs needs workers that ask Ray for them: a pool of its own.
+        pools: dict[float, WorkerPool] = {}
+        try:
+            for stage in STAGES:
+                gpus = train_gpus if stage == "train" else 0.0
+                if gpus not in pools:
+                    stage_worker = {**worker, "device": "cuda"} if gpus > 0 else worker
+                    pools[gpus] = job_pool(stage_worker, workers, backend, address, gpus)
+                run_stage(stage, jobs, out, pools[gpus])
+        finally:
+            for pool in pools.values():
+                pool.close()
         return _finish(spec, out, jobs, plan, methods, report, started)
+
+
+def job_pool(
+    worker: dict, workers: int, backend: str, address: str | None, gpus_per_job: float
+) -> WorkerPool:
+    """The executor workers that run a study's jobs; a worker that dies fails only its job."""
+    from fusiondrive.executor import ExecutorConfig
+
+    config = ExecutorConfig(
+        backend=backend, workers=workers, address=address, max_retries=1, gpus_per_worker=gpus_per_job
+    )
+    init = functools.partial(init_job_worker, worker["threads"])
+    return WorkerPool(init, functools.partial(_run_job_with, worker), config)
 
 
 def _check_run_options(
@@ -254,35 +278,22 @@ def _finish(
 # one stage
 
 
-def run_stage(
-    stage: str,
-    jobs: list[Job],
-    out: Path,
-    workers: int,
-    backend: str,
-    address: str | None,
-    worker: dict,
-    gpus_per_job: float = 0.0,
-) -> None:
-    """Every unfinished job of ``stage`` on the executor; a worker that dies fails only its job."""
-    from fusiondrive.executor import ExecutorConfig, WorkerCrashError, run_tasks
+def run_stage(stage: str, jobs: list[Job], out: Path, pool: WorkerPool) -> None:
+    """Every unfinished job of ``stage`` on the pool's workers; a worker that dies fails only its job."""
+    from fusiondrive.executor import WorkerCrashError
 
     tasks = _stage_tasks(stage, jobs, out, _settled_statuses(stage, jobs, out))
     if not tasks:
         return
-    print(f"== {stage}: {len(tasks)} jobs on {min(workers, len(tasks))} {backend} workers", flush=True)
-    init = functools.partial(init_job_worker, worker["threads"])
+    print(
+        f"== {stage}: {len(tasks)} jobs on {min(pool.config.workers, len(tasks))} "
+        f"{pool.config.backend} workers",
+        flush=True,
+    )
     while tasks:
-        config = ExecutorConfig(
-            backend=backend,
-            workers=min(workers, len(tasks)),
-            address=address,
-            max_retries=1,
-            gpus_per_worker=gpus_per_job,
-        )
         finished: set[int] = set()
         try:
-            with run_tasks(init, functools.partial(_run_job_with, worker), tasks, config) as task_run:
+            with pool.run_tasks(tasks) as task_run:
                 for index, result in task_run:
                     finished.add(index)
                     status = result["status"]
