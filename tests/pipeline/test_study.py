@@ -329,7 +329,10 @@ def test_the_ray_backend_on_a_local_cluster(tmp_path, dataset, request):
         with contextlib.suppress(ProcessLookupError):
             os.killpg(head.pid, signal.SIGTERM)
         try:
-            head.wait(timeout=30)
+            # The head's GCS server ignores SIGTERM for about 30 s here (measured: every other head
+            # process was gone at once); this test cluster's session files are deleted below, so
+            # nothing is left to drain: kill what is left after a short grace.
+            head.wait(timeout=3)
         except subprocess.TimeoutExpired:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(head.pid, signal.SIGKILL)
