@@ -102,8 +102,10 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     side_by_side = workers > 1
     if side_by_side:
         print(f"== train FUSION beside the {OTHERS_BRANCH} (two workers, one torch thread each)", flush=True)
-    _run_branches([FUSION_BRANCH, OTHERS_BRANCH], paths, config, side_by_side)
-    _run_branches([f"{EVALUATE_FUSION}{setting}" for setting in SETTINGS], paths, config, side_by_side)
+    # Side by side, both rounds of branches run on the same two worker processes.
+    with _branch_pool(side_by_side) as pool:
+        _run_branches([FUSION_BRANCH, OTHERS_BRANCH], paths, config, pool)
+        _run_branches([f"{EVALUATE_FUSION}{setting}" for setting in SETTINGS], paths, config, pool)
     started = _stage(f"report -> {paths.report}")
     index = build_report([str(paths.run), str(paths.evals)], paths.report)
     _done("report", started)
@@ -135,18 +137,27 @@ def _collect(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
     _done("collect", started, " (already complete)" if result.units_run == 0 else "")
 
 
-def _run_branches(names: list[str], paths: DemoPaths, config: DemoConfig, side_by_side: bool) -> None:
-    """Run the branches ``names``: side by side in two single-threaded workers (each evaluation in
-    its worker's process, so no simulator pool starts per evaluation), or one after the other in
-    this process."""
-    from fusiondrive.executor import ExecutorConfig, run_tasks
+def _branch_pool(side_by_side: bool) -> Any:
+    """Two single-threaded worker processes for the branches, or nothing (they run in this process)."""
+    import contextlib
 
-    branches = [(name, str(paths.root), config) for name in names]
+    from fusiondrive.executor import ExecutorConfig, WorkerPool
+
     if not side_by_side:
+        return contextlib.nullcontext()
+    return WorkerPool(_init_branch_worker, _run_branch, ExecutorConfig(workers=2))
+
+
+def _run_branches(names: list[str], paths: DemoPaths, config: DemoConfig, pool: Any) -> None:
+    """Run the branches ``names``: side by side on the pool's two workers (each evaluation in
+    its worker's process, so no simulator pool starts per evaluation), or, without a pool, one
+    after the other in this process."""
+    branches = [(name, str(paths.root), config) for name in names]
+    if pool is None:
         for branch in branches:
             _run_branch({"side_by_side": False}, branch)
         return
-    with run_tasks(_init_branch_worker, _run_branch, branches, ExecutorConfig(workers=2)) as run:
+    with pool.run_tasks(branches) as run:
         for _ in run:
             pass
 
