@@ -14,7 +14,8 @@ inside a task is a bug, not a crash: it is re-raised in the caller with the work
 
 The local backend does not use ``multiprocessing.Pool`` because a pool hides which task a
 dead worker held (and hangs on it). Here the parent hands each worker one task at a time over
-its own pipe, so it always knows what a dead worker was doing.
+its own pipe, so it always knows what a dead worker was doing. ``WorkerPool`` keeps the
+workers between batches of tasks (a study's stages); ``run_tasks`` is a pool used for one batch.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ RAY_EXTRA_HINT = "install the 'ray' extra: pip install 'fusiondrive[ray]'"
 
 @dataclass
 class ExecutorConfig:
-    backend: str = "local"  # "local" (spawn process pool) | "ray"
+    backend: str = "local"  # "local" (fork-server process pool) | "ray"
     workers: int = 1
     address: str | None = None  # Ray cluster address; None starts/joins a local Ray
     max_retries: int = 2  # a task whose worker died is re-run (same inputs) this often
@@ -202,37 +203,66 @@ def _record_retry(
 # local backend
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Make this worker exit when its parent does (a killed parent must not leave it writing)."""
-    # Ctrl-C reaches the whole process group; the parent decides what happens, workers stay quiet.
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, owned by someone else
+        return True
+    return True
+
+
+def _die_with_parent(owner_pid: int) -> None:
+    """Make this worker exit when the process that owns its pool does (a killed owner must not
+    leave it writing). A worker's parent is the fork server (``worker_context``), which exits as
+    soon as the owner does; the death signal fires then."""
+    # Ctrl-C reaches the whole process group; the owner decides what happens, workers stay quiet.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
     if sys.platform.startswith("linux"):
         with contextlib.suppress(Exception):
             import ctypes
 
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if os.getppid() != parent_pid:  # the parent died before the death signal was armed
+    if os.getppid() != parent or not _alive(owner_pid):  # it died before the signal was armed
         os._exit(1)
-    # Elsewhere (and as a second line on Linux): a thread that watches the parent.
+    # Elsewhere (and as a second line on Linux): a thread that watches the parent and the owner.
     import threading
 
     def watch() -> None:
-        while os.getppid() == parent_pid:
+        while os.getppid() == parent and _alive(owner_pid):
             time.sleep(0.5)
         os._exit(1)
 
     threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
 
+# What every worker imports anyway (torch; the simulator for collection and evaluation), imported
+# once by the fork server instead of once per worker: a worker then starts in a fraction of a
+# second, not the 2-5 s of a fresh interpreter importing them (measured on the 2-core box).
+FORK_SERVER_PRELOAD = ("torch", "metadrive", "fusiondrive.envs")
+
+
+def worker_context() -> Any:
+    """The multiprocessing context of local workers: a fork server. Each worker is forked from a
+    clean server process that has imported ``FORK_SERVER_PRELOAD`` and built nothing (MetaDrive
+    allows one engine per process, and a plain fork would copy the owner's engine and threads);
+    the server starts on the first worker and serves every later one of this process."""
+    context = mp.get_context("forkserver")
+    context.set_forkserver_preload(list(FORK_SERVER_PRELOAD))
+    return context
+
+
 def _local_worker(
     conn: Connection,
     init_fn: Callable[[], Any],
     task_fn: Callable[[Any, Any], Any],
-    parent_pid: int | None = None,
+    owner_pid: int | None = None,
 ) -> None:
-    if parent_pid is not None:
-        _die_with_parent(parent_pid)
+    if owner_pid is not None:
+        _die_with_parent(owner_pid)
     try:
         state = init_fn()
     except UserError as err:  # e.g. a write the file system refused: the parent shows its one line
@@ -289,8 +319,7 @@ class _LocalWorker:
 class _LocalBackend:
     def __init__(self, init_fn: Callable, task_fn: Callable, config: ExecutorConfig):
         self.init_fn, self.task_fn, self.config = init_fn, task_fn, config
-        # One simulator engine per process; fork would copy engine state.
-        self.context = mp.get_context("spawn")
+        self.context = worker_context()
         self.workers: list[_LocalWorker] = []
 
     def _start_worker(self) -> _LocalWorker:

@@ -10,6 +10,7 @@ each evaluates FUSION in one setting. With one worker they run in turn in this p
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,13 +69,20 @@ class DemoPaths:
         return self.root / "report"
 
 
+def _say(line: str) -> None:
+    """One whole line in one write: side by side, two worker processes print to one terminal, and
+    ``print`` writes the text and its newline separately (the other's line could land between)."""
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
 def _stage(name: str) -> float:
-    print(f"== {name}", flush=True)
+    _say(f"== {name}")
     return time.perf_counter()
 
 
 def _done(name: str, started: float, note: str = "") -> None:
-    print(f"   {name}: {time.perf_counter() - started:.0f} s{note}", flush=True)
+    _say(f"   {name}: {time.perf_counter() - started:.0f} s{note}")
 
 
 def _finished_evaluation(path: Path) -> bool:
@@ -214,7 +222,7 @@ def _train_one(
         nonlocal tenths_printed
         if not progress and done * 10 // total > tenths_printed:
             tenths_printed = done * 10 // total
-            print(f"   {algorithm}: {done}/{total} updates", flush=True)
+            _say(f"   {algorithm}: {done}/{total} updates")
 
     train(
         algorithm,
