@@ -55,6 +55,11 @@ def named_task(state: dict, task: tuple[str, object]) -> object:
     return TASKS_BY_NAME[name](state, argument)
 
 
+def surroundings_task(state: dict, task: str) -> tuple[str | None, str]:
+    print(f"printed by a worker: {task}", flush=True)
+    return os.environ.get("FUSIONDRIVE_TEST_MARK"), os.getcwd()
+
+
 TASKS_BY_NAME = {
     "square": square_task,
     "pid": pid_task,
@@ -115,6 +120,25 @@ def test_a_failed_batch_stops_the_pool_and_the_next_batch_starts_new_workers() -
         assert not any(_alive(pid) for pid in first)
         again = {pid for _, pid in pool.run_tasks([("pid", i) for i in range(4)])}
         assert again and not again & first
+
+
+def test_workers_take_the_owners_current_output_environment_and_directory(tmp_path, monkeypatch) -> None:
+    # The fork server starts with the first worker of this process (maybe in an earlier test);
+    # what changes in the owner after that must still reach workers started later, as with spawn.
+    list(run_tasks(init_offset, pid_task, [0], ExecutorConfig()))
+    monkeypatch.setenv("FUSIONDRIVE_TEST_MARK", "set after the server started")
+    monkeypatch.chdir(tmp_path)
+    sink = tmp_path / "stdout.txt"
+    saved = os.dup(1)
+    try:
+        with sink.open("w") as handle:
+            os.dup2(handle.fileno(), 1)
+            results = dict(run_tasks(init_offset, surroundings_task, ["hello"], ExecutorConfig()))
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+    assert results == {0: ("set after the server started", str(tmp_path))}
+    assert "printed by a worker: hello" in sink.read_text()
 
 
 @pytest.mark.parametrize("workers", [1, 2])

@@ -255,11 +255,44 @@ def worker_context() -> Any:
     return context
 
 
+class _OwnerSurroundings:
+    """What a spawned worker would have taken from its owner at start and a forked-from-the-server
+    one does not: the environment and the standard output and error as they are now (the server
+    has those of the moment it started; e.g. pytest redirects them per test). Pickled into the
+    worker's arguments: the descriptors travel as duplicates (multiprocessing's ``DupFd``)."""
+
+    def __init__(self) -> None:
+        self.environ = dict(os.environ)
+
+    def __reduce__(self) -> tuple[Callable, tuple]:
+        from multiprocessing.reduction import DupFd
+
+        streams = []
+        for fd in (1, 2):
+            try:
+                os.fstat(fd)
+                streams.append(DupFd(fd))
+            except OSError:  # closed in the owner: the worker keeps the server's
+                streams.append(None)
+        return _adopt_surroundings, (self.environ, *streams)
+
+
+def _adopt_surroundings(environ: dict[str, str], stdout: Any, stderr: Any) -> None:
+    os.environ.clear()
+    os.environ.update(environ)
+    for target, stream in ((1, stdout), (2, stderr)):
+        if stream is not None:
+            fd = stream.detach()
+            os.dup2(fd, target)
+            os.close(fd)
+
+
 def _local_worker(
     conn: Connection,
     init_fn: Callable[[], Any],
     task_fn: Callable[[Any, Any], Any],
     owner_pid: int | None = None,
+    surroundings: None = None,  # unpickling _OwnerSurroundings already adopted them
 ) -> None:
     if owner_pid is not None:
         _die_with_parent(owner_pid)
@@ -298,7 +331,9 @@ class _LocalWorker:
     def __init__(self, context: Any, init_fn: Callable, task_fn: Callable):
         self.conn, child_conn = context.Pipe(duplex=True)
         self.process = context.Process(
-            target=_local_worker, args=(child_conn, init_fn, task_fn, os.getpid()), daemon=True
+            target=_local_worker,
+            args=(child_conn, init_fn, task_fn, os.getpid(), _OwnerSurroundings()),
+            daemon=True,
         )
         self.process.start()
         child_conn.close()  # so the parent sees EOF when the child dies
