@@ -36,10 +36,14 @@ def test_demo_runs_every_stage_then_reuses_them(tmp_path, capfd):
     index = run_demo(tmp_path / "demo", workers=2, config=SMOKE_DEMO)
     assert index.is_file() and "Table I form" in index.read_text()
     printed = capfd.readouterr().out  # the file descriptor: the two workers print there too
-    assert "train FUSION beside the baseline and expert (two workers" in printed
-    # Side by side, training reports whole lines (no bars), and the workers' evaluations their outcome.
-    assert "   fusion: 2/2 updates\n" in printed and "   bc-safe: 2/2 updates\n" in printed
+    # FUSION trains alone on both threads, then everything else runs on the two workers.
+    assert "== train fusion (quick preset on 2 torch threads)" in printed
+    assert "== then Safe-BC, evaluate fusion in policy-mismatch, " in printed
+    assert "on 2 workers (one torch thread each)" in printed
+    # In a worker, training reports whole lines (no bars), and the evaluations their outcome.
+    assert "   bc-safe: 2/2 updates\n" in printed
     assert "evaluate expert policy-mismatch: " in printed and "(success " in printed
+    assert "evaluate fusion dynamics-mismatch: " in printed
     paths = DemoPaths(tmp_path / "demo")
     evaluations = sorted(p.name for p in paths.evals.glob("*.json"))
     assert evaluations == [

@@ -2,11 +2,10 @@
 -> evaluate both settings beside the cautious IDM expert -> report, and one verdict line.
 
 Each stage leaves its output under the demo directory and is skipped when rerun if that output
-is complete, so an interrupted demo continues where it stopped. With two or more workers the
-stages after collecting run in two single-threaded worker processes: FUSION trains in one while
-the other trains Safe-BC and evaluates it and the expert (nothing there waits for FUSION), then
-each evaluates FUSION in one setting. With one worker they run in turn in this process.
-"""
+is complete, so an interrupted demo continues where it stopped. With two or more workers FUSION
+trains alone in this process on as many torch threads, then Safe-BC's training and evaluations,
+FUSION's and the expert's evaluations run side by side on that many single-threaded worker
+processes. With one worker everything runs in turn in this process."""
 
 from __future__ import annotations
 
@@ -108,12 +107,23 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     total = time.perf_counter()
     _collect(paths, config, workers)
     side_by_side = workers > 1
+    # FUSION's training is the long pole: it runs alone, on every core the demo may use (on the
+    # 2-core box 2 threads train it ~1.4x faster than 1), and nothing waits beside it on an idle
+    # core. Everything after it is short and independent: side by side on the worker processes.
+    threads = workers if side_by_side else 1
+    _train_one(
+        paths,
+        DEMO_ALGORITHM,
+        config.train_preset,
+        config.train_steps,
+        config.train_overrides,
+        threads=threads,
+        note=f" on {threads} torch threads",
+    )
     if side_by_side:
-        print(f"== train FUSION beside the {OTHERS_BRANCH} (two workers, one torch thread each)", flush=True)
-    # Side by side, both rounds of branches run on the same two worker processes.
-    with _branch_pool(side_by_side) as pool:
-        _run_branches([FUSION_BRANCH, OTHERS_BRANCH], paths, config, pool)
-        _run_branches([f"{EVALUATE_FUSION}{setting}" for setting in SETTINGS], paths, config, pool)
+        _say(f"== then {', '.join(AFTER_FUSION)} on {workers} workers (one torch thread each)")
+    with _branch_pool(workers) as pool:
+        _run_branches(list(AFTER_FUSION), paths, config, pool)
     started = _stage(f"report -> {paths.report}")
     index = build_report([str(paths.run), str(paths.evals)], paths.report)
     _done("report", started)
@@ -123,12 +133,18 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
 
 
 SETTINGS = ("policy-mismatch", "dynamics-mismatch")
-# The branches of the demo after collecting: FUSION's training and the rest (the baseline's
-# training and evaluations, the expert's), which shares nothing with it; then FUSION's two
-# evaluations (EVALUATE_FUSION + setting), one per worker.
-FUSION_BRANCH = "fusion"
-OTHERS_BRANCH = "baseline and expert"
-EVALUATE_FUSION = "evaluate fusion in "
+# What runs after FUSION's training, independent of each other, longest first so that two workers
+# end together: Safe-BC's training and its two evaluations, FUSION's evaluation that records the
+# case-study frames (rendering them doubles its time), its other one, the expert's two.
+BASELINE_BRANCH = "Safe-BC"
+EVALUATE = "evaluate "
+AFTER_FUSION = (
+    BASELINE_BRANCH,
+    f"{EVALUATE}fusion in {SETTINGS[0]}",
+    f"{EVALUATE}fusion in {SETTINGS[1]}",
+    f"{EVALUATE}expert in {SETTINGS[0]}",
+    f"{EVALUATE}expert in {SETTINGS[1]}",
+)
 
 
 def _collect(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
@@ -145,20 +161,20 @@ def _collect(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
     _done("collect", started, " (already complete)" if result.units_run == 0 else "")
 
 
-def _branch_pool(side_by_side: bool) -> Any:
-    """Two single-threaded worker processes for the branches, or nothing (they run in this process)."""
+def _branch_pool(workers: int) -> Any:
+    """Single-threaded worker processes for the branches, or nothing (they run in this process)."""
     import contextlib
 
     from fusiondrive.executor import ExecutorConfig, WorkerPool
 
-    if not side_by_side:
+    if workers < 2:
         return contextlib.nullcontext()
-    return WorkerPool(_init_branch_worker, _run_branch, ExecutorConfig(workers=2))
+    return WorkerPool(_init_branch_worker, _run_branch, ExecutorConfig(workers=workers))
 
 
 def _run_branches(names: list[str], paths: DemoPaths, config: DemoConfig, pool: Any) -> None:
-    """Run the branches ``names``: side by side on the pool's two workers (each evaluation in
-    its worker's process, so no simulator pool starts per evaluation), or, without a pool, one
+    """Run the branches ``names``: side by side on the pool's workers (each evaluation in its
+    worker's process, so no simulator pool starts per evaluation), or, without a pool, one
     after the other in this process."""
     branches = [(name, str(paths.root), config) for name in names]
     if pool is None:
@@ -184,19 +200,14 @@ def _run_branch(worker: dict[str, Any], branch: tuple[str, str, DemoConfig]) -> 
     # Side by side, two processes share the terminal: progress bars and episode counters (which
     # redraw one line) would break each other's lines, so each prints whole lines only.
     verbose = not side_by_side
-    if name == FUSION_BRANCH:
-        _train_one(
-            paths, DEMO_ALGORITHM, config.train_preset, config.train_steps, config.train_overrides, verbose
-        )
-        return
-    if name.startswith(EVALUATE_FUSION):
-        _evaluate_one(paths, config, str(paths.run), "fusion", name.removeprefix(EVALUATE_FUSION), verbose)
-        return
-    _train_one(paths, DEMO_BASELINE, config.baseline_preset, config.baseline_steps, {}, progress=verbose)
-    baseline = str(paths.run_of(DEMO_BASELINE))
-    for target, label in ((baseline, DEMO_BASELINE), (config.expert, "expert")):
+    if name == BASELINE_BRANCH:
+        _train_one(paths, DEMO_BASELINE, config.baseline_preset, config.baseline_steps, {}, progress=verbose)
         for setting in SETTINGS:
-            _evaluate_one(paths, config, target, label, setting, verbose)
+            _evaluate_one(paths, config, str(paths.run_of(DEMO_BASELINE)), DEMO_BASELINE, setting, verbose)
+        return
+    label, _, setting = name.removeprefix(EVALUATE).partition(" in ")
+    target = str(paths.run) if label == "fusion" else config.expert
+    _evaluate_one(paths, config, target, label, setting, verbose)
 
 
 def _train_one(
@@ -206,12 +217,14 @@ def _train_one(
     steps: int | None,
     overrides: dict[str, Any],
     progress: bool = True,
+    threads: int = 1,
+    note: str = "",
 ) -> None:
-    """Train one run, resumed from its last checkpoint if one is there."""
+    """Train one run on ``threads`` torch threads, resumed from its last checkpoint if one is there."""
     from fusiondrive.algos.trainer import train
 
     run_dir = paths.run_of(algorithm)
-    started = _stage(f"train {algorithm} ({preset} preset) -> {run_dir}")
+    started = _stage(f"train {algorithm} ({preset} preset{note}) -> {run_dir}")
     if (run_dir / CHECKPOINT_DIR / FINAL_CHECKPOINT).is_file():
         _done(f"train {algorithm}", started, " (already trained)")
         return
@@ -235,6 +248,7 @@ def _train_one(
         resume=resume,
         overrides=None if resume else dict(overrides),
         progress=progress,
+        threads=threads,
         on_progress=print_tenths,
     )
     _done(f"train {algorithm}", started, " (resumed)" if resume else "")
