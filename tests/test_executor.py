@@ -112,6 +112,20 @@ def test_a_pool_runs_later_batches_on_the_workers_of_the_first(tmp_path: Path) -
     assert not any(_alive(pid) for pid in first | after_crashes)  # closing the pool stopped them
 
 
+def test_a_worker_that_died_between_batches_is_replaced_before_the_next() -> None:
+    import signal
+
+    with WorkerPool(init_offset, named_task, ExecutorConfig(workers=1)) as pool:
+        (first,) = {pid for _, pid in pool.run_tasks([("pid", 0)])}
+        os.kill(first, signal.SIGKILL)  # e.g. the OOM killer, while the worker waits for work
+        run = pool.run_tasks([("pid", 1), ("square", 2)])
+        results = dict(run)
+        assert results[0] != first and results[1] == expected_square(2)
+        # Its first task went either nowhere (the send failed) or into a dead worker's pipe (the
+        # kernel took it before the kill landed): then it is re-run once, as after any crash.
+        assert all(r.task_index == 0 and "-9" in r.reason for r in run.retries) and len(run.retries) <= 1
+
+
 def test_a_failed_batch_stops_the_pool_and_the_next_batch_starts_new_workers() -> None:
     with WorkerPool(init_offset, named_task, ExecutorConfig(workers=2)) as pool:
         first = {pid for _, pid in pool.run_tasks([("pid", i) for i in range(4)])}

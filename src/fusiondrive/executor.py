@@ -374,8 +374,13 @@ class _LocalBackend:
 
         def assign(worker: _LocalWorker) -> None:
             if pending and worker.ready and worker.task is None:
-                worker.task = pending.popleft()
-                worker.conn.send(worker.task)
+                task = pending.popleft()
+                try:
+                    worker.conn.send(task)
+                except OSError:  # it died while idle (e.g. between batches): replaced in the loop
+                    pending.appendleft(task)
+                    return
+                worker.task = task
 
         for worker in workers:  # those left ready by an earlier batch send nothing until asked
             assign(worker)
