@@ -134,9 +134,9 @@ def run_tasks(
 
 class WorkerPool:
     """Workers kept between several batches of tasks (a study's stages): each worker runs
-    ``init_fn`` once and then tasks of any batch, so a batch after the first pays no worker
-    start-up (a Python interpreter, torch and fusiondrive: 2-3 s each here) and keeps what
-    ``init_fn`` or earlier tasks cached in the worker (e.g. a simulator).
+    ``init_fn`` once and then tasks of any batch, so a batch after the first starts no worker
+    (no fork and no ``init_fn``; a Ray actor costs seconds) and finds what earlier tasks cached
+    in the worker (e.g. the simulator a calibration built, which an evaluation reuses).
 
     A batch starts at most ``min(config.workers, len(tasks))`` workers, more only when a later
     batch needs them. A batch that ends early (an error, a worker that crashed too often, the
