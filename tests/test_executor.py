@@ -11,6 +11,7 @@ import pytest
 
 from fusiondrive.errors import UserError
 from fusiondrive.executor import ExecutorConfig, TaskError, WorkerCrashError, WorkerPool, run_tasks
+from tests.robustness.helpers import process_alive
 
 
 def init_offset() -> dict:
@@ -88,14 +89,6 @@ def test_two_workers_are_two_processes() -> None:
     assert 1 <= len(pids) <= 2
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
 def test_a_pool_runs_later_batches_on_the_workers_of_the_first(tmp_path: Path) -> None:
     with WorkerPool(init_offset, named_task, ExecutorConfig(workers=2, max_retries=1)) as pool:
         first = {pid for _, pid in pool.run_tasks([("slow pid", i) for i in range(4)])}
@@ -109,7 +102,7 @@ def test_a_pool_runs_later_batches_on_the_workers_of_the_first(tmp_path: Path) -
         assert sorted(r.task_index for r in crashed.retries) == [0, 2]
         after_crashes = {pid for _, pid in pool.run_tasks([("slow pid", i) for i in range(4)])}
         assert len(after_crashes) == 2 and after_crashes != first  # crashed workers were replaced
-    assert not any(_alive(pid) for pid in first | after_crashes)  # closing the pool stopped them
+    assert not any(process_alive(pid) for pid in first | after_crashes)  # closing the pool stopped them
 
 
 def test_a_worker_that_died_between_batches_is_replaced_before_the_next() -> None:
@@ -131,7 +124,7 @@ def test_a_failed_batch_stops_the_pool_and_the_next_batch_starts_new_workers() -
         first = {pid for _, pid in pool.run_tasks([("pid", i) for i in range(4)])}
         with pytest.raises(TaskError, match="bad task 3"):
             list(pool.run_tasks([("pid", 0), ("raise", 3), ("pid", 1)]))
-        assert not any(_alive(pid) for pid in first)
+        assert not any(process_alive(pid) for pid in first)
         again = {pid for _, pid in pool.run_tasks([("pid", i) for i in range(4)])}
         assert again and not again & first
 

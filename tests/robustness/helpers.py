@@ -51,3 +51,12 @@ def default_sigint() -> None:
     The tests check how fusiondrive handles Ctrl-C, so they give the child a terminal's default.
     """
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def process_alive(pid: int) -> bool:
+    """Whether ``pid`` is a running process (a zombie, dead but not yet reaped, is not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}").exists() and "zombie" not in Path(f"/proc/{pid}/status").read_text()

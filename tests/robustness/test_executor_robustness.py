@@ -80,22 +80,14 @@ def _start(tmp_path: Path, seconds: float) -> tuple[subprocess.Popen, list[int]]
     return proc, pids
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return Path(f"/proc/{pid}").exists() and "zombie" not in Path(f"/proc/{pid}/status").read_text()
-
-
 def test_workers_exit_when_their_parent_is_killed(tmp_path: Path) -> None:
     proc, pids = _start(tmp_path, seconds=4.0)
     proc.kill()  # SIGKILL: no cleanup code runs in the parent
     proc.wait()
     deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+    while time.monotonic() < deadline and any(helpers.process_alive(p) for p in pids):
         time.sleep(0.1)
-    assert not any(_alive(p) for p in pids)
+    assert not any(helpers.process_alive(p) for p in pids)
     time.sleep(4.5)
     assert not list(tmp_path.glob("done-*")), "an orphaned worker finished its task after the parent died"
 
@@ -106,4 +98,4 @@ def test_ctrl_c_stops_workers_quietly(tmp_path: Path) -> None:
     _, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 130
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
-    assert not any(_alive(p) for p in pids)
+    assert not any(helpers.process_alive(p) for p in pids)

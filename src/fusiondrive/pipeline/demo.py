@@ -122,8 +122,7 @@ def run_demo(out: str | Path = "demo", workers: int = 2, config: DemoConfig | No
     )
     if side_by_side:
         _say(f"== then {', '.join(AFTER_FUSION)} on {workers} workers (one torch thread each)")
-    with _branch_pool(workers) as pool:
-        _run_branches(list(AFTER_FUSION), paths, config, pool)
+    _run_branches(list(AFTER_FUSION), paths, config, workers)
     started = _stage(f"report -> {paths.report}")
     index = build_report([str(paths.run), str(paths.evals)], paths.report)
     _done("report", started)
@@ -161,27 +160,18 @@ def _collect(paths: DemoPaths, config: DemoConfig, workers: int) -> None:
     _done("collect", started, " (already complete)" if result.units_run == 0 else "")
 
 
-def _branch_pool(workers: int) -> Any:
-    """Single-threaded worker processes for the branches, or nothing (they run in this process)."""
-    import contextlib
+def _run_branches(names: list[str], paths: DemoPaths, config: DemoConfig, workers: int) -> None:
+    """Run the branches ``names``: side by side on ``workers`` single-threaded worker processes
+    (each evaluation in its worker's process, so no simulator pool starts per evaluation), or,
+    with one worker, one after the other in this process."""
+    from fusiondrive.executor import ExecutorConfig, run_tasks
 
-    from fusiondrive.executor import ExecutorConfig, WorkerPool
-
-    if workers < 2:
-        return contextlib.nullcontext()
-    return WorkerPool(_init_branch_worker, _run_branch, ExecutorConfig(workers=workers))
-
-
-def _run_branches(names: list[str], paths: DemoPaths, config: DemoConfig, pool: Any) -> None:
-    """Run the branches ``names``: side by side on the pool's workers (each evaluation in its
-    worker's process, so no simulator pool starts per evaluation), or, without a pool, one
-    after the other in this process."""
     branches = [(name, str(paths.root), config) for name in names]
-    if pool is None:
+    if workers < 2:
         for branch in branches:
             _run_branch({"side_by_side": False}, branch)
         return
-    with pool.run_tasks(branches) as run:
+    with run_tasks(_init_branch_worker, _run_branch, branches, ExecutorConfig(workers=workers)) as run:
         for _ in run:
             pass
 

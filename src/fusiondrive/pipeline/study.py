@@ -21,7 +21,7 @@ from typing import Any
 
 from fusiondrive.errors import UserError
 from fusiondrive.eval.registry import RESULTS_JSONL, STUDY_FILE
-from fusiondrive.executor import WorkerPool
+from fusiondrive.executor import ExecutorConfig, WorkerCrashError, WorkerPool
 from fusiondrive.pipeline.jobs import (
     JobStatus,
     inputs_hash,
@@ -177,8 +177,6 @@ def job_pool(
     worker: dict, workers: int, backend: str, address: str | None, gpus_per_job: float
 ) -> WorkerPool:
     """The executor workers that run a study's jobs; a worker that dies fails only its job."""
-    from fusiondrive.executor import ExecutorConfig
-
     config = ExecutorConfig(
         backend=backend, workers=workers, address=address, max_retries=1, gpus_per_worker=gpus_per_job
     )
@@ -189,8 +187,6 @@ def job_pool(
 def _check_run_options(
     workers: Any, threads: int, train_gpus: float | None, backend: str, address: str | None
 ) -> None:
-    from fusiondrive.executor import ExecutorConfig
-
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise UserError(f"--workers must be a positive integer, got {workers!r}")
     if threads < 1:
@@ -280,8 +276,6 @@ def _finish(
 
 def run_stage(stage: str, jobs: list[Job], out: Path, pool: WorkerPool) -> None:
     """Every unfinished job of ``stage`` on the pool's workers; a worker that dies fails only its job."""
-    from fusiondrive.executor import WorkerCrashError
-
     tasks = _stage_tasks(stage, jobs, out, _settled_statuses(stage, jobs, out))
     if not tasks:
         return
