@@ -244,3 +244,16 @@ def test_outside_a_repository_the_page_is_relative_to_the_study_directory(tmp_pa
     produced_by = index.read_text().split("```")[1]
     assert "fusiondrive study import ../evals --out ." in produced_by
     assert str(tmp_path) not in index.read_text()
+
+
+def test_a_rows_dataset_size_is_read_from_the_datasets_manifest(tmp_path):
+    from fusiondrive.data import schema
+    from fusiondrive.pipeline.registry_io import manifest_episodes
+
+    data = tmp_path / "data"
+    data.mkdir()
+    manifest = {"format": schema.FORMAT_NAME, "schema_version": schema.SCHEMA_VERSION, "num_episodes": 7}
+    (data / schema.MANIFEST_NAME).write_text(json.dumps(manifest))
+    assert manifest_episodes(data) == 7
+    # a dataset that is not there to read (a clone without it, an evaluation naming none): no size
+    assert manifest_episodes(tmp_path / "gone") is None and manifest_episodes(None) is None

@@ -372,3 +372,9 @@ def test_an_ensemble_of_a_methods_seeds_gets_its_own_row_and_table_entry(tmp_pat
     assert [seed for seed, _ in members] == [0, 1] and all(f.startswith("sha256:") for _, f in members)
     assert ensemble["train_job"] == "train.bc-safe-seed0,train.bc-safe-seed1"
     assert ensemble["episodes"] == rows[("bc-safe", 0)]["episodes"] == 2  # the same test seeds
+
+
+def test_every_row_records_the_size_of_its_dataset(finished_study):
+    """The registry's ``dataset_episodes``, what ``report --size-curve`` plots against."""
+    rows = read_jsonl(finished_study / RESULTS_JSONL)
+    assert rows and {r["dataset_episodes"] for r in rows} == {2}

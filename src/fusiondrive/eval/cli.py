@@ -197,15 +197,44 @@ def register(app: typer.Typer) -> None:
                 "headline markers (e.g. README.md); nothing outside them changes."
             ),
         ] = None,
+        size_curve: Annotated[
+            bool,
+            typer.Option(
+                "--size-curve",
+                help="The inputs are study directories on datasets of different sizes: success and "
+                "cost against dataset size (figure and tables; default --out size-curve).",
+            ),
+        ] = False,
+        methods: Annotated[
+            str | None,
+            typer.Option(help="With --size-curve: comma-separated methods to draw (default: all)."),
+        ] = None,
     ) -> None:
         """Tables I and II, radar, attention maps, learning curves and case study from evaluations.
 
         Given one study directory (``fusiondrive study run``), the report is built from its results
         registry: Tables I and II (mean ± std over training seeds), the shift table, radars and
-        validation-seed checkpoint curves.
+        validation-seed checkpoint curves. With ``--size-curve``, several studies (one per dataset
+        size) give success and cost against dataset size.
         """
+        from fusiondrive.errors import UserError
         from fusiondrive.eval.registry import build_study_report, is_study_dir
 
+        if size_curve:
+            from fusiondrive.eval.size_curve import build_size_curve
+
+            if readme is not None:
+                raise UserError("--readme takes a single study directory, not --size-curve")
+            chosen = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
+            if chosen == []:
+                raise UserError("--methods is empty; name at least one method, e.g. --methods fusion,bc-safe")
+            index = build_size_curve(
+                inputs, out if out is not None else Path("size-curve"), docs=docs, methods=chosen
+            )
+            print(f"size curve: {index}")
+            return
+        if methods is not None:
+            raise UserError("--methods is an option of --size-curve")
         if len(inputs) == 1 and is_study_dir(inputs[0]):
             headline = None
             if readme is not None:
@@ -217,8 +246,6 @@ def register(app: typer.Typer) -> None:
                 print(f"headline: {write_readme_headline(readme, headline)}")
             return
         if docs is not None or readme is not None:
-            from fusiondrive.errors import UserError
-
             flag = "--docs" if docs is not None else "--readme"
             raise UserError(
                 f"{flag} needs a single study directory as input (fusiondrive study run --out DIR)"

@@ -167,6 +167,71 @@ def validation_curves(rows: Sequence[dict[str, Any]], path_stem: Path) -> list[P
     return save_figure(fig, path_stem)
 
 
+def size_curve(
+    points: Sequence[Any],
+    references: Sequence[Any],
+    settings: Sequence[str],
+    cost_limit: float,
+    path_stem: Path,
+) -> list[Path]:
+    """Success (top) and cost (bottom) against dataset size, one column per setting.
+
+    ``points`` and ``references`` are ``size_curve.SizePoint``: a learned method is a line over
+    the sizes with standard-error bars; an expert (a reference, it does not use the data) is a
+    flat dashed line.
+    """
+    from fusiondrive.eval.tables import SETTING_LABELS
+
+    sizes = sorted({p.size for p in points})
+    quantities = (("success", "success rate"), ("cost", "episode cost"))
+    fig, axes = plt.subplots(
+        len(quantities), len(settings), figsize=(4.6 * len(settings), 3.4 * len(quantities)), squeeze=False
+    )
+    legend: dict[str, Any] = {}
+    methods = list(dict.fromkeys(p.method for p in points))
+    for column, setting in enumerate(settings):
+        for row, (key, label) in enumerate(quantities):
+            ax = axes[row][column]
+            for method in methods:
+                mine = sorted(
+                    (p for p in points if p.method == method and p.setting == setting), key=lambda p: p.size
+                )
+                if not mine:
+                    continue
+                style = method_style(method)
+                line = ax.errorbar(
+                    [p.size for p in mine],
+                    [getattr(p, key) for p in mine],
+                    yerr=[getattr(p, f"{key}_se") for p in mine],
+                    label=display_name(method),
+                    capsize=3,
+                    **style,
+                )
+                legend.setdefault(display_name(method), line)
+            for ref in references:
+                if ref.setting == setting:
+                    style = method_style(ref.method)
+                    line = ax.axhline(
+                        getattr(ref, key), color=style["color"], linestyle="--", linewidth=1.3, zorder=1
+                    )
+                    legend.setdefault(f"{display_name(ref.method)} (no data)", line)
+            if key == "cost":
+                ax.axhline(cost_limit, color="black", linestyle=":", linewidth=1.0, zorder=0)
+            ax.set_xscale("log", base=2)
+            ax.set_xticks(sizes)
+            ax.set_xticklabels([str(n) for n in sizes])
+            ax.minorticks_off()
+            ax.set_xlabel("dataset episodes")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+            if row == 0:
+                ax.set_title(SETTING_LABELS.get(setting, setting))
+    fig.suptitle("Test seeds; mean ± standard error over training seeds")
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    _legend_right(fig, list(legend.values()), list(legend))
+    return save_figure(fig, path_stem)
+
+
 def attention_grid(summaries: Sequence[Any], path_stem: Path, per_head: bool) -> list[Path]:
     """One row per method (head-averaged) or per method and head; one column per layer."""
     rows: list[tuple[str, list[np.ndarray], list[float]]] = []

@@ -120,7 +120,7 @@ def sort_rows(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     return sorted(rows, key=key)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
+def atomic_write_text(path: Path, text: str) -> None:
     from fusiondrive.eval.evaluate import atomic_write_bytes
 
     atomic_write_bytes(path, text.encode())
@@ -157,13 +157,13 @@ def write_jsonl(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     text = "".join(
         json.dumps({k: _json_value(v) for k, v in row.items()}, sort_keys=True) + "\n" for row in rows
     )
-    _atomic_write_text(path, text)
+    atomic_write_text(path, text)
 
 
 def write_registry(study_dir: Path, rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     rows = sort_rows(rows)
     write_jsonl(study_dir / RESULTS_JSONL, rows)
-    _atomic_write_text(study_dir / RESULTS_CSV, registry_csv(rows))
+    atomic_write_text(study_dir / RESULTS_CSV, registry_csv(rows))
     return rows
 
 
@@ -282,7 +282,7 @@ def relative_command(command: str, root: Path) -> str:
     return " ".join(words)
 
 
-def _check_docs_target(docs: Path) -> None:
+def check_docs_target(docs: Path) -> None:
     if docs.is_dir():
         raise UserError(
             f"--docs {docs} is a directory; name the markdown file to write, e.g. docs/results.md"
@@ -322,7 +322,7 @@ def build_study_report(
     out = Path(out) if out is not None else study_dir / "report"
     _check_report_out(out, study_dir)
     if docs is not None:
-        _check_docs_target(Path(docs))  # before any work: nothing half-written on a refusal
+        check_docs_target(Path(docs))  # before any work: nothing half-written on a refusal
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial."))
     try:
@@ -337,11 +337,11 @@ def build_study_report(
         raise
     if docs is not None:
         docs = Path(docs)
-        _check_docs_target(docs)
+        check_docs_target(docs)
         import os
 
         prefix = Path(os.path.relpath(out.resolve(), docs.resolve().parent)).as_posix() + "/"
-        _atomic_write_text(docs, body.replace("{FIG}", prefix))
+        atomic_write_text(docs, body.replace("{FIG}", prefix))
     return out / "index.md"
 
 

@@ -43,6 +43,7 @@ PROVENANCE_KEYS = (
     "train_job",
     "train_wall_s",
     "data_variant",
+    "dataset_episodes",
 )
 
 
@@ -71,6 +72,7 @@ def write_results(
 
     commit = git_commit()
     by_id = {j.id: j for j in jobs}
+    sizes = _dataset_sizes(jobs, statuses)
     rows, curves, traces = [], [], []
     for job in jobs:
         status = statuses[job.id]
@@ -84,6 +86,7 @@ def write_results(
             curves.append(_curve_point(job, evaluation))
             continue
         known = _row_provenance(job, status, statuses, by_id, commit)
+        known["dataset_episodes"] = sizes.get(known["data_variant"])
         rows.append(registry_row(evaluation, job.params["setting"], known))
     if methods is not None:
         # An ensemble's rows (<algorithm>-ensemble[-<rule>]) belong to their algorithm.
@@ -98,6 +101,29 @@ def write_results(
     )
     write_jsonl(out / CONSTRAINTS_JSONL, sorted(traces, key=lambda t: (t["method"], t["training_seed"])))
     return len(rows)
+
+
+def _dataset_sizes(jobs: list[Job], statuses: dict[str, JobStatus]) -> dict[str, int | None]:
+    """Episodes in each data variant's dataset, read from its manifest: the registry's
+    ``dataset_episodes``, which a curve over dataset sizes (``report --size-curve``) plots against."""
+    sizes: dict[str, int | None] = {}
+    for job in jobs:
+        if job.kind in ("collect", "dataset") and statuses[job.id].status == "done":
+            sizes[job.id.split(".", 1)[1]] = manifest_episodes(statuses[job.id].state["output"]["path"])
+    return sizes
+
+
+def manifest_episodes(dataset_dir: str | Path | None) -> int | None:
+    """The number of episodes in a dataset directory, or None when it is not there to read (a
+    registry row then records no size rather than failing on provenance)."""
+    from fusiondrive.data.storage import read_manifest
+
+    if dataset_dir is None:
+        return None
+    try:
+        return int(read_manifest(Path(dataset_dir))["num_episodes"])
+    except UserError:
+        return None
 
 
 def _curve_point(job: Job, evaluation: dict[str, Any]) -> dict[str, Any]:
@@ -286,6 +312,7 @@ def _evaluation_row(
         git_commit=commit,
         eval_file=str(path.resolve()),
         weights_fingerprint=config.get("checkpoint_fingerprint"),
+        dataset_episodes=manifest_episodes(config.get("dataset_dir")),
     )
     run_dir = config.get("run_dir")
     if run_dir and (Path(run_dir) / RUN_FILE).is_file():
