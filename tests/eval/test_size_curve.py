@@ -10,7 +10,7 @@ import pytest
 from fusiondrive.cli import main
 from fusiondrive.errors import UserError
 from fusiondrive.eval.registry import GENERATED_MARKER, RESULTS_JSONL, STUDY_FILE
-from fusiondrive.eval.size_curve import build_size_curve, size_points
+from fusiondrive.eval.size_curve import build_size_curve, size_points, widest
 
 SETTINGS = ("policy-mismatch", "dynamics-mismatch")
 
@@ -38,13 +38,13 @@ def _study(root, name, rows, commands=("fusiondrive study run spec.yaml --out x"
     return study
 
 
-def _learned(size, fusion, bc):
+def _learned(size, fusion, bc, episodes=30):
     """FUSION and Safe-BC rows on one dataset size: three seeds each, success given per seed."""
     rows = []
     for setting in SETTINGS:
         for seed in range(3):
-            rows.append(_row("fusion", setting, seed, size, fusion[seed], 0.2))
-            rows.append(_row("bc-safe", setting, seed, size, bc[seed], 0.4))
+            rows.append(_row("fusion", setting, seed, size, fusion[seed], 0.2, episodes))
+            rows.append(_row("bc-safe", setting, seed, size, bc[seed], 0.4, episodes))
     return rows
 
 
@@ -52,8 +52,8 @@ def _learned(size, fusion, bc):
 def studies(tmp_path):
     small = _learned(180, (0.5, 0.6, 0.7), (0.7, 0.7, 0.7))
     small += [_row("expert:cautious", s, None, 180, 0.9, 0.1) for s in SETTINGS]
-    big = _learned(720, (0.9, 0.9, 0.9), (0.8, 0.8, 0.8))
-    # The same expert with more test episodes in the second study: that evaluation is the reference.
+    # The second study evaluated on 60 test episodes, its expert too.
+    big = _learned(720, (0.9, 0.9, 0.9), (0.8, 0.8, 0.8), episodes=60)
     big += [_row("expert:cautious", s, None, 720, 0.85, 0.15, episodes=60) for s in SETTINGS]
     return [_study(tmp_path, "s180", small), _study(tmp_path, "s720", big)]
 
@@ -67,11 +67,14 @@ def test_points_are_seed_means_with_standard_errors_over_seeds(studies):
     assert small.seeds == 3 and small.cost == pytest.approx(0.2) and small.cost_se == pytest.approx(0.0)
     assert by_key[("bc-safe", "dynamics-mismatch", 720)].success == pytest.approx(0.8)
     assert len(points) == 2 * 2 * 2
-    # one reference per (expert, setting): the evaluation with the most episodes, SE over episodes
-    assert {(r.method, r.setting) for r in references} == {("expert:cautious", s) for s in SETTINGS}
-    ref = references[0]
-    assert ref.success == pytest.approx(0.85) and ref.episodes == 60
-    assert ref.success_se == pytest.approx(0.3 / math.sqrt(59))
+    # one reference per expert evaluation (its test seeds), SE over its episodes
+    assert sorted((r.setting, r.episodes, r.success) for r in references) == [
+        ("dynamics-mismatch", 30, 0.9), ("dynamics-mismatch", 60, 0.85),
+        ("policy-mismatch", 30, 0.9), ("policy-mismatch", 60, 0.85),
+    ]
+    wide = next(r for r in references if r.episodes == 60)
+    assert wide.success_se == pytest.approx(0.3 / math.sqrt(59))
+    assert widest(references, "expert:cautious", "policy-mismatch").episodes == 60
 
 
 def test_the_page_and_figure_show_every_size_and_fusions_gaps(studies, tmp_path):
@@ -86,8 +89,10 @@ def test_the_page_and_figure_show_every_size_and_fusions_gaps(studies, tmp_path)
     assert "| FUSION | 0.60 ± 0.06 / 0.20 ± 0.00 | 0.90 ± 0.00 / 0.20 ± 0.00 |" in page
     # FUSION - Safe-BC at 180: 0.6 - 0.7, SE = hypot(0.0577, 0)
     assert "| Safe BC | -0.100 ± 0.058 | +0.100 ± 0.000 |" in page
-    # against the expert's flat reference (0.85 ± 0.039) at both sizes
-    assert "| Expert Policy (cautious) | -0.250 ± 0.070 | +0.050 ± 0.039 |" in page
+    # against the expert's evaluation on the same test seeds: 0.9 on 30 episodes at 180 (SE 0.056),
+    # 0.85 on 60 at 720 (SE 0.039)
+    assert "| Expert Policy (cautious) | -0.300 ± 0.080 | +0.050 ± 0.039 |" in page
+    assert "| Expert Policy (cautious) (no data; 60 test episodes from 1000000) |" in page
     assert "fusiondrive study run spec.yaml --out x" in page
     # the docs copy links the figure relative to itself
     assert "](../curve/size_curve.png)" in docs.read_text()

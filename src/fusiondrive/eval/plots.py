@@ -177,8 +177,8 @@ def size_curve(
     """Success (top) and cost (bottom) against dataset size, one column per setting.
 
     ``points`` and ``references`` are ``size_curve.SizePoint``: a learned method is a line over
-    the sizes with standard-error bars; an expert (a reference, it does not use the data) is a
-    flat dashed line.
+    the sizes with standard-error bars; each reference (an expert's evaluation: it does not use
+    the data; one per expert and setting) is a flat dashed line.
     """
     from fusiondrive.eval.tables import SETTING_LABELS
 
@@ -217,6 +217,14 @@ def size_curve(
                     legend.setdefault(f"{display_name(ref.method)} (no data)", line)
             if key == "cost":
                 ax.axhline(cost_limit, color="black", linestyle=":", linewidth=1.0, zorder=0)
+                # linear up to kappa, logarithmic above: a speeding method's cost of 10 would
+                # otherwise flatten every difference that matters under the limit
+                ax.set_yscale("symlog", linthresh=cost_limit, linscale=2.0)
+                top = max(ax.dataLim.y1, cost_limit) * 1.3
+                ax.set_ylim(0.0, top)
+                ticks = [t * cost_limit for t in (0, 0.25, 0.5, 0.75, 1, 2, 5, 10, 20, 50)]
+                ax.set_yticks([t for t in ticks if t <= top])
+                ax.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
             ax.set_xscale("log", base=2)
             ax.set_xticks(sizes)
             ax.set_xticklabels([str(n) for n in sizes])
@@ -226,7 +234,10 @@ def size_curve(
             ax.grid(alpha=0.3)
             if row == 0:
                 ax.set_title(SETTING_LABELS.get(setting, setting))
-    fig.suptitle("Test seeds; mean ± standard error over training seeds")
+    fig.suptitle(
+        "Test seeds; mean ± standard error over training seeds; "
+        "cost axis linear up to kappa (dotted), logarithmic above"
+    )
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     _legend_right(fig, list(legend.values()), list(legend))
     return save_figure(fig, path_stem)

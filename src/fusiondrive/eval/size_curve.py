@@ -4,11 +4,13 @@ Each input is a study directory (``fusiondrive study run``) whose registry rows 
 number of episodes of the dataset behind them (``dataset_episodes``). Rows are grouped by
 (method, setting, dataset size): a point is the mean over training seeds of each seed's episode
 mean, with its standard error over seeds (over episodes for a single row, e.g. an ensemble).
-The IDM experts drive without the data, so each expert is one flat reference line per setting:
-its evaluation with the most test episodes among the inputs.
+The IDM experts drive without the data, so each distinct evaluation of an expert (its test
+seeds) is a reference that holds at every size; the figure draws each expert flat at its
+evaluation with the most test episodes.
 
 The page says, per setting and size, FUSION's gap to every other method (difference of the
-two means, ± the root of the summed squared standard errors: unpaired over training seeds).
+two means, ± the root of the summed squared standard errors: unpaired over training seeds);
+against an expert, its evaluation on the same test seeds as FUSION's point where there is one.
 """
 
 from __future__ import annotations
@@ -130,15 +132,15 @@ def size_points(
         pairs = [(d, r) for d, r in pairs if r["method"] in methods]
     learned: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
     where: dict[tuple[str, str, int], Path] = {}
-    experts: dict[tuple[str, str], tuple[Path, dict[str, Any]]] = {}
+    experts: dict[tuple[str, str, int, int], tuple[Path, dict[str, Any]]] = {}
     seen: dict[tuple[Any, ...], Path] = {}
     for study_dir, row in pairs:
         size = int(row["dataset_episodes"])
         key = (row["method"], row["setting"], size)
         if row["method"].startswith(EXPERT_PREFIX):
-            held = experts.get(key[:2])
-            if held is None or int(row["episodes"]) > int(held[1]["episodes"]):
-                experts[key[:2]] = (study_dir, row)
+            # One reference per test-seed range: two studies' evaluations of it are the same episodes.
+            seeds = (int(row["eval_seed_start"]), int(row["episodes"]))
+            experts.setdefault((row["method"], row["setting"], *seeds), (study_dir, row))
             continue
         seed_key = (*key, row.get("training_seed"))
         if seed_key in seen:
@@ -162,6 +164,22 @@ def size_points(
         _point([row], int(row["dataset_episodes"]), str(study_dir)) for study_dir, row in experts.values()
     ]
     return points, references
+
+
+def widest(references: Sequence[SizePoint], method: str, setting: str) -> SizePoint | None:
+    """The expert's evaluation with the most test episodes: what the figure draws."""
+    mine = [r for r in references if r.method == method and r.setting == setting]
+    return max(mine, key=lambda r: r.episodes) if mine else None
+
+
+def _reference_for(references: Sequence[SizePoint], method: str, point: SizePoint) -> SizePoint | None:
+    """The expert's evaluation on ``point``'s test seeds if there is one, else its widest."""
+    for ref in references:
+        if (ref.method, ref.setting, ref.eval_seed_start, ref.episodes) == (
+            method, point.setting, point.eval_seed_start, point.episodes
+        ):
+            return ref
+    return widest(references, method, point.setting)
 
 
 def _settings(points: Sequence[SizePoint]) -> list[str]:
@@ -193,8 +211,9 @@ def _page(
         "```",
         "",
         "A cell is success / cost: the mean over training seeds of each seed's episode mean, ± its "
-        "standard error over the seeds. The IDM experts drive without the data: each is one flat "
-        "reference per setting (dashed in the figure). "
+        "standard error over the seeds. The IDM experts drive without the data: each evaluation of "
+        "an expert (a row per test-seed range) holds at every size, and the figure draws the expert "
+        "flat (dashed) at its evaluation with the most test episodes. "
         f"The dotted line of the cost panels is kappa = {COST_LIMIT:g}.",
         "",
         f"![success and cost against dataset size]({{FIG}}{FIGURE_STEM}.png)",
@@ -211,31 +230,37 @@ def _page(
             texts = [cell[(method, setting, n)].text() if (method, setting, n) in cell else "–"
                      for n in sizes]
             lines.append(f"| {display_name(method)} | " + " | ".join(texts) + " |")
-        for ref in sorted((r for r in references if r.setting == setting), key=lambda r: r.method):
+        here = sorted((r for r in references if r.setting == setting), key=lambda r: (r.method, r.episodes))
+        for ref in here:
             lines.append(
-                f"| {display_name(ref.method)} (no data; {ref.episodes} episodes) | "
-                + " | ".join(ref.text() for _ in sizes)
-                + " |"
+                f"| {display_name(ref.method)} (no data; {ref.episodes} test episodes from "
+                f"{ref.eval_seed_start}) | " + " | ".join(ref.text() for _ in sizes) + " |"
             )
         lines.append("")
-        others = [m for m in methods if m != FUSION] + sorted(
-            r.method for r in references if r.setting == setting
-        )
+        experts = list(dict.fromkeys(r.method for r in here))
+        others = [m for m in methods if m != FUSION] + experts
         if FUSION in methods and others:
             lines += [
                 "FUSION's success gap to each method (unpaired over training seeds: difference of "
-                "the means ± the root of the summed squared standard errors):",
+                "the means ± the root of the summed squared standard errors; against an expert, "
+                "its evaluation on the same test seeds as FUSION's point where there is one):",
                 "",
                 "| against | " + " | ".join(f"{n}" for n in sizes) + " |",
                 "|---|" + "---|" * len(sizes),
             ]
-            ref_of = {r.method: r for r in references if r.setting == setting}
             for other in others:
                 gaps = []
                 for n in sizes:
                     mine = cell.get((FUSION, setting, n))
-                    theirs = ref_of.get(other) or cell.get((other, setting, n))
-                    if mine is None or theirs is None:
+                    if mine is None:
+                        gaps.append("–")
+                        continue
+                    theirs = (
+                        _reference_for(references, other, mine)
+                        if other in experts
+                        else cell.get((other, setting, n))
+                    )
+                    if theirs is None:
                         gaps.append("–")
                         continue
                     gap = mine.success - theirs.success
@@ -250,9 +275,10 @@ def _page(
         "first test seed | study |",
         "|---|---|---|---|---|---|---|",
     ]
-    for p in sorted([*points, *references], key=lambda p: (p.size, p.method, p.setting)):
+    for p in sorted(points, key=lambda p: (p.size, p.method, p.setting)) + references:
+        size = "– (no data)" if p in references else p.size
         lines.append(
-            f"| {p.size} | {display_name(p.method)} | {p.setting} | {p.seeds} | {p.episodes} "
+            f"| {size} | {display_name(p.method)} | {p.setting} | {p.seeds} | {p.episodes} "
             f"| {p.eval_seed_start} | `{relative_command(p.study, root)}` |"
         )
     lines.append("")
@@ -292,7 +318,9 @@ def build_size_curve(
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial."))
     try:
-        plots.size_curve(points, references, _settings(points), COST_LIMIT, staging / FIGURE_STEM)
+        flat = {(r.method, r.setting) for r in references}
+        drawn = [widest(references, method, setting) for method, setting in sorted(flat)]
+        plots.size_curve(points, drawn, _settings(points), COST_LIMIT, staging / FIGURE_STEM)
         (staging / "index.md").write_text(body.replace("{FIG}", ""))
         if out.exists():
             shutil.rmtree(out)
