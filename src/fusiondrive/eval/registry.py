@@ -22,7 +22,7 @@ import os
 import shutil
 import tempfile
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -323,12 +323,21 @@ def build_study_report(
     _check_report_out(out, study_dir)
     if docs is not None:
         check_docs_target(Path(docs))  # before any work: nothing half-written on a refusal
+    return publish_report(
+        out, docs, lambda staging: _study_report(rows, curves, traces, study, study_dir, staging, plots)
+    )
+
+
+def publish_report(out: Path, docs: str | Path | None, build: Callable[[Path], str]) -> Path:
+    """``build(staging)`` writes a report's files into a new directory beside ``out`` and returns
+    its markdown, whose figure links start with ``{FIG}``; the directory then replaces ``out``
+    (with ``index.md``), and with ``docs`` the markdown is also written there, its links relative
+    to it. A failure leaves ``out`` and ``docs`` as they were. Returns ``out/index.md``."""
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial."))
     try:
-        body = _study_report(rows, curves, traces, study, study_dir, staging, plots)
-        index = staging / "index.md"
-        index.write_text(body.replace("{FIG}", ""))
+        body = build(staging)
+        (staging / "index.md").write_text(body.replace("{FIG}", ""))
         if out.exists():
             shutil.rmtree(out)
         staging.rename(out)
@@ -338,8 +347,6 @@ def build_study_report(
     if docs is not None:
         docs = Path(docs)
         check_docs_target(docs)
-        import os
-
         prefix = Path(os.path.relpath(out.resolve(), docs.resolve().parent)).as_posix() + "/"
         atomic_write_text(docs, body.replace("{FIG}", prefix))
     return out / "index.md"

@@ -17,9 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import tempfile
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,10 +30,10 @@ from fusiondrive.eval.registry import (
     RESULTS_JSONL,
     STUDY_FILE,
     STUDY_SETTINGS,
-    atomic_write_text,
     check_docs_target,
     commands_root,
     is_study_dir,
+    publish_report,
     read_jsonl,
     relative_command,
 )
@@ -315,20 +312,11 @@ def build_size_curve(
         + (f" --methods {','.join(methods)}" if methods is not None else "")
     )
     body = _page(points, references, studies, command)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial."))
-    try:
+
+    def build(staging: Path) -> str:
         flat = {(r.method, r.setting) for r in references}
         drawn = [widest(references, method, setting) for method, setting in sorted(flat)]
         plots.size_curve(points, drawn, _settings(points), COST_LIMIT, staging / FIGURE_STEM)
-        (staging / "index.md").write_text(body.replace("{FIG}", ""))
-        if out.exists():
-            shutil.rmtree(out)
-        staging.rename(out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    if docs is not None:
-        prefix = Path(os.path.relpath(out.resolve(), Path(docs).resolve().parent)).as_posix() + "/"
-        atomic_write_text(Path(docs), body.replace("{FIG}", prefix))
-    return out / "index.md"
+        return body
+
+    return publish_report(out, docs, build)
