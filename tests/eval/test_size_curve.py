@@ -123,6 +123,13 @@ def test_refusals_come_before_anything_is_written(studies, tmp_path):
     with pytest.raises(UserError, match="was not generated"):
         build_size_curve(studies, tmp_path / "curve", docs=handwritten)
     assert handwritten.read_text() == "# my notes\n" and not (tmp_path / "curve").exists()
+    # a directory holding a study, even one that looks like a report, is never replaced
+    (tmp_path / "index.md").write_text("# an old report\n")
+    with pytest.raises(UserError, match="holds the study directory"):
+        build_size_curve(studies, tmp_path)
+    assert all(s.is_dir() for s in studies)
+    with pytest.raises(UserError, match="is the study directory itself"):
+        build_size_curve(studies, studies[0])
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "mine.txt").write_text("x")
     with pytest.raises(UserError, match="not a report directory"):

@@ -11,6 +11,18 @@ from fusiondrive.policy import DEFAULT_ENSEMBLE_ACTION
 from fusiondrive.spec import EVAL_SEED_START, VALIDATION_SEED_START
 
 
+def methods_option(value: str | None, hint: str) -> list[str] | None:
+    """A comma-separated ``--methods a,b``: the names, or None when not given; empty is refused."""
+    if value is None:
+        return None
+    names = [m.strip() for m in value.split(",") if m.strip()]
+    if not names:
+        from fusiondrive.errors import UserError
+
+        raise UserError(f"--methods is empty; {hint}")
+    return names
+
+
 def register(app: typer.Typer) -> None:
     """Add this subpackage's commands to the root app."""
 
@@ -225,9 +237,7 @@ def register(app: typer.Typer) -> None:
 
             if readme is not None:
                 raise UserError("--readme takes a single study directory, not --size-curve")
-            chosen = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
-            if chosen == []:
-                raise UserError("--methods is empty; name at least one method, e.g. --methods fusion,bc-safe")
+            chosen = methods_option(methods, "name at least one method, e.g. --methods fusion,bc-safe")
             index = build_size_curve(
                 inputs, out if out is not None else Path("size-curve"), docs=docs, methods=chosen
             )

@@ -237,11 +237,21 @@ def combined_cells(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str], dict
 # the report of a study directory
 
 
-def _check_report_out(out: Path, study_dir: Path) -> None:
-    if out.resolve() == study_dir.resolve():
-        raise UserError(
-            f"--out {out} is the study directory itself; pass a subdirectory such as {out}/report"
-        )
+def check_report_out(out: Path, studies: Sequence[Path]) -> None:
+    """Refuse an ``--out`` that a report of ``studies`` would replace to their harm: one of the
+    studies itself, a directory holding one, or an existing directory that is not a report."""
+    final = out.resolve()
+    for study_dir in studies:
+        source = study_dir.resolve()
+        if source == final:
+            raise UserError(
+                f"--out {out} is the study directory itself; pass a subdirectory such as {out}/report"
+            )
+        if final in source.parents:
+            raise UserError(
+                f"--out {out} holds the study directory {study_dir}; the report replaces its --out "
+                "directory, so choose a separate one"
+            )
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "index.md").is_file())):
         raise UserError(f"--out {out} exists and is not a report directory; choose a new or empty directory")
 
@@ -320,7 +330,7 @@ def build_study_report(
     traces = read_jsonl(study_dir / CONSTRAINTS_JSONL)
     study = json.loads((study_dir / STUDY_FILE).read_text())
     out = Path(out) if out is not None else study_dir / "report"
-    _check_report_out(out, study_dir)
+    check_report_out(out, [study_dir])
     if docs is not None:
         check_docs_target(Path(docs))  # before any work: nothing half-written on a refusal
     return publish_report(

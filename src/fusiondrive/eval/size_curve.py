@@ -31,6 +31,7 @@ from fusiondrive.eval.registry import (
     STUDY_FILE,
     STUDY_SETTINGS,
     check_docs_target,
+    check_report_out,
     commands_root,
     is_study_dir,
     publish_report,
@@ -282,13 +283,6 @@ def _page(
     return "\n".join(lines)
 
 
-def _check_out(out: Path, studies: Sequence[Path]) -> None:
-    if any(out.resolve() == s.resolve() for s in studies):
-        raise UserError(f"--out {out} is a study directory; pass a new directory for the curve")
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "index.md").is_file())):
-        raise UserError(f"--out {out} exists and is not a report directory; choose a new or empty directory")
-
-
 def build_size_curve(
     study_dirs: Sequence[str | Path],
     out: str | Path,
@@ -302,7 +296,7 @@ def build_size_curve(
 
     studies = [Path(d) for d in study_dirs]
     out = Path(out)
-    _check_out(out, studies)
+    check_report_out(out, studies)
     if docs is not None:
         check_docs_target(Path(docs))
     points, references = size_points(studies, methods)

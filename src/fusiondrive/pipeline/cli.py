@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from fusiondrive.errors import UserError
+from fusiondrive.eval.cli import methods_option
 from fusiondrive.pipeline.demo import run_demo
 from fusiondrive.pipeline.registry_io import import_evaluations
 from fusiondrive.pipeline.spec import BUILTIN_SPECS
@@ -25,16 +25,6 @@ def register(app: Any) -> None:
     study_app.command("import")(study_import_command)
     study_app.command("status")(study_status_command)
     app.command("demo")(demo_command)
-
-
-def _methods_option(value: str | None, hint: str) -> list[str] | None:
-    """``--methods a,b`` of `study run` and `study import`: the names, or None when not given."""
-    if value is None:
-        return None
-    names = [m.strip() for m in value.split(",") if m.strip()]
-    if not names:
-        raise UserError(f"--methods is empty; {hint}")
-    return names
 
 
 def study_run_command(
@@ -62,7 +52,7 @@ def study_run_command(
     ] = None,
 ) -> None:
     """Run (or resume) a study: collect -> train every (method, seed) -> evaluate -> report."""
-    chosen = _methods_option(methods, "name at least one of the study's methods")
+    chosen = methods_option(methods, "name at least one of the study's methods")
     result = run_study(
         spec,
         out,
@@ -96,7 +86,7 @@ def study_import_command(
     ] = None,
 ) -> None:
     """A results registry from evaluations run by hand; then `fusiondrive report DIR`."""
-    chosen = _methods_option(methods, "name at least one method")
+    chosen = methods_option(methods, "name at least one method")
     count = import_evaluations(inputs, out, name, method_from_run, chosen)
     print(f"imported {count} evaluations into {out}; build the tables with `fusiondrive report {out}`")
 
