@@ -1,8 +1,8 @@
 """Training throughput of every baseline (and FUSION as the reference), measured in one run.
 
 For each algorithm: build its quick-preset config and its sampler on the same dataset, then
-time ``update`` on pre-drawn batches (batch loading is timed separately, since the trainer
-overlaps it with DataLoader workers). Prints updates/s, samples/s (timesteps per second:
+time ``update`` on pre-drawn batches (batch loading, ``sampler.batch``, is timed separately and
+printed as its own column). Prints updates/s, samples/s (timesteps per second:
 batch size x context length for sequence methods) and the ratio to FUSION's samples/s.
 
     .venv/bin/python benchmarks/baselines_throughput.py                 # synthetic, quick-shaped
@@ -51,9 +51,7 @@ def measure(name: str, dataset, preset: str, updates: int, warmup: int, seed: in
     algo = entry.cls(config, spec, "cpu")
     start = time.perf_counter()
     batches = [
-        sampler.batch_type.collate(
-            [sampler[int(i)] for i in rng.integers(0, len(sampler), config.batch_size)]
-        )
+        sampler.batch_type.from_sampler(sampler.batch(rng.integers(0, len(sampler), config.batch_size)))
         for _ in range(warmup + updates)
     ]
     load_s = (time.perf_counter() - start) / len(batches)

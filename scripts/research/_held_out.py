@@ -31,8 +31,8 @@ class HeldOut:
     def batches(self) -> Iterator[Any]:
         """Every held-out window once, ``BATCH`` at a time, in the sampler's order."""
         for start in range(0, len(self.sampler), BATCH):
-            items = [self.sampler[i] for i in range(start, min(start + BATCH, len(self.sampler)))]
-            yield self.sampler.batch_type.collate(items)
+            items = np.arange(start, min(start + BATCH, len(self.sampler)))
+            yield self.sampler.batch_type.from_sampler(self.sampler.batch(items))
 
 
 def held_out(run: Path) -> HeldOut:

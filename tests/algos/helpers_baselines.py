@@ -168,7 +168,7 @@ class ToyData:
         filtered episodes)."""
         pool = np.arange(self.num_steps) if steps is None else steps
         sampler = self._sampler("transition")
-        return sampler.batch_type.collate([sampler[int(i)] for i in rng.choice(pool, size=batch_size)])
+        return sampler.batch_type.from_sampler(sampler.batch(rng.choice(pool, size=batch_size)))
 
     def sequence_batch(
         self, batch_size: int, horizon: int, rng: np.random.Generator, reward_scale=1.0, cost_scale=1.0
@@ -176,7 +176,7 @@ class ToyData:
         """A ``SequenceSampler`` batch: windows of ``horizon`` steps ending at random steps."""
         sampler = self._sampler("sequence", int(horizon), float(reward_scale), float(cost_scale))
         ends = rng.integers(0, self.num_steps, size=batch_size)
-        return sampler.batch_type.collate([sampler[int(i)] for i in ends])
+        return sampler.batch_type.from_sampler(sampler.batch(ends))
 
 
 def _observations(rng: np.random.Generator, steps: int, modalities) -> dict[str, np.ndarray]:

@@ -126,7 +126,7 @@ def make_batch(
         p = pad[i] if i < len(pad) else 0
         end = horizon - 1 - p if p > 0 else int(rng.integers(horizon - 1, length))
         items.append(int(dataset.episode_starts[episode]) + end)  # every episode: item = step index
-    batch = sampler.batch_type.collate([sampler[i] for i in items])
+    batch = sampler.batch_type.from_sampler(sampler.batch(items))
     expected = torch.ones(size, horizon, dtype=torch.bool)
     for i, p in enumerate(pad):
         expected[i, :p] = False

@@ -10,7 +10,13 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fusiondrive.data.sampler import OfflineDataset, SequenceSampler, TransitionSampler, split_episodes
+from fusiondrive.data.sampler import (
+    Batches,
+    OfflineDataset,
+    SequenceSampler,
+    TransitionSampler,
+    split_episodes,
+)
 from fusiondrive.data.synthetic import SyntheticSpec, write_synthetic_dataset
 from fusiondrive.errors import UserError
 
@@ -134,20 +140,55 @@ def _without_bev(dataset: OfflineDataset) -> OfflineDataset:
     return clone
 
 
+@PROPERTY
+@given(data=st.data(), horizon=st.integers(1, 30), reward_scale=st.floats(0.01, 10))
+def test_a_batch_is_its_items_stacked(
+    dataset: OfflineDataset, data, horizon: int, reward_scale: float
+) -> None:
+    """``batch(items)`` builds all windows at once (array indexing; BEV read in runs of
+    consecutive steps across windows): it must equal the items one by one, bit for bit, whatever
+    the items' order, repeats and episode boundaries. The items themselves are checked against
+    the dataset above."""
+    sequences = SequenceSampler(dataset, horizon, reward_scale=reward_scale, cost_scale=0.5)
+    transitions = TransitionSampler(dataset)
+    for sampler in (sequences, transitions):
+        items = data.draw(st.lists(st.integers(0, len(sampler) - 1), min_size=1, max_size=40))
+        batch = sampler.batch(items)
+        singles = [sampler[i] for i in items]
+        assert set(batch) == set(singles[0])
+        for key, value in batch.items():
+            stacked = torch.stack([single[key] for single in singles])
+            assert value.dtype == stacked.dtype and value.shape == stacked.shape, key
+            assert value.numpy().tobytes() == stacked.numpy().tobytes(), key
+
+
+def test_every_window_of_the_dataset_in_one_batch(dataset: OfflineDataset) -> None:
+    """Consecutive windows of one episode share rows: the batched BEV read must still give each
+    window its own padding and next observations."""
+    sampler = SequenceSampler(dataset, 6)
+    batch = sampler.batch(np.arange(len(sampler)))
+    for i in range(len(sampler)):
+        single = sampler[i]
+        for key in ("obs/bev", "next_obs/bev", "obs/state", "next_obs/state", "mask", "next_ctg"):
+            np.testing.assert_array_equal(batch[key][i].numpy(), single[key].numpy())
+
+
 def test_multiworker_dataloader_matches_single_process(dataset: OfflineDataset) -> None:
+    """The training loop's loader: ``Batches`` over a batch sampler, in spawned worker processes
+    (each opens its own HDF5 handles for the BEV frames)."""
     sampler = SequenceSampler(dataset, 6, modalities=("state", "bev"))
-    direct = [sampler[i] for i in range(8)]
+    index_batches = [[0, 1, 2, 3], [7, 4, 5, 6]]
     loader = torch.utils.data.DataLoader(
-        torch.utils.data.Subset(sampler, range(8)),
-        batch_size=4,
+        Batches(sampler),
+        sampler=index_batches,
+        batch_size=None,
         num_workers=2,
         multiprocessing_context="spawn",
     )
-    batches = list(loader)
-    for key in ("obs/bev", "rtg", "mask"):
-        np.testing.assert_array_equal(
-            torch.cat([b[key] for b in batches]).numpy(), torch.stack([d[key] for d in direct]).numpy()
-        )
+    for loaded, items in zip(loader, index_batches, strict=True):
+        direct = sampler.batch(items)
+        for key in ("obs/bev", "rtg", "mask"):
+            np.testing.assert_array_equal(loaded[key].numpy(), direct[key].numpy())
 
 
 def test_obs_stats(dataset: OfflineDataset) -> None:

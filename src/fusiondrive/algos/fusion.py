@@ -592,7 +592,7 @@ def fit_hazard_head(
     tail: list[float] = []
     for step in range(config.hazard_steps):
         items = rng.integers(len(train_set), size=config.batch_size)
-        batch = train_set.batch_type.collate([train_set[int(i)] for i in items]).to(device)
+        batch = train_set.batch_type.from_sampler(train_set.batch(items)).to(device)
         features, actions, labels = _hazard_examples(model, batch, horizon, last_only=False)
         loss = nn.functional.binary_cross_entropy_with_logits(model.crash_logit(features, actions), labels)
         optimizer.zero_grad(set_to_none=True)
@@ -624,8 +624,8 @@ def _hazard_fit(model: FusionModel, val_set: Any, horizon: int, device: torch.de
     """The hazard head on every held-out window's last step (so each held-out step once)."""
     probabilities, labels = [], []
     for start in range(0, len(val_set), HAZARD_EVAL_BATCH):
-        items = [val_set[i] for i in range(start, min(start + HAZARD_EVAL_BATCH, len(val_set)))]
-        batch = val_set.batch_type.collate(items).to(device)
+        items = np.arange(start, min(start + HAZARD_EVAL_BATCH, len(val_set)))
+        batch = val_set.batch_type.from_sampler(val_set.batch(items)).to(device)
         features, actions, label = _hazard_examples(model, batch, horizon, last_only=True)
         probabilities.append(torch.sigmoid(model.crash_logit(features, actions)).cpu().numpy())
         labels.append(label.cpu().numpy())

@@ -12,9 +12,10 @@ The config's type picks the sampler: a ``SequenceConfig`` (fields ``context_leng
 ``TransitionSampler``. An algorithm may override ``select_episodes(dataset, config, episodes)
 -> episodes`` to restrict its training episodes (e.g. safe-only behaviour cloning) and
 ``validation_losses(batch) -> dict`` to report a held-out loss; the base class's defaults keep
-every episode and report none. Each collated sampler dict becomes the sampler's typed batch
-(``data.batch``: ``SequenceBatch`` / ``TransitionBatch``), moved to the training device once,
-before the algorithm sees it.
+every episode and report none. Each step's batch is built at once by the sampler
+(``sampler.batch(indices)``, array indexing rather than one window at a time and a collate) and
+becomes the sampler's typed batch (``data.batch``: ``SequenceBatch`` / ``TransitionBatch``),
+moved to the training device once, before the algorithm sees it.
 """
 
 from __future__ import annotations
@@ -414,9 +415,12 @@ def _train(
 
     weights = item_weights(dataset, entry.cls, config, train_set)
     batch_sampler = StepBatchSampler(len(train_set), config.batch_size, seed, start, end, weights)
+    from fusiondrive.data import Batches
+
     loader = DataLoader(
-        train_set,
-        batch_sampler=batch_sampler,
+        Batches(train_set),  # each batch built at once by array indexing (sampler.batch)
+        sampler=batch_sampler,
+        batch_size=None,
         num_workers=num_workers,
         # Worker seeds come from this generator, not the global RNG, so workers never shift it.
         generator=torch.Generator().manual_seed(seed),
@@ -496,11 +500,15 @@ def _validate(
     study's curve segment) train on differently from the same run uninterrupted."""
     if type(algo).validation_losses is Algorithm.validation_losses:
         return {}  # the base's no-op: nothing to compute
+    from fusiondrive.data import Batches
+
     sampler = StepBatchSampler(len(val_set), batch_size, seed + 1, 0, VALIDATION_BATCHES)
     sums: dict[str, float] = {}
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(seed + 1)
-        for raw in DataLoader(val_set, batch_sampler=sampler):
+        # A DataLoader (not a plain loop) because its iterator draws from the generator, and the
+        # validation losses of earlier runs were computed after that draw.
+        for raw in DataLoader(Batches(val_set), sampler=sampler, batch_size=None):
             batch = val_set.batch_type.from_sampler(raw).to(device)
             for key, value in algo.validation_losses(batch).items():
                 sums[f"val/{key}"] = sums.get(f"val/{key}", 0.0) + value / VALIDATION_BATCHES

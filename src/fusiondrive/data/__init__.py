@@ -4,7 +4,20 @@ The samplers import torch; import them from here (``from fusiondrive.data import
 or from ``fusiondrive.data.sampler``.
 """
 
-from fusiondrive.data.sampler import OfflineDataset, SequenceSampler, TransitionSampler, split_episodes
+from fusiondrive.data.sampler import (
+    Batches,
+    OfflineDataset,
+    SequenceSampler,
+    TransitionSampler,
+    split_episodes,
+)
 from fusiondrive.data.schema import SCHEMA_VERSION
 
-__all__ = ["SCHEMA_VERSION", "OfflineDataset", "SequenceSampler", "TransitionSampler", "split_episodes"]
+__all__ = [
+    "SCHEMA_VERSION",
+    "Batches",
+    "OfflineDataset",
+    "SequenceSampler",
+    "TransitionSampler",
+    "split_episodes",
+]

@@ -248,15 +248,52 @@ def _step_indices(dataset: OfflineDataset, episodes: np.ndarray) -> np.ndarray:
     )
 
 
-def _obs_and_next(dataset: OfflineDataset, modality: str, episode: int, first: int, last: int):
-    """obs rows first..last and their next observations (the stored final obs after the episode end)."""
-    episode_end = int(dataset.episode_starts[episode] + dataset.episode_lengths[episode] - 1)
-    if last < episode_end:
-        rows = dataset.read_observations(modality, first, last + 1)
-    else:
-        rows = dataset.read_observations(modality, first, last)
-        rows = np.concatenate([rows, dataset.final_observations[modality][episode][None]])
-    return rows[:-1], rows[1:]
+def _obs_and_next(
+    dataset: OfflineDataset,
+    modality: str,
+    steps: np.ndarray,
+    episodes: np.ndarray,
+    real: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The observations at global ``steps`` (any leading shape) and their next observations (the
+    stored final obs after an episode's last step). In-RAM modalities are gathered at once; image
+    modalities are read from disk one run of consecutive steps at a time, only where ``real``
+    (padding positions are left zero)."""
+    ends = dataset.episode_starts[episodes] + dataset.episode_lengths[episodes] - 1
+    if modality in dataset.observations:
+        rows = dataset.observations[modality]
+        obs = rows[steps]
+        next_obs = rows[np.minimum(steps + 1, dataset.num_steps - 1)]
+        at_end = steps == ends
+        next_obs[at_end] = dataset.final_observations[modality][episodes[at_end]]
+        return obs, next_obs
+    shape = dataset.obs_shapes[modality]
+    obs = np.zeros((*steps.shape, *shape), dtype=dataset.final_observations[modality].dtype)
+    next_obs = np.zeros_like(obs)
+    flat_obs, flat_next = obs.reshape(-1, *shape), next_obs.reshape(-1, *shape)
+    keep = np.ones(steps.size, dtype=bool) if real is None else real.reshape(-1)
+    where = np.flatnonzero(keep)
+    flat_steps, flat_episodes = steps.reshape(-1)[where], episodes.reshape(-1)[where]
+    flat_ends = ends.reshape(-1)[where]
+    # A window's real rows are consecutive steps of one episode: one read per maximal run, plus
+    # the row after it unless the run ends the episode (then the stored final observation).
+    breaks = np.flatnonzero((np.diff(flat_steps) != 1) | (np.diff(flat_episodes) != 0)) + 1
+    for run_start, run_end in zip(np.r_[0, breaks], np.r_[breaks, len(where)], strict=True):
+        first, last = int(flat_steps[run_start]), int(flat_steps[run_end - 1])
+        episode, episode_end = int(flat_episodes[run_start]), int(flat_ends[run_start])
+        rows = dataset.read_observations(modality, first, min(last + 1, episode_end))
+        if last == episode_end:
+            rows = np.concatenate([rows, dataset.final_observations[modality][episode][None]])
+        flat_obs[where[run_start:run_end]] = rows[:-1]
+        flat_next[where[run_start:run_end]] = rows[1:]
+    return obs, next_obs
+
+
+def _zero_padding(values: np.ndarray, real: np.ndarray, dtype: Any = None) -> torch.Tensor:
+    """``values`` (B, H, ...) with the padding positions (``real`` False) set to zero."""
+    values = np.asarray(values) if dtype is None else np.asarray(values, dtype=dtype)
+    real = real.reshape(real.shape + (1,) * (values.ndim - real.ndim))
+    return torch.from_numpy(np.where(real, values, np.zeros((), dtype=values.dtype)))
 
 
 class SequenceSampler(Dataset):
@@ -265,8 +302,10 @@ class SequenceSampler(Dataset):
     Item ``i`` is the window ending at the i-th selected step; the last position is always a
     real step (like a policy's online context), earlier positions before the episode start are
     padding (mask False, zeros). ``rtg``/``ctg`` are undiscounted suffix sums of reward/cost
-    from that step to the episode end, times ``reward_scale``/``cost_scale``. A collated
-    batch of items becomes a ``batch_type`` (``SequenceBatch.from_sampler``).
+    from that step to the episode end, times ``reward_scale``/``cost_scale``. ``batch(items)``
+    builds many windows at once with array indexing (what ``default_collate`` of the items
+    gives, element for element, in a fraction of the time); a batch becomes a ``batch_type``
+    (``SequenceBatch.from_sampler``).
     """
 
     batch_type = SequenceBatch
@@ -294,49 +333,47 @@ class SequenceSampler(Dataset):
         return len(self.step_indices)
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
-        ds = self.dataset
-        H = self.horizon
-        last = int(self.step_indices[item])
-        episode = int(ds.step_episode[last])
-        episode_start = int(ds.episode_starts[episode])
-        episode_end = episode_start + int(ds.episode_lengths[episode]) - 1
-        first = max(episode_start, last - H + 1)
-        real = last - first + 1
-        pad = H - real
-        steps = np.arange(first, last + 1)
+        return {key: value[0] for key, value in self.batch([item]).items()}
 
-        def padded(values: np.ndarray, dtype: Any = None) -> np.ndarray:
-            values = np.asarray(values) if dtype is None else np.asarray(values, dtype=dtype)
-            out = np.zeros((H, *values.shape[1:]), dtype=values.dtype)
-            out[pad:] = values
-            return out
+    def batch(self, items: Any) -> dict[str, torch.Tensor]:
+        """The windows of ``items`` stacked on a leading batch axis."""
+        ds = self.dataset
+        last = self.step_indices[np.asarray(items, dtype=np.int64).reshape(-1)]
+        episode = ds.step_episode[last]
+        episode_start = ds.episode_starts[episode]
+        episode_end = episode_start + ds.episode_lengths[episode] - 1
+        # (B, H) global step of each position; padding positions point at the episode's first
+        # step (a valid row) and are zeroed below.
+        wanted = last[:, None] + np.arange(1 - self.horizon, 1)
+        real = wanted >= episode_start[:, None]
+        steps = np.maximum(wanted, episode_start[:, None])
+        episodes = np.broadcast_to(episode[:, None], steps.shape)
+        ends = episode_end[:, None]
 
         batch: dict[str, torch.Tensor] = {}
         for m in self.modalities:
-            obs, next_obs = _obs_and_next(ds, m, episode, first, last)
-            batch[f"obs/{m}"] = torch.from_numpy(padded(obs))
-            batch[f"next_obs/{m}"] = torch.from_numpy(padded(next_obs))
-        rtg = ds.reward_to_go[steps] * self.reward_scale
-        ctg = ds.cost_to_go[steps] * self.cost_scale
-        is_last = steps == episode_end
-        next_steps = np.minimum(steps + 1, episode_end)
+            obs, next_obs = _obs_and_next(ds, m, steps, episodes, real)
+            batch[f"obs/{m}"] = _zero_padding(obs, real)
+            batch[f"next_obs/{m}"] = _zero_padding(next_obs, real)
+        is_last = steps == ends
+        next_steps = np.minimum(steps + 1, ends)
         next_rtg = np.where(is_last, 0.0, ds.reward_to_go[next_steps] * self.reward_scale)
         next_ctg = np.where(is_last, 0.0, ds.cost_to_go[next_steps] * self.cost_scale)
-        batch["actions"] = torch.from_numpy(padded(ds.steps["actions"][steps]))
-        batch["rewards"] = torch.from_numpy(padded(ds.steps["rewards"][steps]))
-        batch["costs"] = torch.from_numpy(padded(ds.steps["costs"][steps]))
-        batch["rtg"] = torch.from_numpy(padded(rtg, np.float32))
-        batch["ctg"] = torch.from_numpy(padded(ctg, np.float32))
-        batch["next_rtg"] = torch.from_numpy(padded(next_rtg, np.float32))
-        batch["next_ctg"] = torch.from_numpy(padded(next_ctg, np.float32))
-        batch["timesteps"] = torch.from_numpy(padded(steps - episode_start, np.int64))
-        batch["mask"] = torch.from_numpy(padded(np.ones(real, dtype=bool)))
-        batch["dones"] = torch.from_numpy(padded(ds.steps["terminals"][steps]))
-        batch["timeouts"] = torch.from_numpy(padded(ds.steps["timeouts"][steps]))
-        batch["steps_to_crash"] = torch.from_numpy(padded(ds.steps_to_crash[steps]))
+        batch["actions"] = _zero_padding(ds.steps["actions"][steps], real)
+        batch["rewards"] = _zero_padding(ds.steps["rewards"][steps], real)
+        batch["costs"] = _zero_padding(ds.steps["costs"][steps], real)
+        batch["rtg"] = _zero_padding(ds.reward_to_go[steps] * self.reward_scale, real, np.float32)
+        batch["ctg"] = _zero_padding(ds.cost_to_go[steps] * self.cost_scale, real, np.float32)
+        batch["next_rtg"] = _zero_padding(next_rtg, real, np.float32)
+        batch["next_ctg"] = _zero_padding(next_ctg, real, np.float32)
+        batch["timesteps"] = _zero_padding(steps - episode_start[:, None], real, np.int64)
+        batch["mask"] = torch.from_numpy(real)
+        batch["dones"] = _zero_padding(ds.steps["terminals"][steps], real)
+        batch["timeouts"] = _zero_padding(ds.steps["timeouts"][steps], real)
+        batch["steps_to_crash"] = _zero_padding(ds.steps_to_crash[steps], real)
         # The window's whole episode outcome (raw units): CDT relabels on the episodes' frontier.
-        batch["episode_return"] = torch.tensor(float(ds.episode_returns[episode]), dtype=torch.float32)
-        batch["episode_cost"] = torch.tensor(float(ds.episode_costs[episode]), dtype=torch.float32)
+        batch["episode_return"] = torch.from_numpy(ds.episode_returns[episode].astype(np.float32))
+        batch["episode_cost"] = torch.from_numpy(ds.episode_costs[episode].astype(np.float32))
         return batch
 
 
@@ -344,8 +381,9 @@ class TransitionSampler(Dataset):
     """Single transitions (s, a, r, c, s', done) of the selected episodes, for Q-learning baselines.
 
     ``dones`` is True only for a real terminal (collision / off road / arrival-ending step that
-    the env terminated), not for a timeout: a timeout's next state still has value. A collated
-    batch of items becomes a ``batch_type`` (``TransitionBatch.from_sampler``).
+    the env terminated), not for a timeout: a timeout's next state still has value. ``batch(items)``
+    builds many at once (``default_collate`` of the items, element for element); a batch becomes a
+    ``batch_type`` (``TransitionBatch.from_sampler``).
     """
 
     batch_type = TransitionBatch
@@ -365,23 +403,42 @@ class TransitionSampler(Dataset):
         return len(self.step_indices)
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        return {key: value[0] for key, value in self.batch([item]).items()}
+
+    def batch(self, items: Any) -> dict[str, torch.Tensor]:
+        """The transitions of ``items`` stacked on a leading batch axis."""
         ds = self.dataset
-        step = int(self.step_indices[item])
-        episode = int(ds.step_episode[step])
+        steps = self.step_indices[np.asarray(items, dtype=np.int64).reshape(-1)]
+        episodes = ds.step_episode[steps]
         batch: dict[str, torch.Tensor] = {}
         for m in self.modalities:
-            obs, next_obs = _obs_and_next(ds, m, episode, step, step)
-            batch[f"obs/{m}"] = torch.from_numpy(np.ascontiguousarray(obs[0]))
-            batch[f"next_obs/{m}"] = torch.from_numpy(np.ascontiguousarray(next_obs[0]))
-        batch["actions"] = torch.from_numpy(ds.steps["actions"][step].copy())
+            obs, next_obs = _obs_and_next(ds, m, steps, episodes)
+            batch[f"obs/{m}"] = torch.from_numpy(obs)
+            batch[f"next_obs/{m}"] = torch.from_numpy(next_obs)
+        batch["actions"] = torch.from_numpy(ds.steps["actions"][steps])
         for key, name in (
             ("rewards", "rewards"),
             ("costs", "costs"),
             ("dones", "terminals"),
             ("timeouts", "timeouts"),
         ):
-            batch[key] = torch.tensor(ds.steps[name][step])
+            batch[key] = torch.from_numpy(ds.steps[name][steps])
         return batch
+
+
+class Batches(Dataset):
+    """A sampler seen through a batch sampler: item ``[i, j, ...]`` is ``sampler.batch([i, j,
+    ...])``. Hand it to a ``DataLoader`` with ``sampler=<batch sampler>, batch_size=None``, so
+    every batch is built by array indexing instead of one window at a time and then collated."""
+
+    def __init__(self, sampler: SequenceSampler | TransitionSampler):
+        self.sampler = sampler
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+    def __getitem__(self, items: Any) -> dict[str, torch.Tensor]:
+        return self.sampler.batch(items)
 
 
 def split_episodes(

@@ -90,7 +90,7 @@ def run_attention(run_dir: str | Path, windows: int = DEFAULT_WINDOWS) -> Attent
     items = window_items(
         dataset.episode_starts, dataset.episode_lengths, sampler.step_indices, horizon, windows
     )
-    batch = sampler.batch_type.collate([sampler[i] for i in items])
+    batch = sampler.batch_type.from_sampler(sampler.batch(items))
     layers = [np.asarray(layer) for layer in algo.attention_maps(batch.to(algo.device))]
     if not layers:  # the base's no-op: a sequence model without attention
         return None
