@@ -22,6 +22,7 @@ import numpy as np
 from fusiondrive.errors import UserError
 from fusiondrive.eval.registry import STUDY_SETTINGS
 from fusiondrive.eval.report import collect_inputs
+from fusiondrive.eval.tables import display_name
 
 METRICS = ("success", "cost", "reward")
 Z_95 = 1.959964  # two-sided 95% normal quantile
@@ -215,3 +216,71 @@ def format_comparisons(comparisons: list[Comparison]) -> str:
                 f"[{low:+.3f}, {high:+.3f}] | {_runs(g.per_run_a)} | {_runs(g.per_run_b)} |"
             )
     return "\n".join(lines)
+
+
+# ============================================================================================
+# paired comparisons from a registry's episodes.jsonl (the study report)
+
+
+def sides_from_registry(entries: list[dict[str, Any]]) -> dict[tuple[str, str], Side]:
+    """A registry's per-episode outcomes (``registry.episode_rows``) as one ``Side`` per (method,
+    study setting): each row is a run (its training seed; an ensemble's single row is one run).
+    The env config compared is the one the rows record: evaluate setting, traffic density,
+    density factor, roads and horizon."""
+    sides: dict[tuple[str, str], Side] = {}
+    for entry in entries:
+        env = (entry["evaluate_setting"], entry["traffic_density"], tuple(entry["roads"]), entry["horizon"])
+        key = (entry["method"], entry["setting"])
+        side = sides.setdefault(key, Side(*key, {}, env, entry["density_factor"]))
+        if side.env_config != env or side.density_factor != entry["density_factor"]:
+            continue  # a second env config under one setting name: not comparable, keep the first
+        run = side.runs.setdefault((entry["training_seed"], None), {})
+        for i, seed in enumerate(entry["seeds"]):
+            run[int(seed)] = {metric: entry[metric][i] for metric in METRICS}
+    return sides
+
+
+def _cell(gap: MetricGap, digits: int) -> str:
+    means = f"{gap.mean_a:.{digits}f} / {gap.mean_b:.{digits}f}"
+    return f"{means} | {gap.gap:+.{digits}f} ± {gap.standard_error:.{digits}f}"
+
+
+def paired_section(entries: list[dict[str, Any]], reference: str, others: list[str]) -> list[str]:
+    """Markdown lines: ``reference`` against each of ``others`` in every setting both were
+    evaluated in, paired by scenario seed (``compare_sides``): success and cost of each, the gap
+    and its standard error over scenarios. A pair whose runs do not share their scenario seeds
+    is left out with the reason."""
+    sides = sides_from_registry(entries)
+    settings = [s for s in STUDY_SETTINGS if (reference, s) in sides]
+    settings += sorted({s for m, s in sides if m == reference} - set(settings))
+    lines: list[str] = []
+    for setting in settings:
+        rows, skipped = [], []
+        for other in others:
+            if (other, setting) not in sides:
+                continue
+            try:
+                comparison = compare_sides(sides[(reference, setting)], sides[(other, setting)])
+            except UserError as err:
+                skipped.append(f"{display_name(other)}: {err}")
+                continue
+            gaps = {g.metric: g for g in comparison.gaps}
+            rows.append(
+                f"| {display_name(other)} | {len(comparison.gaps[0].per_run_b)} | {comparison.scenarios} "
+                f"| {_cell(gaps['success'], 3)} | {_cell(gaps['cost'], 2)} |"
+            )
+        if not rows and not skipped:
+            continue
+        lines += [
+            f"### {setting}",
+            "",
+            f"| B | runs of B | scenarios | success {display_name(reference)} / B | success gap ± SE "
+            f"| cost {display_name(reference)} / B | cost gap ± SE |",
+            "|---|---|---|---|---|---|---|",
+            *rows,
+            "",
+            *(f"Not paired: {reason}" for reason in skipped),
+        ]
+        if skipped:
+            lines.append("")
+    return lines

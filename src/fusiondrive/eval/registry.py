@@ -6,7 +6,9 @@ the evaluation JSON (overall and per road) and its provenance (config hash, data
 checkpoint fingerprints, evaluation seed range, git commit, wall times). ``curves.jsonl`` holds
 the validation-seed checkpoint curves and ``constraints.jsonl`` the constrained methods' logged
 cost estimate, threshold and multiplier over training (copied from the run directories, which
-stay out of git). ``fusiondrive report STUDY_DIR`` reads only these files.
+stay out of git). ``episodes.jsonl`` keeps each row's per-episode outcomes (scenario seed,
+success, cost, reward), so that paired comparisons need no evaluation file. ``fusiondrive
+report STUDY_DIR`` reads only these files.
 
 This module is in ``eval`` (not beside the pipeline) so that ``fusiondrive report`` can read a
 registry without importing the layer that writes it.
@@ -44,6 +46,20 @@ RESULTS_JSONL = "results.jsonl"
 RESULTS_CSV = "results.csv"
 CURVES_JSONL = "curves.jsonl"
 CONSTRAINTS_JSONL = "constraints.jsonl"
+EPISODES_JSONL = "episodes.jsonl"
+# What episodes.jsonl keeps of a registry row (besides the per-episode lists): who and where.
+EPISODE_ROW_KEYS = (
+    "method",
+    "training_seed",
+    "setting",
+    "evaluate_setting",
+    "density_factor",
+    "traffic_density",
+    "roads",
+    "horizon",
+    "eval_file",
+)
+EPISODE_METRICS = ("success", "cost", "reward")
 # What a constraint trace keeps of a training log row (the rest of the log stays in the run).
 _CONSTRAINT_FIELDS = ("step", "q_cost", "cost_threshold", "lagrangian")
 STUDY_FILE = "study.json"
@@ -160,11 +176,48 @@ def write_jsonl(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     atomic_write_text(path, text)
 
 
-def write_registry(study_dir: Path, rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+def write_registry(
+    study_dir: Path, rows: Sequence[dict[str, Any]], known_episodes: Sequence[dict[str, Any]] = ()
+) -> list[dict[str, Any]]:
+    """``results.jsonl``, ``results.csv`` and ``episodes.jsonl`` of ``rows``; a row whose evaluation
+    file is not here keeps its episodes from the directory's episodes.jsonl or ``known_episodes``
+    (e.g. the episodes.jsonl of the studies an import reads)."""
     rows = sort_rows(rows)
+    episodes = episode_rows(rows, [*read_jsonl(study_dir / EPISODES_JSONL), *known_episodes])
     write_jsonl(study_dir / RESULTS_JSONL, rows)
     atomic_write_text(study_dir / RESULTS_CSV, registry_csv(rows))
+    write_jsonl(study_dir / EPISODES_JSONL, episodes)
     return rows
+
+
+def _episode_key(row: dict[str, Any]) -> tuple:
+    return tuple(json.dumps(row.get(k), sort_keys=True) for k in EPISODE_ROW_KEYS)
+
+
+def episode_rows(
+    rows: Sequence[dict[str, Any]], previous: Sequence[dict[str, Any]] = ()
+) -> list[dict[str, Any]]:
+    """Per registry row, its episodes' scenario seeds, success (0/1), cost and reward, read from
+    the row's evaluation file; where that file is not here (a registry rebuilt in a clone, which
+    holds no evaluation files), the row's entry in ``previous`` (the registry's episodes.jsonl) is
+    kept, and a row with neither has no entry."""
+    from fusiondrive.eval.evaluate import load_evaluation
+
+    kept = {_episode_key(r): r for r in previous}
+    out = []
+    for row in rows:
+        entry = {k: row.get(k) for k in EPISODE_ROW_KEYS}
+        path = row.get("eval_file")
+        if path and Path(path).is_file():
+            episodes = sorted(load_evaluation(path)["episodes"], key=lambda e: int(e["seed"]))
+            entry["seeds"] = [int(e["seed"]) for e in episodes]
+            entry["success"] = [int(bool(e["success"])) for e in episodes]
+            entry["cost"] = [float(e["cost"]) for e in episodes]
+            entry["reward"] = [float(e["reward"]) for e in episodes]
+            out.append(entry)
+        elif _episode_key(entry) in kept:
+            out.append(kept[_episode_key(entry)])
+    return out
 
 
 def read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -328,13 +381,16 @@ def build_study_report(
         )
     curves = read_jsonl(study_dir / CURVES_JSONL)
     traces = read_jsonl(study_dir / CONSTRAINTS_JSONL)
+    episodes = read_jsonl(study_dir / EPISODES_JSONL)
     study = json.loads((study_dir / STUDY_FILE).read_text())
     out = Path(out) if out is not None else study_dir / "report"
     check_report_out(out, [study_dir])
     if docs is not None:
         check_docs_target(Path(docs))  # before any work: nothing half-written on a refusal
     return publish_report(
-        out, docs, lambda staging: _study_report(rows, curves, traces, study, study_dir, staging, plots)
+        out,
+        docs,
+        lambda staging: _study_report(rows, curves, traces, episodes, study, study_dir, staging, plots),
     )
 
 
@@ -414,10 +470,36 @@ def _constraint_section(traces: list[dict[str, Any]], staging: Path, plots: Any)
     return [*lines, ""]
 
 
+def _paired_lines(episodes: list[dict[str, Any]], methods: list[str]) -> list[str]:
+    """FUSION against every other method of the registry, paired by scenario (``compare``)."""
+    from fusiondrive.eval.compare import paired_section
+
+    others = [m for m in order_methods(methods, (*TABLE_TWO_ORDER, *TABLE_ONE_ORDER)) if m != "fusion"]
+    lines = [
+        "## FUSION against every other method, paired by scenario",
+        "",
+        "Per setting, FUSION (A) and method B on the test scenarios both were evaluated on: each "
+        "scenario's outcome averaged over a method's runs (training seeds), the gap A - B is the mean "
+        "over scenarios ± its standard error, for these trained models (`fusiondrive compare`, "
+        "docs/evaluation.md). Against an ablation, a positive success gap is what the dropped term adds.",
+        "",
+    ]
+    body = paired_section(episodes, "fusion", others) if episodes else []
+    if not body:
+        return lines + [
+            f"No per-episode outcomes in this registry ({EPISODES_JSONL}, written by `study run` and "
+            "`study import` since December 2026): rebuilding the registry where its evaluation files "
+            "are (`fusiondrive study run SPEC --out DIR`, no job reruns) adds them.",
+            "",
+        ]
+    return lines + body
+
+
 def _study_report(
     rows: list[dict[str, Any]],
     curves: list[dict[str, Any]],
     traces: list[dict[str, Any]],
+    episodes: list[dict[str, Any]],
     study: dict[str, Any],
     study_dir: Path,
     staging: Path,
@@ -456,9 +538,9 @@ def _study_report(
         ("table1", "Table I form: all methods", TABLE_ONE_ORDER, PAPER_SETTINGS, "tab:main_results"),
         (
             "table2",
-            "Table II form: FUSION, its ablations and the IDM expert",
+            "Table II form: FUSION, its ablations, the plain DT and the IDM expert",
             TABLE_TWO_ORDER,
-            PAPER_SETTINGS,
+            (*PAPER_SETTINGS, "stress"),
             "tab:ablation",
         ),
         ("table3", "Held-out shifts: all methods", TABLE_ONE_ORDER, SHIFT_SETTINGS, "tab:shifts"),
@@ -470,12 +552,15 @@ def _study_report(
         chosen = [m for m in chosen if any((m, s) in combined for s in table_settings)]
         if not chosen:
             continue
+        table_settings = [s for s in table_settings if any((m, s) in combined for m in chosen)]
         table = build_table(combined, chosen, table_settings)
         markdown = to_markdown(table)
         (staging / f"{stem}.md").write_text(markdown)
         (staging / f"{stem}.csv").write_text(to_csv(table))
         (staging / f"{stem}.tex").write_text(to_latex(table, title, label))
         lines += [f"## {title}", "", markdown]
+    if "fusion" in methods:
+        lines += _paired_lines(episodes, methods)
     lines += ["## Safety metrics per road (radar)", ""]
     for setting in settings:
         safety = {m: combined[(m, s)]["safety_per_road"] for (m, s) in combined if s == setting}

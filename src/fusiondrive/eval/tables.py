@@ -56,7 +56,7 @@ DISPLAY_NAMES = {
 TABLE_ONE_ORDER = (
     "bc-safe", "icil", "bnn", "gsa", "bear-lag", "bcq-lag", "cpq", "fisor", "dt", "cdt", "fusion"
 )
-TABLE_TWO_ORDER = ("fusion-short", "fusion-no-cewm", "fusion-no-cbl", "fusion")
+TABLE_TWO_ORDER = ("dt", "fusion-paper", "fusion-short", "fusion-no-cewm", "fusion-no-cbl", "fusion")
 
 
 def ensemble_method(algorithm: str, rule: str | None) -> str:

@@ -18,8 +18,10 @@ from fusiondrive.errors import UserError
 from fusiondrive.eval.registry import (
     CONSTRAINTS_JSONL,
     CURVES_JSONL,
+    EPISODES_JSONL,
     RESULTS_JSONL,
     STUDY_FILE,
+    read_jsonl,
     recorded_command,
     write_jsonl,
     write_registry,
@@ -68,7 +70,7 @@ def write_results(
     """The registry from the finished jobs; with ``methods`` (``run_study(methods=...)``) only
     those methods' rows, curves and traces are rebuilt and the other methods' are kept."""
     from fusiondrive.eval.evaluate import load_evaluation
-    from fusiondrive.eval.registry import constraint_trace, read_jsonl, registry_row
+    from fusiondrive.eval.registry import constraint_trace, registry_row
 
     commit = git_commit()
     by_id = {j.id: j for j in jobs}
@@ -210,6 +212,7 @@ def import_evaluations(
     if not files and not studies:
         raise UserError("no evaluation JSON files among the inputs")
     rows, sources, commands = _study_rows(studies, methods)
+    known_episodes = [e for study_dir in studies for e in read_jsonl(study_dir / EPISODES_JSONL)]
     commit = git_commit()
     for path in files:
         row, row_commands = _evaluation_row(path, commit, method_from_run)
@@ -218,7 +221,7 @@ def import_evaluations(
         commands.extend(row_commands)
     _refuse_duplicate_rows(rows, sources)
     out.mkdir(parents=True, exist_ok=True)
-    write_registry(out, rows)
+    write_registry(out, rows, known_episodes)
     write_jsonl(out / CURVES_JSONL, [])
     write_jsonl(out / CONSTRAINTS_JSONL, [])
     command = (
@@ -278,8 +281,6 @@ def _study_rows(
 ) -> tuple[list[dict[str, Any]], list[str], list[str]]:
     """The study directories' rows (only ``methods``' if given), where each came from, and
     the studies' commands."""
-    from fusiondrive.eval.registry import read_jsonl
-
     rows: list[dict[str, Any]] = []
     sources: list[str] = []  # where each row came from, for the duplicate check
     commands: list[str] = []
