@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 
 from fusiondrive.errors import UserError
-from fusiondrive.eval.registry import STUDY_SETTINGS
+from fusiondrive.eval.registry import EPISODE_METRICS, STUDY_SETTINGS
 from fusiondrive.eval.report import collect_inputs
 from fusiondrive.eval.tables import display_name
 
-METRICS = ("success", "cost", "reward")
+METRICS = EPISODE_METRICS  # success (0/1), cost, reward
 Z_95 = 1.959964  # two-sided 95% normal quantile
 
 

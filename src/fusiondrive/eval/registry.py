@@ -59,6 +59,7 @@ EPISODE_ROW_KEYS = (
     "horizon",
     "eval_file",
 )
+# The per-episode outcomes it keeps (success as 0/1): what a paired comparison compares.
 EPISODE_METRICS = ("success", "cost", "reward")
 # What a constraint trace keeps of a training log row (the rest of the log stays in the run).
 _CONSTRAINT_FIELDS = ("step", "q_cost", "cost_threshold", "lagrangian")
@@ -211,9 +212,9 @@ def episode_rows(
         if path and Path(path).is_file():
             episodes = sorted(load_evaluation(path)["episodes"], key=lambda e: int(e["seed"]))
             entry["seeds"] = [int(e["seed"]) for e in episodes]
-            entry["success"] = [int(bool(e["success"])) for e in episodes]
-            entry["cost"] = [float(e["cost"]) for e in episodes]
-            entry["reward"] = [float(e["reward"]) for e in episodes]
+            for metric in EPISODE_METRICS:
+                convert = int if metric == "success" else float
+                entry[metric] = [convert(e[metric]) for e in episodes]
             out.append(entry)
         elif _episode_key(entry) in kept:
             out.append(kept[_episode_key(entry)])
