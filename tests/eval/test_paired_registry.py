@@ -118,14 +118,15 @@ def test_a_rebuilt_registry_keeps_the_episodes_of_rows_whose_files_are_gone(two_
 
 def test_the_study_report_pairs_fusion_with_every_other_method(tmp_path):
     evals = tmp_path / "evals"
-    for method, seed in (("fusion", 0), ("fusion", 1), ("bc-safe", 0)):
+    for method, seed in (("fusion", 0), ("fusion", 1), ("bc-safe", 0), ("dt", 0)):
         target = dataclasses.replace(fake_target(), method=method, training_seed=seed)
         run(tmp_path, target_info=target, episodes=8, out=evals / f"{method}-{seed}.json")
     registry = tmp_path / "registry"
-    assert import_evaluations([str(evals)], registry) == 3
+    assert import_evaluations([str(evals)], registry) == 4
     entries = read_jsonl(registry / EPISODES_JSONL)
     assert sorted((e["method"], e["training_seed"], len(e["seeds"])) for e in entries) == [
         ("bc-safe", 0, 8),
+        ("dt", 0, 8),
         ("fusion", 0, 8),
         ("fusion", 1, 8),
     ]
@@ -133,10 +134,11 @@ def test_the_study_report_pairs_fusion_with_every_other_method(tmp_path):
     section = text.split("## FUSION against every other method, paired by scenario")[1].split("\n## ")[0]
     # The fake policy drives every run alike, so every gap is exactly zero.
     assert "| Safe BC | 1 | 8 |" in section and "+0.000 ± 0.000" in section
+    assert section.count("| DT | 1 | 8 |") == 1  # in both tables' method orders, listed once
     # An import of that registry, once the evaluation files are gone, still carries the episodes.
     for path in evals.glob("*.json"):
         path.unlink()
-    assert import_evaluations([str(registry)], tmp_path / "again") == 3
+    assert import_evaluations([str(registry)], tmp_path / "again") == 4
     assert read_jsonl(tmp_path / "again" / EPISODES_JSONL) == entries
     (registry / EPISODES_JSONL).unlink()  # a registry written before episodes.jsonl existed
     text = build_study_report(registry, tmp_path / "report").read_text()
