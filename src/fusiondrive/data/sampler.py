@@ -256,9 +256,9 @@ def _obs_and_next(
     real: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The observations at global ``steps`` (any leading shape) and their next observations (the
-    stored final obs after an episode's last step). In-RAM modalities are gathered at once; image
-    modalities are read from disk one run of consecutive steps at a time, only where ``real``
-    (padding positions are left zero)."""
+    stored final obs after an episode's last step), zero where ``real`` is False (a window's
+    padding). In-RAM modalities are gathered at once; image modalities are read from disk one run
+    of consecutive real steps at a time."""
     ends = dataset.episode_starts[episodes] + dataset.episode_lengths[episodes] - 1
     if modality in dataset.observations:
         rows = dataset.observations[modality]
@@ -266,13 +266,15 @@ def _obs_and_next(
         next_obs = rows[np.minimum(steps + 1, dataset.num_steps - 1)]
         at_end = steps == ends
         next_obs[at_end] = dataset.final_observations[modality][episodes[at_end]]
+        if real is not None:
+            obs[~real] = 0
+            next_obs[~real] = 0
         return obs, next_obs
     shape = dataset.obs_shapes[modality]
     obs = np.zeros((*steps.shape, *shape), dtype=dataset.final_observations[modality].dtype)
     next_obs = np.zeros_like(obs)
     flat_obs, flat_next = obs.reshape(-1, *shape), next_obs.reshape(-1, *shape)
-    keep = np.ones(steps.size, dtype=bool) if real is None else real.reshape(-1)
-    where = np.flatnonzero(keep)
+    where = np.arange(steps.size) if real is None else np.flatnonzero(real)
     flat_steps, flat_episodes = steps.reshape(-1)[where], episodes.reshape(-1)[where]
     flat_ends = ends.reshape(-1)[where]
     # A window's real rows are consecutive steps of one episode: one read per maximal run, plus
@@ -353,8 +355,8 @@ class SequenceSampler(Dataset):
         batch: dict[str, torch.Tensor] = {}
         for m in self.modalities:
             obs, next_obs = _obs_and_next(ds, m, steps, episodes, real)
-            batch[f"obs/{m}"] = _zero_padding(obs, real)
-            batch[f"next_obs/{m}"] = _zero_padding(next_obs, real)
+            batch[f"obs/{m}"] = torch.from_numpy(obs)
+            batch[f"next_obs/{m}"] = torch.from_numpy(next_obs)
         is_last = steps == ends
         next_steps = np.minimum(steps + 1, ends)
         next_rtg = np.where(is_last, 0.0, ds.reward_to_go[next_steps] * self.reward_scale)

@@ -475,8 +475,7 @@ def _paired_lines(episodes: list[dict[str, Any]], methods: list[str]) -> list[st
     """FUSION against every other method of the registry, paired by scenario (``compare``)."""
     from fusiondrive.eval.compare import paired_section
 
-    preferred = tuple(dict.fromkeys((*TABLE_TWO_ORDER, *TABLE_ONE_ORDER)))  # dt is in both
-    others = [m for m in order_methods(methods, preferred) if m != "fusion"]
+    others = [m for m in order_methods(methods, (*TABLE_TWO_ORDER, *TABLE_ONE_ORDER)) if m != "fusion"]
     lines = [
         "## FUSION against every other method, paired by scenario",
         "",

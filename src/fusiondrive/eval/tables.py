@@ -79,9 +79,10 @@ def display_name(method: str) -> str:
 
 
 def order_methods(methods: Sequence[str], preferred: Sequence[str]) -> list[str]:
-    """``preferred`` order first, then any other learned method alphabetically, experts last."""
+    """``preferred`` order first (a name repeated there, as when two tables' orders are joined,
+    counts once), then any other learned method alphabetically, experts last."""
     present = set(methods)
-    ordered = [m for m in preferred if m in present]
+    ordered = [m for m in dict.fromkeys(preferred) if m in present]
     rest = sorted(m for m in present if m not in ordered and not m.startswith(EXPERT_PREFIX))
     experts = sorted(m for m in present if m.startswith(EXPERT_PREFIX))
     # Keep FUSION as the last learned column, as in the paper.
