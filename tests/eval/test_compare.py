@@ -16,10 +16,25 @@ from fusiondrive.eval.evaluate import SCHEMA_NAME, SCHEMA_VERSION
 ENV = {"traffic_density": 0.1, "horizon": 100}
 
 
-def _write(path, method, seed, setting, seeds, success, cost=None, env=ENV, members=None):
+def _write(path, method, seed, setting, seeds, success, cost=None, env=ENV, members=None, details=None):
+    """An evaluation file of ``seeds``' episodes; each failure a collision on the straight road
+    unless ``details`` (one dict per episode) says otherwise."""
     episodes = [
-        {"seed": s, "success": bool(ok), "cost": float(c), "reward": 10.0 * ok}
-        for s, ok, c in zip(seeds, success, cost if cost is not None else [0.0] * len(seeds), strict=True)
+        {
+            "seed": s,
+            "success": bool(ok),
+            "cost": float(c),
+            "reward": 10.0 * ok,
+            "road": "straight",
+            "collision": not ok,
+            "out_of_road": False,
+            "timeout": False,
+            "overspeed_steps": 0,
+            **(details[i] if details is not None else {}),
+        }
+        for i, (s, ok, c) in enumerate(
+            zip(seeds, success, cost if cost is not None else [0.0] * len(seeds), strict=True)
+        )
     ]
     config = {
         "method": method,

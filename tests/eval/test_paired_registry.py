@@ -10,7 +10,13 @@ import math
 import numpy as np
 import pytest
 
-from fusiondrive.eval.compare import compare, compare_sides, paired_section, sides_from_registry
+from fusiondrive.eval.compare import (
+    compare,
+    compare_sides,
+    outcome_section,
+    paired_section,
+    sides_from_registry,
+)
 from fusiondrive.eval.registry import (
     EPISODES_JSONL,
     build_study_report,
@@ -81,6 +87,43 @@ def test_episode_rows_hold_every_episode_and_pair_like_compare(two_methods, tmp_
     assert f"{diff.mean():+.3f} ± {diff.std(ddof=1) / math.sqrt(len(SEEDS)):.3f}" in text
 
 
+def test_the_outcome_section_counts_how_each_episode_ended_per_road(tmp_path):
+    # Two runs of one method, six scenarios on two roads: each (run, scenario) ends in a known way.
+    ends = {
+        0: ["success", "collision", "out of road", "success", "timeout", "no arrival"],
+        1: ["success", "success", "collision", "collision", "success", "out of road"],
+    }
+    roads = ["curve", "curve", "curve", "roundabout", "roundabout", "roundabout"]
+    flags = {
+        "success": {},
+        "collision": {"collision": True},
+        "out of road": {"out_of_road": True},
+        "timeout": {"timeout": True},
+        "no arrival": {},
+    }
+    rows = []
+    for k, kinds in ends.items():
+        details = [
+            {"road": road, "collision": False, "overspeed_steps": 3 * (k == 1 and i == 0), **flags[kind]}
+            for i, (road, kind) in enumerate(zip(roads, kinds, strict=True))
+        ]
+        success = [kind == "success" for kind in kinds]
+        path = _write(tmp_path / f"f{k}.json", "fusion", k, "stress", SEEDS[:6], success, details=details)
+        rows.append(_row(path, "fusion", k, "stress"))
+    entries = episode_rows(rows)
+    assert entries[0]["outcome"] == ends[0] and entries[1]["road"] == roads
+    lines = outcome_section(entries, ["fusion"])
+    # 12 episodes: 5 successes, 3 collisions, 2 off the road, 1 timeout, 1 neither; 1 speeding.
+    assert "| FUSION | 2 | 12 | 0.417 | 0.250 | 0.167 | 0.083 | 0.083 | 0.083 |" in lines
+    # curve: 3 successes, 2 collisions, 1 off road of 6; roundabout: 2 / 1 / 1 of 6.
+    assert "| FUSION | 0.50 / 0.33 / 0.17 | 0.33 / 0.17 / 0.17 |" in lines
+    # Entries written before the labels existed are named, not counted as something else.
+    old = [{k: v for k, v in e.items() if k not in ("road", "outcome", "overspeed_steps")} for e in entries]
+    text = "\n".join(outcome_section(old, ["fusion"]))
+    assert "Not counted (their entries predate per-episode outcomes): FUSION." in text
+    assert "| 12 |" not in text
+
+
 def test_a_pair_on_different_scenarios_is_named_not_paired(tmp_path):
     rows = [_row(_write(tmp_path / "a.json", "fusion", 0, "policy-mismatch", SEEDS, [1] * 30), "fusion", 0)]
     other = _write(
@@ -135,6 +178,8 @@ def test_the_study_report_pairs_fusion_with_every_other_method(tmp_path):
     # The fake policy drives every run alike, so every gap is exactly zero.
     assert "| Safe BC | 1 | 8 |" in section and "+0.000 ± 0.000" in section
     assert section.count("| DT | 1 | 8 |") == 1  # in both tables' method orders, listed once
+    ended = text.split("## How the episodes ended, per setting and road")[1].split("\n## ")[0]
+    assert "| FUSION | 2 | 16 |" in ended and "| Safe BC | 1 | 8 |" in ended
     # An import of that registry, once the evaluation files are gone, still carries the episodes.
     for path in evals.glob("*.json"):
         path.unlink()

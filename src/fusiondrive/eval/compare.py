@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from fusiondrive.errors import UserError
-from fusiondrive.eval.registry import EPISODE_METRICS, STUDY_SETTINGS
+from fusiondrive.eval.metrics import EPISODE_OUTCOMES, ordered_roads
+from fusiondrive.eval.registry import EPISODE_LABELS, EPISODE_METRICS, STUDY_SETTINGS
 from fusiondrive.eval.report import collect_inputs
 from fusiondrive.eval.tables import display_name
 
@@ -235,8 +236,9 @@ def sides_from_registry(entries: list[dict[str, Any]]) -> dict[tuple[str, str], 
         if side.env_config != env or side.density_factor != entry["density_factor"]:
             continue  # a second env config under one setting name: not comparable, keep the first
         run = side.runs.setdefault((entry["training_seed"], None), {})
+        labels = [label for label in EPISODE_LABELS if label in entry]  # older entries have none
         for i, seed in enumerate(entry["seeds"]):
-            run[int(seed)] = {metric: entry[metric][i] for metric in METRICS}
+            run[int(seed)] = {name: entry[name][i] for name in (*METRICS, *labels)}
     return sides
 
 
@@ -283,4 +285,63 @@ def paired_section(entries: list[dict[str, Any]], reference: str, others: list[s
         ]
         if skipped:
             lines.append("")
+    return lines
+
+
+def outcome_section(entries: list[dict[str, Any]], methods: list[str]) -> list[str]:
+    """Markdown lines: per setting, how each of ``methods``' episodes ended (``EPISODE_OUTCOMES``,
+    pooled over its runs) with the share that drove over the speed limit at some step, then per
+    road the shares of success, collision and leaving the road: where a method loses, and to
+    what. A method whose registry entries predate these labels is named instead."""
+    sides = sides_from_registry(entries)
+    settings = [s for s in STUDY_SETTINGS if any(side == s for _, side in sides)]
+    settings += sorted({s for _, s in sides} - set(settings))
+    lines: list[str] = []
+    for setting in settings:
+        pooled = {
+            m: [e for run in sides[(m, setting)].runs.values() for e in run.values()]
+            for m in methods
+            if (m, setting) in sides
+        }
+        unlabeled = [m for m, episodes in pooled.items() if any("outcome" not in e for e in episodes)]
+        pooled = {m: episodes for m, episodes in pooled.items() if m not in unlabeled and episodes}
+        if not pooled and not unlabeled:
+            continue
+        lines += [f"### {setting}", ""]
+        if pooled:
+            kinds = " | ".join(EPISODE_OUTCOMES)
+            lines += [
+                f"| method | runs | episodes | {kinds} | over the limit |",
+                "|---|---|---|" + "---|" * (len(EPISODE_OUTCOMES) + 1),
+            ]
+            for m, episodes in pooled.items():
+                n = len(episodes)
+                shares = " | ".join(
+                    f"{sum(e['outcome'] == kind for e in episodes) / n:.3f}" for kind in EPISODE_OUTCOMES
+                )
+                speeding = sum(e["overspeed_steps"] > 0 for e in episodes) / n
+                runs = len(sides[(m, setting)].runs)
+                lines.append(f"| {display_name(m)} | {runs} | {n} | {shares} | {speeding:.3f} |")
+            roads = ordered_roads({e["road"] for episodes in pooled.values() for e in episodes})
+            lines += [
+                "",
+                "Per road: success / collision / out of road, shares of that road's episodes.",
+                "",
+                "| method | " + " | ".join(roads) + " |",
+                "|---|" + "---|" * len(roads),
+            ]
+            for m, episodes in pooled.items():
+                cells = []
+                for road in roads:
+                    here = [e["outcome"] for e in episodes if e["road"] == road]
+                    cells.append(
+                        " / ".join(f"{here.count(k) / len(here):.2f}" for k in EPISODE_OUTCOMES[:3])
+                        if here
+                        else "-"
+                    )
+                lines.append(f"| {display_name(m)} | " + " | ".join(cells) + " |")
+            lines.append("")
+        if unlabeled:
+            names = ", ".join(display_name(m) for m in unlabeled)
+            lines += [f"Not counted (their entries predate per-episode outcomes): {names}.", ""]
     return lines

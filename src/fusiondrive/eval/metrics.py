@@ -38,6 +38,9 @@ SAFETY_METRIC_NAMES = {
     "CF": "collision-free",
     "SL": "stayed on road",
 }
+# How an episode ended, first matching kind: a success, else what stopped it (a collision ends it,
+# leaving the road ends it), else the step limit, else it ended without arriving (e.g. stuck).
+EPISODE_OUTCOMES = ("success", "collision", "out of road", "timeout", "no arrival")
 # Episode sums reported as mean and std over episodes.
 SUMMED_QUANTITIES = ("reward", "cost", "cost_collision", "cost_out_of_road", "cost_overspeed", "length")
 
@@ -69,6 +72,17 @@ class EpisodeRecord:
     def from_dict(cls, data: Mapping[str, Any]) -> EpisodeRecord:
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in data.items() if k in names})
+
+
+def episode_outcome(episode: Mapping[str, Any]) -> str:
+    """The ``EPISODE_OUTCOMES`` kind of one episode (an ``EpisodeRecord`` as a dict)."""
+    if episode["success"]:
+        return "success"
+    if episode["collision"]:
+        return "collision"
+    if episode["out_of_road"]:
+        return "out of road"
+    return "timeout" if episode.get("timeout") else "no arrival"
 
 
 def ordered_roads(roads: Iterable[str]) -> list[str]:

@@ -29,7 +29,13 @@ from pathlib import Path
 from typing import Any
 
 from fusiondrive.errors import UserError
-from fusiondrive.eval.metrics import SAFETY_METRICS, SUMMED_QUANTITIES, mean_std, ordered_roads
+from fusiondrive.eval.metrics import (
+    SAFETY_METRICS,
+    SUMMED_QUANTITIES,
+    episode_outcome,
+    mean_std,
+    ordered_roads,
+)
 from fusiondrive.eval.tables import (
     TABLE_ONE_ORDER,
     TABLE_TWO_ORDER,
@@ -61,6 +67,9 @@ EPISODE_ROW_KEYS = (
 )
 # The per-episode outcomes it keeps (success as 0/1): what a paired comparison compares.
 EPISODE_METRICS = ("success", "cost", "reward")
+# And per episode where it was driven and how it ended (``metrics.EPISODE_OUTCOMES``), with its
+# steps over the speed limit (speeding costs but ends nothing): what the outcome section counts.
+EPISODE_LABELS = ("road", "outcome", "overspeed_steps")
 # What a constraint trace keeps of a training log row (the rest of the log stays in the run).
 _CONSTRAINT_FIELDS = ("step", "q_cost", "cost_threshold", "lagrangian")
 STUDY_FILE = "study.json"
@@ -198,10 +207,10 @@ def _episode_key(row: dict[str, Any]) -> tuple:
 def episode_rows(
     rows: Sequence[dict[str, Any]], previous: Sequence[dict[str, Any]] = ()
 ) -> list[dict[str, Any]]:
-    """Per registry row, its episodes' scenario seeds, success (0/1), cost and reward, read from
-    the row's evaluation file; where that file is not here (a registry rebuilt in a clone, which
-    holds no evaluation files), the row's entry in ``previous`` (the registry's episodes.jsonl) is
-    kept, and a row with neither has no entry."""
+    """Per registry row, its episodes' scenario seeds, success (0/1), cost and reward, road,
+    outcome and steps over the speed limit, read from the row's evaluation file; where that file
+    is not here (a registry rebuilt in a clone, which holds no evaluation files), the row's entry
+    in ``previous`` (the registry's episodes.jsonl) is kept, and a row with neither has no entry."""
     from fusiondrive.eval.evaluate import load_evaluation
 
     kept = {_episode_key(r): r for r in previous}
@@ -215,6 +224,9 @@ def episode_rows(
             for metric in EPISODE_METRICS:
                 convert = int if metric == "success" else float
                 entry[metric] = [convert(e[metric]) for e in episodes]
+            entry["road"] = [str(e["road"]) for e in episodes]
+            entry["outcome"] = [episode_outcome(e) for e in episodes]
+            entry["overspeed_steps"] = [int(e["overspeed_steps"]) for e in episodes]
             out.append(entry)
         elif _episode_key(entry) in kept:
             out.append(kept[_episode_key(entry)])
@@ -496,6 +508,25 @@ def _paired_lines(episodes: list[dict[str, Any]], methods: list[str]) -> list[st
     return lines + body
 
 
+def _outcome_lines(episodes: list[dict[str, Any]], methods: list[str]) -> list[str]:
+    """How every method's episodes ended, per setting and road (``compare.outcome_section``)."""
+    from fusiondrive.eval.compare import outcome_section
+
+    body = outcome_section(episodes, order_methods(methods, (*TABLE_TWO_ORDER, *TABLE_ONE_ORDER)))
+    if not body:
+        return []
+    return [
+        "## How the episodes ended, per setting and road",
+        "",
+        "Each method's test episodes pooled over its runs (training seeds): the share that arrived "
+        "(success), and of the rest what ended them first: a collision, leaving the road, the step "
+        "limit (timeout) or neither (no arrival); \"over the limit\" is the share of episodes with "
+        "at least one step above the speed limit (it costs, it does not end an episode).",
+        "",
+        *body,
+    ]
+
+
 def _study_report(
     rows: list[dict[str, Any]],
     curves: list[dict[str, Any]],
@@ -562,6 +593,7 @@ def _study_report(
         lines += [f"## {title}", "", markdown]
     if "fusion" in methods:
         lines += _paired_lines(episodes, methods)
+    lines += _outcome_lines(episodes, methods)
     lines += ["## Safety metrics per road (radar)", ""]
     for setting in settings:
         safety = {m: combined[(m, s)]["safety_per_road"] for (m, s) in combined if s == setting}

@@ -23,7 +23,7 @@ import numpy as np
 from fusiondrive import locks
 from fusiondrive.errors import UserError
 from fusiondrive.eval.evaluate import SETTINGS, load_evaluation
-from fusiondrive.eval.metrics import EpisodeRecord, combine_seeds, ordered_roads
+from fusiondrive.eval.metrics import EpisodeRecord, combine_seeds, episode_outcome, ordered_roads
 from fusiondrive.eval.registry import commands_root, relative_command
 from fusiondrive.eval.tables import (
     TABLE_ONE_ORDER,
@@ -166,20 +166,7 @@ def _case_study(evaluations: list[dict[str, Any]], out: Path) -> list[tuple[str,
                 key.split("/", 1)[1]: archive[key] for key in archive.files if key.split("/")[0] == road
             }
             episode = next((e for e in chosen["episodes"] if e["road"] == road), None)
-            outcome = ""
-            if episode is not None:
-                outcome = (
-                    "success"
-                    if episode["success"]
-                    else (
-                        "collision"
-                        if episode["collision"]
-                        else "out of road"
-                        if episode["out_of_road"]
-                        else "no arrival"
-                    )
-                )
-                outcome = f" seed {episode['seed']}: {outcome}"
+            outcome = "" if episode is None else f" seed {episode['seed']}: {episode_outcome(episode)}"
             caption = f"{display_name(config['method'])} | {road} | {config['setting']}{outcome}"
             clips.append(
                 (road, case_study_gif(frames, caption, out / "case_study" / f"{road}.gif", speed_limit))
