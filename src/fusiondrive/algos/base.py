@@ -123,6 +123,11 @@ class Algorithm(abc.ABC):
     # Config fields that only change how a trained model acts (evaluate --act KEY=VALUE sets them
     # for one evaluation); every other field shapes what training learned and stays as trained.
     acting_fields: ClassVar[tuple[str, ...]] = ()
+    # Config fields added after studies were recorded whose default reproduces the code before
+    # them: a study's config hash leaves such a field out while it is at its default, so a
+    # finished training job stays finished when the code gains a switch. A field added later goes
+    # here when its default changes nothing; one whose default changes training must not.
+    added_fields: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config: AlgoConfig, spec: DataSpec, device: str | torch.device = "cpu"):
         self.config = config

@@ -735,6 +735,7 @@ class FusionAlgorithm(Algorithm):
         "hazard_guard",
         "throttle_quantile",
     )
+    added_fields = ("throttle_quantile",)
 
     @classmethod
     def budget_conditioned(cls, config: FusionConfig) -> bool:

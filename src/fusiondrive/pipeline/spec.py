@@ -516,8 +516,10 @@ def _method_budget(
         config = config_to_dict(built)
     except (UserError, TypeError, ValueError) as err:
         raise spec_error(source, f"training config of {method}: {err}") from err
+    defaults = {f.name: f.default for f in dataclasses.fields(entry.cls.config_cls)}
+    hashed = {k: v for k, v in config.items() if not (k in entry.cls.added_fields and v == defaults[k])}
     digest = hashlib.sha256(
-        json.dumps({"method": method, "config": config}, sort_keys=True, default=str).encode()
+        json.dumps({"method": method, "config": hashed}, sort_keys=True, default=str).encode()
     ).hexdigest()[:16]
     return MethodBudget(
         method_preset,
