@@ -413,50 +413,6 @@ def test_policy_requires_observe_between_actions():
         policy.act({"state": obs["state"]})
 
 
-def test_throttle_quantile_executes_that_quantile_of_the_throttle_with_the_modes_steering():
-    from statistics import NormalDist
-
-    from fusiondrive.algos.fusion import THROTTLE
-
-    rng = np.random.default_rng(0)
-    steps = [
-        {"state": rng.normal(size=(2, 19)).astype(np.float32), "lidar": rng.random((2, 240), np.float32)}
-        for _ in range(3)
-    ]
-
-    def drive(quantile):
-        algo = make_algo(throttle_quantile=quantile)  # the same weights for every quantile
-        heads = []
-        algo.model.policy_head.gaussian.register_forward_hook(lambda m, i, out: heads.append(out))
-        policy = algo.policy()
-        policy.reset(2)
-        actions = []
-        for obs in steps:
-            actions.append(policy.act(obs))
-            policy.observe(np.ones(2), np.zeros(2))
-        return np.stack(actions), heads
-
-    mode, _ = drive(None)
-    median, _ = drive(0.5)
-    low, heads = drive(0.2)
-    # The median of the throttle is its mode; the mode reads only the mean half of the head's
-    # matrix product, a narrower product that may round the last bit differently.
-    np.testing.assert_allclose(median, mode, rtol=0, atol=1e-7)
-    steering = [i for i in range(mode.shape[-1]) if i != THROTTLE]
-    raw_mean = torch.stack([mean for mean, _ in heads])
-    std = torch.stack([log_std for _, log_std in heads])[:, :, THROTTLE].exp()
-    # Steering: the mode's (later steps differ from the mode run's: the executed throttle is in the
-    # history they read). Throttle: tanh of the pre-tanh Gaussian's 0.2 quantile.
-    np.testing.assert_allclose(low[..., steering], torch.tanh(raw_mean[..., steering]), rtol=0, atol=1e-7)
-    np.testing.assert_allclose(low[0, :, steering], mode[0, :, steering], rtol=0, atol=1e-7)
-    expected = torch.tanh(raw_mean[..., THROTTLE] + NormalDist().inv_cdf(0.2) * std).numpy()
-    np.testing.assert_allclose(low[..., THROTTLE], expected, rtol=0, atol=1e-7)
-    assert np.all(low[0, :, THROTTLE] < mode[0, :, THROTTLE] - 0.1)  # a fresh head's std is about 1
-    for bad in ({"throttle_quantile": 1.0}, {"throttle_quantile": 0.2, "action_loss": "mse"}):
-        with pytest.raises(UserError, match="throttle_quantile"):
-            make_algo(**bad)
-
-
 def test_attention_maps_shape():
     algo = make_algo()
     maps = algo.attention_maps(make_batch(algo.spec, size=2, horizon=4, pad=(1, 0)))

@@ -85,23 +85,27 @@ def test_a_method_may_train_at_its_own_preset(tmp_path):
     assert plan["train.fusion-seed0"].params["preset"] == "cpu"
 
 
-def test_a_field_added_later_leaves_the_config_hash_alone_at_its_default():
-    """A finished study stays finished when FUSION gains a switch (``added_fields``): the hash at
-    the switch's default is the hash of the config without it, the one recorded before."""
+def test_a_field_added_later_leaves_the_config_hash_alone_at_its_default(monkeypatch):
+    """A finished study stays finished when an algorithm gains a switch listed in its
+    ``added_fields``: the hash at the switch's default is the hash of the config without it, the
+    one recorded before the switch existed; set to anything else it is part of the inputs."""
     import hashlib
     import json
 
     from fusiondrive.algos.fusion import FusionAlgorithm
 
-    assert "throttle_quantile" in FusionAlgorithm.added_fields
+    field = "speed_guard_margin_kph"  # stands in for a new field: None (off) at the quick preset
+    monkeypatch.setattr(FusionAlgorithm, "added_fields", (field,))
     plain = parse_spec(spec_with(methods=["fusion"])).budgets["fusion"]
-    before = {k: v for k, v in plain.config.items() if k != "throttle_quantile"}  # the older code
+    before = {k: v for k, v in plain.config.items() if k != field}  # the config of the older code
     recorded = hashlib.sha256(
         json.dumps({"method": "fusion", "config": before}, sort_keys=True, default=str).encode()
     ).hexdigest()[:16]
-    assert plain.config["throttle_quantile"] is None and plain.config_hash == recorded
-    changed = parse_spec(spec_with(methods=["fusion"], train__overrides={"throttle_quantile": 0.3}))
-    assert changed.budgets["fusion"].config_hash != recorded  # set, it is part of the inputs
+    assert plain.config[field] is None and plain.config_hash == recorded
+    changed = parse_spec(spec_with(methods=["fusion"], train__overrides={field: 2.0}))
+    assert changed.budgets["fusion"].config_hash != recorded
+    monkeypatch.setattr(FusionAlgorithm, "added_fields", ())
+    assert parse_spec(spec_with(methods=["fusion"])).budgets["fusion"].config_hash != recorded
 
 
 def test_a_changed_budget_changes_only_that_methods_config_hash():

@@ -29,7 +29,6 @@ import dataclasses
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -246,12 +245,6 @@ class FusionConfig(TransformerConfig):
     # probability, the lower throttles of GUARD_THROTTLES (same steering) are scored too and the
     # highest one at or under it is executed (none is: the least hazardous). None: off.
     hazard_guard: float | None = None
-    # Online: execute this quantile of the policy's throttle distribution instead of its mode
-    # (steering stays the mode; None: the mode). Where the data's drivers agree the spread is
-    # small and nothing changes; where they disagree (the head's std is large) a quantile under
-    # 0.5 takes the more careful of them, as an ensemble's lowest-throttle rule does with its
-    # members' disagreement, from one model.
-    throttle_quantile: float | None = None
     # Training: keep an exponential moving average of each member's weights (this decay per
     # update; the first updates use min(decay, (1 + t) / (10 + t)) so the random start fades at
     # once) and act with it: training ends on the average, not on the last update's weights,
@@ -322,14 +315,6 @@ class FusionConfig(TransformerConfig):
                 "hazard_guard needs the hazard head (set hazard_horizon)",
             ),
             (self.ema_decay is None or 0.0 < self.ema_decay < 1.0, "ema_decay must be in (0, 1) or null"),
-            (
-                self.throttle_quantile is None or 0.0 < self.throttle_quantile < 1.0,
-                "throttle_quantile must be in (0, 1) or null",
-            ),
-            (
-                self.throttle_quantile is None or self.action_loss == "nll",
-                "throttle_quantile needs action_loss: nll (a deterministic head has no distribution)",
-            ),
         ]
         for ok, message in checks:
             if not ok:
@@ -733,9 +718,7 @@ class FusionAlgorithm(Algorithm):
         "token_update",
         "speed_guard_margin_kph",
         "hazard_guard",
-        "throttle_quantile",
     )
-    added_fields = ("throttle_quantile",)
 
     @classmethod
     def budget_conditioned(cls, config: FusionConfig) -> bool:
@@ -1187,7 +1170,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         else:
             hidden, cache = model.transformer.infer(current, past=cache, keep_last=1)
         head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
-        action = self._proposal(head_input)
+        action = model.policy_head.mode(head_input)
         if self.speed_guard_limit is not None or self.config.hazard_guard is not None:
             action = self._guard(action, cache, timestep, normalized)
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
@@ -1197,22 +1180,6 @@ class FusionPolicy(BudgetConditionedPolicy):
         self.t += 1
         self.awaiting_observe = True
         return action.cpu().numpy().astype(np.float32)
-
-    def _proposal(self, head_input: torch.Tensor) -> torch.Tensor:
-        """The action ``[B, 2]`` the policy head proposes: its mode, or with ``throttle_quantile``
-        the mode's steering and that quantile of the throttle's distribution (the pre-tanh
-        Gaussian's quantile through tanh, or the bounded Gaussian's clipped to the action range)."""
-        head = self.model.policy_head
-        if self.config.throttle_quantile is None:
-            return head.mode(head_input)
-        raw_mean, log_std = head.gaussian(head_input)
-        action = torch.tanh(raw_mean)
-        shift = NormalDist().inv_cdf(self.config.throttle_quantile) * log_std[:, THROTTLE].exp()
-        if self.config.action_likelihood == "pre-tanh":
-            action[:, THROTTLE] = torch.tanh(raw_mean[:, THROTTLE] + shift)
-        else:
-            action[:, THROTTLE] = (action[:, THROTTLE] + shift).clamp(-1.0, 1.0)
-        return action
 
     def _guard(
         self,
