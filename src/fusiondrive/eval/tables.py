@@ -49,6 +49,7 @@ DISPLAY_NAMES = {
     "fusion-short": "FUSION Short",
     "fusion-no-cewm": "FUSION w/o CEWM",
     "fusion-no-cbl": "FUSION w/o CBL",
+    "fusion-paper": "FUSION (paper text)",
     "fusion": "FUSION",
 }
 # Column order of Table I (the paper's: IL baselines, safe RL baselines, FUSION last; FISOR,
