@@ -242,7 +242,10 @@ def _die_with_parent(owner_pid: int) -> None:
 # What every worker imports anyway (torch; the simulator for collection and evaluation), imported
 # once by the fork server instead of once per worker: a worker then starts in a fraction of a
 # second, not the 2-5 s of a fresh interpreter importing them (measured on the 2-core box).
-FORK_SERVER_PRELOAD = ("torch", "metadrive", "fusiondrive.envs")
+# torch._dynamo too: torch.optim wraps its optimizers' methods in torch._disable_dynamo, which
+# imports torch._dynamo on the first call, so every training job's first optimizer paid that
+# import (1.5-3.5 s here) in its freshly forked worker. The import starts no thread.
+FORK_SERVER_PRELOAD = ("torch", "torch._dynamo", "metadrive", "fusiondrive.envs")
 
 
 def worker_context() -> Any:

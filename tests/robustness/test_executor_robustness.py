@@ -88,7 +88,8 @@ def test_workers_exit_when_their_parent_is_killed(tmp_path: Path) -> None:
     while time.monotonic() < deadline and any(helpers.process_alive(p) for p in pids):
         time.sleep(0.1)
     assert not any(helpers.process_alive(p) for p in pids)
-    time.sleep(4.5)
+    # No wait needed here: a worker that outlived its parent long enough to finish its 4 s task
+    # wrote its done file before it died, and a dead worker writes nothing more.
     assert not list(tmp_path.glob("done-*")), "an orphaned worker finished its task after the parent died"
 
 
