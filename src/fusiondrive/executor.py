@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
+import multiprocessing.util
 import os
 import signal
 import sys
@@ -315,6 +316,10 @@ def _local_worker(
             # task's files were written atomically, so the interpreter's teardown (torch's and
             # MetaDrive's finalizers: 0.6-1 s a worker here, paid by every stage of a study and
             # every evaluation) has nothing left to save.
+            # What it does not skip: multiprocessing's own exit finalizers, which unlink the named
+            # semaphores this process made (e.g. tqdm's write lock, built by any progress bar);
+            # skipped, the resource tracker warns of "leaked semaphore objects" at the study's end.
+            mp.util._run_finalizers(0)
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(0)

@@ -42,6 +42,15 @@ def none_init() -> None:
     return None
 
 
+def progress_bar_task(state: None, task: int) -> str:
+    """What a training or collection job does in a worker: a (quiet) progress bar, which builds
+    tqdm's write lock, a named multiprocessing semaphore. Returns that semaphore's name."""
+    from tqdm import tqdm
+
+    sum(tqdm(range(task), disable=True))
+    return next(lock for lock in tqdm.get_lock().locks if hasattr(lock, "_semlock"))._semlock.name
+
+
 def default_sigint() -> None:
     """``preexec_fn`` for the Ctrl-C tests' children: SIGINT at its default disposition.
 
