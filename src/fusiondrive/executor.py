@@ -301,6 +301,17 @@ def _local_worker(
     if owner_pid is not None:
         _die_with_parent(owner_pid)
     try:
+        _serve(conn, init_fn, task_fn)
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        # The owner is gone (killed, or stopped by a signal) and its end of the pipe with it,
+        # before the death signal reached this worker: nobody is left to report to, and each
+        # task's files are written atomically. Leave quietly, not with one traceback per worker.
+        os._exit(1)
+
+
+def _serve(conn: Connection, init_fn: Callable[[], Any], task_fn: Callable[[Any, Any], Any]) -> None:
+    """A worker's life: build its state, then run the owner's tasks until it says stop."""
+    try:
         state = init_fn()
     except UserError as err:  # e.g. a write the file system refused: the parent shows its one line
         conn.send(("user_error", -1, err))

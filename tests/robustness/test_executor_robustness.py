@@ -51,6 +51,29 @@ def test_workers_that_made_semaphores_leave_none_behind() -> None:
     assert not left, f"semaphores left behind by stopped workers: {left}"
 
 
+def test_a_worker_whose_owner_is_gone_leaves_without_a_traceback(tmp_path: Path) -> None:
+    # The owner died (its pipe end closed) before the death signal reached the worker: the
+    # worker's next send fails. It must leave quietly, not print a traceback into the owner's log.
+    script = tmp_path / "orphan.py"
+    script.write_text(
+        textwrap.dedent(
+            """
+            import multiprocessing as mp
+            from fusiondrive.executor import _local_worker
+            from tests.robustness import helpers
+            owner_end, worker_end = mp.Pipe(duplex=True)
+            owner_end.close()
+            _local_worker(worker_end, helpers.none_init, helpers.double_task)
+            print("not reached: the worker returned")
+            """
+        )
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, str(script)], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert done.returncode == 1 and "not reached" not in done.stdout
+    assert done.stderr == "", done.stderr
+
+
 def _script(marker_dir: Path, seconds: float) -> str:
     return textwrap.dedent(
         f"""
