@@ -245,7 +245,8 @@ def _die_with_parent(owner_pid: int) -> None:
 # second, not the 2-5 s of a fresh interpreter importing them (measured on the 2-core box).
 # torch._dynamo too: torch.optim wraps its optimizers' methods in torch._disable_dynamo, which
 # imports torch._dynamo on the first call, so every training job's first optimizer paid that
-# import (1.5-3.5 s here) in its freshly forked worker. The import starts no thread.
+# import (3.5-4.8 s on the 2-core box under load) in its freshly forked worker. The import
+# starts no thread.
 FORK_SERVER_PRELOAD = ("torch", "torch._dynamo", "metadrive", "fusiondrive.envs")
 
 
