@@ -15,17 +15,11 @@ from collections import Counter
 
 from fusiondrive.errors import UserError
 from fusiondrive.eval import load_evaluation
+from fusiondrive.eval.metrics import episode_outcome
 
 
 def episodes_by_seed(path: str) -> dict[int, dict]:
     return {e["seed"]: e for e in load_evaluation(path)["episodes"]}
-
-
-def failure_kind(episode: dict) -> str:
-    for kind in ("collision", "out_of_road", "timeout"):
-        if episode.get(kind):
-            return kind
-    return "other"
 
 
 def main() -> None:
@@ -47,7 +41,7 @@ def main() -> None:
             row["b_success"] += b["success"]
             if b["success"] and not a["success"]:
                 row["a_lost"] += 1
-                row["lost_" + failure_kind(a)] += 1
+                row["lost_" + episode_outcome(a)] += 1
             if a["success"] and not b["success"]:
                 row["a_won"] += 1
     print(f"A = {args.method} ({len(runs)} runs), B = {args.against}")
