@@ -301,6 +301,7 @@ def _local_worker(
 ) -> None:
     if owner_pid is not None:
         _die_with_parent(owner_pid)
+    _thread_lock_for_progress_bars()
     try:
         _serve(conn, init_fn, task_fn)
     except (EOFError, BrokenPipeError, ConnectionResetError):
@@ -308,6 +309,20 @@ def _local_worker(
         # before the death signal reached this worker: nobody is left to report to, and each
         # task's files are written atomically. Leave quietly, not with one traceback per worker.
         os._exit(1)
+
+
+def _thread_lock_for_progress_bars() -> None:
+    """tqdm builds a multiprocessing lock (a named semaphore) for its first bar; a worker killed
+    mid-task (a study stopped while it is busy) cannot unlink it, and the resource tracker then
+    warns of leaked semaphores. A worker draws no bar beside another process's, so a thread lock
+    does tqdm's job here."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return
+    import threading
+
+    tqdm.set_lock(threading.RLock())
 
 
 def _serve(conn: Connection, init_fn: Callable[[], Any], task_fn: Callable[[Any, Any], Any]) -> None:

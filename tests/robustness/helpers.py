@@ -42,13 +42,26 @@ def none_init() -> None:
     return None
 
 
-def progress_bar_task(state: None, task: int) -> str:
-    """What a training or collection job does in a worker: a (quiet) progress bar, which builds
-    tqdm's write lock, a named multiprocessing semaphore. Returns that semaphore's name."""
+def progress_bar_task(state: None, task: int) -> list[str]:
+    """What a training or collection job does in a worker: a (quiet) progress bar. Returns the
+    names of the named semaphores behind tqdm's write lock (none is wanted in a worker)."""
     from tqdm import tqdm
 
     sum(tqdm(range(task), disable=True))
-    return next(lock for lock in tqdm.get_lock().locks if hasattr(lock, "_semlock"))._semlock.name
+    lock = tqdm.get_lock()  # tqdm's own: a pair of a multiprocessing and a thread lock
+    return [part._semlock.name for part in getattr(lock, "locks", [lock]) if hasattr(part, "_semlock")]
+
+
+_KEPT: list = []  # alive until the worker stops, as a library's module-level lock would be
+
+
+def semaphore_task(state: None, task: int) -> str:
+    """A named multiprocessing semaphore made in a worker and kept; returns its name."""
+    import multiprocessing
+
+    lock = multiprocessing.get_context("spawn").Lock()
+    _KEPT.append(lock)
+    return lock._semlock.name
 
 
 def default_sigint() -> None:

@@ -41,11 +41,18 @@ def test_user_error_in_worker_reaches_caller_as_itself() -> None:
         dict(run_tasks(helpers.none_init, helpers.user_error_task, [1], ExecutorConfig(workers=1)))
 
 
+def test_a_progress_bar_in_a_worker_makes_no_named_semaphore() -> None:
+    # Killed mid-task (a study stopped while busy), a worker cannot unlink what it made; tqdm's
+    # lock is a thread lock in workers, so its bars make nothing to leak.
+    made = dict(run_tasks(helpers.none_init, helpers.progress_bar_task, [3, 4], ExecutorConfig(workers=2)))
+    assert made == {0: [], 1: []}
+
+
 @pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="POSIX named semaphores live in /dev/shm")
 def test_workers_that_made_semaphores_leave_none_behind() -> None:
     # A worker stops with os._exit (no interpreter teardown); the semaphores it made must still be
     # unlinked, or the resource tracker warns of leaked ones when the owner exits.
-    names = dict(run_tasks(helpers.none_init, helpers.progress_bar_task, [3, 4], ExecutorConfig(workers=2)))
+    names = dict(run_tasks(helpers.none_init, helpers.semaphore_task, [0, 1], ExecutorConfig(workers=2)))
     assert len(names) == 2 and all(names.values())
     left = [n for n in names.values() if Path("/dev/shm", "sem." + n.lstrip("/")).exists()]
     assert not left, f"semaphores left behind by stopped workers: {left}"
