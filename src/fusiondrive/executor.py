@@ -344,7 +344,7 @@ def _serve(conn: Connection, init_fn: Callable[[], Any], task_fn: Callable[[Any,
             # MetaDrive's finalizers: 0.6-1 s a worker here, paid by every stage of a study and
             # every evaluation) has nothing left to save.
             # What it does not skip: multiprocessing's own exit finalizers, which unlink the named
-            # semaphores this process made (e.g. tqdm's write lock, built by any progress bar);
+            # semaphores this process made (a task's or a library's multiprocessing lock);
             # skipped, the resource tracker warns of "leaked semaphore objects" at the study's end.
             mp.util._run_finalizers(0)
             sys.stdout.flush()

@@ -21,7 +21,7 @@ import numpy as np
 
 from fusiondrive.errors import UserError
 from fusiondrive.eval.metrics import EPISODE_OUTCOMES, ordered_roads
-from fusiondrive.eval.registry import EPISODE_LABELS, EPISODE_METRICS, STUDY_SETTINGS
+from fusiondrive.eval.registry import EPISODE_LABELS, EPISODE_METRICS, ordered_settings
 from fusiondrive.eval.report import collect_inputs
 from fusiondrive.eval.tables import display_name
 
@@ -187,11 +187,7 @@ def compare(method_spec: str, against_spec: str, labels: tuple[str, str] | None 
         raise UserError(
             f"no setting in common: --method has {sorted(sides_a)}, --against has {sorted(sides_b)}"
         )
-    order = {s: i for i, s in enumerate(STUDY_SETTINGS)}
-    return [
-        compare_sides(sides_a[s], sides_b[s])
-        for s in sorted(shared, key=lambda s: (order.get(s, len(order)), s))
-    ]
+    return [compare_sides(sides_a[s], sides_b[s]) for s in ordered_settings(shared)]
 
 
 def _runs(values: list[float]) -> str:
@@ -253,8 +249,7 @@ def paired_section(entries: list[dict[str, Any]], reference: str, others: list[s
     and its standard error over scenarios. A pair whose runs do not share their scenario seeds
     is left out with the reason."""
     sides = sides_from_registry(entries)
-    settings = [s for s in STUDY_SETTINGS if (reference, s) in sides]
-    settings += sorted({s for m, s in sides if m == reference} - set(settings))
+    settings = ordered_settings(s for m, s in sides if m == reference)
     lines: list[str] = []
     for setting in settings:
         rows, skipped = [], []
@@ -294,8 +289,7 @@ def outcome_section(entries: list[dict[str, Any]], methods: list[str]) -> list[s
     road the shares of success, collision and leaving the road: where a method loses, and to
     what. A method whose registry entries predate these labels is named instead."""
     sides = sides_from_registry(entries)
-    settings = [s for s in STUDY_SETTINGS if any(side == s for _, side in sides)]
-    settings += sorted({s for _, s in sides} - set(settings))
+    settings = ordered_settings(s for _, s in sides)
     lines: list[str] = []
     for setting in settings:
         pooled = {

@@ -200,6 +200,13 @@ def write_registry(
     return rows
 
 
+def ordered_settings(settings: Iterable[str]) -> list[str]:
+    """``settings`` once each: the study settings in ``STUDY_SETTINGS`` order, then any other
+    name alphabetically (the order every report section lists settings in)."""
+    present = set(settings)
+    return [s for s in STUDY_SETTINGS if s in present] + sorted(present - set(STUDY_SETTINGS))
+
+
 def _episode_key(row: dict[str, Any]) -> tuple:
     return tuple(json.dumps(row.get(k), sort_keys=True) for k in EPISODE_ROW_KEYS)
 
@@ -540,8 +547,7 @@ def _study_report(
     spec = study.get("spec", {})
     combined = combined_cells(rows)
     methods = list(dict.fromkeys(m for m, _ in combined))
-    settings = [s for s in STUDY_SETTINGS if any(k[1] == s for k in combined)]
-    settings += sorted({s for _, s in combined} - set(settings))
+    settings = ordered_settings(s for _, s in combined)
     commits = sorted({str(r.get("git_commit")) for r in rows})
     root = commands_root(study_dir)
     commands = [
