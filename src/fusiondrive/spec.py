@@ -20,7 +20,7 @@ import numpy as np
 
 from fusiondrive.errors import UserError
 
-VECTOR_MODALITIES = ("state", "lidar")
+VECTOR_MODALITIES = ("state", "lidar", "leader")
 IMAGE_MODALITIES = ("bev",)  # uint8 images, read lazily from disk; vectors may be loaded into RAM
 # The env's action, [B, 2] in [-1, 1], component by component; a negative throttle brakes.
 ACTION_COMPONENTS = ("steering", "throttle")
@@ -47,6 +47,30 @@ LIDAR_FRONT_BEAMS = np.r_[0:11, LIDAR_BEAMS - 10 : LIDAR_BEAMS]
 def front_gap_m(lidar: np.ndarray) -> np.ndarray:
     """The gap ahead in metres (nearest return within 15 degrees of the heading) of ``lidar[..., 240]``."""
     return np.asarray(lidar)[..., LIDAR_FRONT_BEAMS].min(-1) * LIDAR_RANGE_M
+
+
+# The "leader" vector: the vehicle ahead in the ego's own lane (or the lane it continues into), as a
+# perception stack's tracked leader would give it and as the IDM drivers read it (MetaDrive's lane
+# graph, not the lidar, which cannot tell a vehicle in the ego's lane from one beside it):
+# [gap over LEADER_RANGE_M, 0.5 + closing speed / (2 * LEADER_CLOSING_SCALE_MPS), present].
+# No leader within range reads [1, 0.5, 0]; both scaled values are clipped to [0, 1].
+LEADER_DIM = 3
+LEADER_RANGE_M = 50.0
+LEADER_CLOSING_SCALE_MPS = 15.0
+LEADER_GAP_INDEX, LEADER_CLOSING_INDEX, LEADER_PRESENT_INDEX = 0, 1, 2
+
+
+def leader_vector(gap_m: float | None, closing_mps: float) -> np.ndarray:
+    """The "leader" observation of a gap (None: no leader in range) and a closing speed (ego minus leader)."""
+    if gap_m is None or gap_m >= LEADER_RANGE_M:
+        return np.array([1.0, 0.5, 0.0], dtype=np.float32)
+    closing = 0.5 + closing_mps / (2.0 * LEADER_CLOSING_SCALE_MPS)
+    return np.array([max(gap_m, 0.0) / LEADER_RANGE_M, min(max(closing, 0.0), 1.0), 1.0], dtype=np.float32)
+
+
+def leader_gap_m(leader: np.ndarray) -> np.ndarray:
+    """The gap to the leader in metres of ``leader[..., 3]`` (LEADER_RANGE_M when there is none)."""
+    return np.asarray(leader)[..., LEADER_GAP_INDEX] * LEADER_RANGE_M
 
 
 # The paper's episodic cost limit kappa; a dataset manifest may record another as "cost_limit".

@@ -22,7 +22,7 @@ from fusiondrive.data.synthetic import (
     synthetic_episode,
     write_synthetic_dataset,
 )
-from fusiondrive.spec import DataSpec
+from fusiondrive.spec import LEADER_DIM, DataSpec
 
 torch.set_num_threads(1)  # the CI box is shared; OpenMP threads thrash under contention
 
@@ -71,7 +71,7 @@ def write_learnable_dataset(
 
 
 def tiny_spec(modalities: tuple[str, ...] = ("state", "lidar"), horizon: int = 50) -> DataSpec:
-    shapes = {"state": (STATE_DIM,), "lidar": (240,), "bev": (84, 84, 5)}
+    shapes = {"state": (STATE_DIM,), "lidar": (240,), "leader": (LEADER_DIM,), "bev": (84, 84, 5)}
     return DataSpec(
         modalities=modalities,
         obs_shapes={m: shapes[m] for m in modalities},

@@ -28,6 +28,7 @@ def make_algo(modalities=("state", "lidar"), **overrides) -> FusionAlgorithm:
 
 
 COMBINATIONS = [c for r in (1, 2, 3) for c in itertools.combinations(("state", "lidar", "bev"), r)]
+COMBINATIONS.append(("state", "lidar", "leader"))  # the lane's leader, where a dataset records it
 
 
 @pytest.mark.parametrize("modalities", COMBINATIONS, ids="+".join)

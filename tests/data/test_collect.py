@@ -181,3 +181,9 @@ def test_command_line_overrides_reach_the_spec() -> None:
     )
     assert build_spec("paper").episodes >= 2000 and build_spec("paper").env_config["modalities"][-1] == "bev"
     assert build_spec("quick").env_config["roads"] == build_spec("paper").env_config["roads"]
+    # The leader vector is opt-in (no preset records it yet), and asking for it is content.
+    assert "leader" not in build_spec("quick").env_config["modalities"]
+    with_leader = build_spec("quick", leader=True)
+    assert with_leader.env_config["modalities"] == ["state", "lidar", "leader"]
+    assert build_spec("paper", leader=True).env_config["modalities"] == ["state", "lidar", "leader", "bev"]
+    assert with_leader.dataset_id() != build_spec("quick").dataset_id()

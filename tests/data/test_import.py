@@ -51,6 +51,21 @@ def test_dsrl_export_import_round_trips_to_the_same_fingerprint(
     assert manifest["env_config"] == OfflineDataset(synthetic_dir).manifest["env_config"]
 
 
+def test_a_dataset_with_the_lane_leader_round_trips_through_dsrl(tmp_path: Path) -> None:
+    from fusiondrive.data.synthetic import SyntheticSpec, write_synthetic_dataset
+
+    source = tmp_path / "leader"
+    spec = SyntheticSpec(episodes=3, modalities=("state", "lidar", "leader"), seed=5)
+    write_synthetic_dataset(source, spec)
+    flat = export_dsrl(OfflineDataset(source), tmp_path / "flat.h5")
+    with h5py.File(flat, "r") as h5:
+        assert h5["observations"].shape[1] == 19 + 240 + 3  # state, lidar, leader, in that order
+    result = import_dataset(flat, "dsrl", tmp_path / "back")
+    assert result.same_as_source
+    assert OfflineDataset(tmp_path / "back").modalities == ("state", "lidar", "leader")
+    assert_same_episodes(source, tmp_path / "back")
+
+
 def test_minari_export_import_round_trips_to_the_same_fingerprint(
     synthetic_dir: Path, tmp_path: Path
 ) -> None:

@@ -15,18 +15,21 @@ from fusiondrive.envs import (
     SafeDriveEnv,
     sample_driver,
 )
+from fusiondrive.spec import LEADER_CLOSING_SCALE_MPS, LEADER_DIM, front_gap_m, leader_gap_m
 
 pytestmark = pytest.mark.metadrive
 
 EXPECTED = {
     "state": ((STATE_DIM,), np.float32),
     "lidar": ((LIDAR_BEAMS,), np.float32),
+    "leader": ((LEADER_DIM,), np.float32),
     "bev": (BEV_SHAPE, np.uint8),
 }
 
 
 @pytest.mark.parametrize(
-    "modalities", [("state",), ("lidar",), ("bev",), ("state", "lidar"), ("state", "lidar", "bev")]
+    "modalities",
+    [("state",), ("lidar",), ("leader",), ("bev",), ("state", "lidar"), ("state", "lidar", "leader", "bev")],
 )
 def test_observation_keys_shapes_and_dtypes(modalities):
     env = SafeDriveEnv(EnvConfig(modalities=modalities, roads=("straight",)))
@@ -50,6 +53,36 @@ def test_observation_keys_shapes_and_dtypes(modalities):
             assert bev[..., 1].max() > 0, "ego history channel must show past positions"
     finally:
         env.close()
+
+
+def test_leader_is_the_vehicle_ahead_in_the_lane_and_its_closing_speed_moves_the_gap():
+    """The gap shrinks by the closing speed times the step (0.1 s), and on a straight road the
+    lidar's front return (bumper to bumper, any lane) is never farther than the leader (centre to
+    centre, own lane)."""
+    env = SafeDriveEnv(EnvConfig(modalities=("lidar", "leader"), roads=("straight",), traffic_density=0.3))
+    try:
+        obs, _ = env.reset(seed=3)
+        driver = IDMDriver(sample_driver("normal", np.random.default_rng(0)), seed=0)
+        driver.reset(env)
+        leaders, fronts = [obs["leader"]], [front_gap_m(obs["lidar"])]
+        for _ in range(120):
+            obs, _, terminated, truncated, _ = env.step(driver.act(env))
+            leaders.append(obs["leader"])
+            fronts.append(front_gap_m(obs["lidar"]))
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    leader = np.array(leaders)
+    present = leader[:, 2] == 1.0
+    assert 10 < present.sum() < len(leader), "this scenario has a leader for part of the drive"
+    assert np.all(leader[~present] == [1.0, 0.5, 0.0])
+    gap = leader_gap_m(leader)
+    closing = (leader[:, 1] - 0.5) * 2 * LEADER_CLOSING_SCALE_MPS
+    both = present[:-1] & present[1:]
+    predicted_change = -0.1 * (closing[:-1] + closing[1:]) / 2
+    np.testing.assert_allclose((gap[1:] - gap[:-1])[both], predicted_change[both], atol=0.05)
+    assert np.all(np.array(fronts)[present] <= gap[present])
 
 
 def test_gymnasium_make_reset_options_step_and_truncation():

@@ -50,6 +50,13 @@ def collect_command(
     bev: Annotated[
         bool | None, typer.Option("--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)")
     ] = None,
+    leader: Annotated[
+        bool | None,
+        typer.Option(
+            "--leader/--no-leader",
+            help="record the vehicle ahead in the ego's lane: gap, closing speed (default: the preset's)",
+        ),
+    ] = None,
     levels: Annotated[
         str | None, typer.Option("--levels", help="comma-separated driver levels (equal shares)")
     ] = None,
@@ -72,6 +79,7 @@ def collect_command(
         seed=seed,
         bev=bev,
         levels=_split(levels, "--levels"),
+        leader=leader,
     )
     workers = load_preset(preset).workers if workers is None else workers
     executor = ExecutorConfig(backend=backend, workers=workers, address=address)
@@ -89,6 +97,8 @@ def collect_command(
             command += [flag, str(value)]
     if bev is not None:
         command.append("--bev" if bev else "--no-bev")
+    if leader is not None:
+        command.append("--leader" if leader else "--no-leader")
     result = collect(spec, out, executor=executor, created_by=shlex.join(command), progress=not quiet)
     manifest = result.manifest
     if result.units_run == 0:
@@ -127,6 +137,13 @@ def drive_command(
     bev: Annotated[
         bool | None, typer.Option("--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)")
     ] = None,
+    leader: Annotated[
+        bool | None,
+        typer.Option(
+            "--leader/--no-leader",
+            help="record the vehicle ahead in the ego's lane: gap, closing speed (default: the preset's)",
+        ),
+    ] = None,
 ) -> None:
     """Drive the env yourself (arrow keys or WASD; a gamepad's left stick) and record every episode."""
     from fusiondrive.data.human import (
@@ -139,7 +156,13 @@ def drive_command(
     from fusiondrive.envs.manual import DriveWindow, ManualInput, first_gamepad
 
     spec = build_drive_spec(
-        preset, roads=_split(roads), density=density, traffic_style=traffic_style, seed=seed, bev=bev
+        preset,
+        roads=_split(roads),
+        density=density,
+        traffic_style=traffic_style,
+        seed=seed,
+        bev=bev,
+        leader=leader,
     )
     check_driver_name(driver)
     check_episode_count(episodes)
@@ -155,6 +178,8 @@ def drive_command(
             command += [flag, str(value)]
     if bev is not None:
         command.append("--bev" if bev else "--no-bev")
+    if leader is not None:
+        command.append("--leader" if leader else "--no-leader")
     # Open the window before the simulator: SafeDriveEnv defaults SDL to its dummy (headless) driver.
     window = DriveWindow()
     gamepad = first_gamepad()

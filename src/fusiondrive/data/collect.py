@@ -121,6 +121,7 @@ class Preset:
     workers: int
     env: dict[str, Any] = field(default_factory=dict)
     level_mixture: dict[str, float] = field(default_factory=dict)
+    leader: bool = False  # record the lane's leader vector (fusiondrive.spec); off keeps old datasets' schema
 
 
 def load_preset(name: str) -> Preset:
@@ -141,6 +142,7 @@ def build_spec(
     seed: int | None = None,
     bev: bool | None = None,
     levels: list[str] | None = None,
+    leader: bool | None = None,
 ) -> CollectionSpec:
     """Preset + command-line overrides -> a checked ``CollectionSpec`` (UserError on bad values)."""
     from fusiondrive.envs import DRIVER_LEVELS, EnvConfig
@@ -165,7 +167,8 @@ def build_spec(
     if traffic_style is not None:
         env["traffic_style"] = traffic_style
     use_bev = base.bev if bev is None else bev
-    env["modalities"] = ["state", "lidar", "bev"] if use_bev else ["state", "lidar"]
+    use_leader = base.leader if leader is None else leader
+    env["modalities"] = ["state", "lidar"] + ["leader"] * use_leader + ["bev"] * use_bev
     env_config = EnvConfig.from_dict(env)  # validates roads, density, horizon, ...
     mixture = dict(base.level_mixture)
     if levels is not None:

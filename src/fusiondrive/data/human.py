@@ -81,9 +81,12 @@ def build_drive_spec(
     traffic_style: str | None = None,
     seed: int | None = None,
     bev: bool | None = None,
+    leader: bool | None = None,
 ) -> DriveSpec:
     """Preset + overrides -> a checked ``DriveSpec``; the same options and checks as ``collect``."""
-    spec = build_spec(preset, roads=roads, density=density, traffic_style=traffic_style, seed=seed, bev=bev)
+    spec = build_spec(
+        preset, roads=roads, density=density, traffic_style=traffic_style, seed=seed, bev=bev, leader=leader
+    )
     return DriveSpec(preset=preset, seed=spec.seed, env_config=spec.env_config)
 
 

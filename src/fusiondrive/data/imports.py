@@ -53,8 +53,9 @@ ACTION_TOLERANCE = 1e-6
 def native_obs_shapes() -> dict[str, tuple[int, ...]]:
     """The observation shapes ``SafeDriveEnv`` produces, per modality."""
     from fusiondrive.envs import BEV_SHAPE, LIDAR_BEAMS, STATE_DIM
+    from fusiondrive.spec import LEADER_DIM
 
-    return {"state": (STATE_DIM,), "lidar": (LIDAR_BEAMS,), "bev": tuple(BEV_SHAPE)}
+    return {"state": (STATE_DIM,), "lidar": (LIDAR_BEAMS,), "leader": (LEADER_DIM,), "bev": tuple(BEV_SHAPE)}
 
 
 def _misfit(source: Path, field: str, problem: str) -> UserError:

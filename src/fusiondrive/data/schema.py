@@ -29,6 +29,7 @@ EPISODES_GROUP = "episodes"
 OBS_DTYPES: dict[str, np.dtype] = {
     "state": np.dtype(np.float32),
     "lidar": np.dtype(np.float32),
+    "leader": np.dtype(np.float32),
     "bev": np.dtype(np.uint8),
 }
 

@@ -25,7 +25,7 @@ ROAD_BLOCKS = {
 }
 # A multi-block route joins road names with "+", e.g. "straight+roundabout" -> blocks "SO".
 ROUTE_SEPARATOR = "+"
-MODALITIES = ("state", "lidar", "bev")
+MODALITIES = ("state", "lidar", "leader", "bev")
 TRAFFIC_MODES = ("continuous", "trigger")
 # MetaDrive's traffic_density is the probability that a spawn slot holds a vehicle.
 MIN_TRAFFIC_DENSITY = 0.0  # exclusive: an empty road is not a traffic context

@@ -19,7 +19,7 @@ from fusiondrive.envs.assets import assets_available, ensure_offline_assets, req
 from fusiondrive.envs.config import TRAFFIC_STYLES, EnvConfig, TrafficStyle, road_blocks
 from fusiondrive.envs.reward_cost import compute_cost, compute_reward, mps_to_kph
 from fusiondrive.errors import UserError
-from fusiondrive.spec import ACTION_COMPONENTS, LIDAR_BEAMS
+from fusiondrive.spec import ACTION_COMPONENTS, LEADER_DIM, LEADER_RANGE_M, LIDAR_BEAMS, leader_vector
 
 # Ego state (9) + navigation to the next two checkpoints (2 x 5); layout in docs/env.md.
 STATE_DIM = 19
@@ -55,6 +55,7 @@ def _metadrive_classes():
     from metadrive.obs.observation_base import BaseObservation
     from metadrive.obs.state_obs import LidarStateObservation
     from metadrive.obs.top_down_obs_multi_channel import TopDownMultiChannel
+    from metadrive.policy.idm_policy import FrontBackObjects
 
     class RoadMapManager(PGMapManager):
         """Builds the map of the road chosen for the next reset; caches maps per (road, seed)."""
@@ -163,6 +164,19 @@ def _metadrive_classes():
             policy.TIME_WANTED = style.time_wanted
             return policy
 
+    def observe_leader(vehicle) -> np.ndarray:
+        """The vehicle ahead in the ego's lane or its successor, found as IDMPolicy finds its own."""
+        nearby = vehicle.lidar.get_surrounding_objects(vehicle, radius=int(LEADER_RANGE_M))
+        # Only objects on a lane can lead; static ones (cones, a broken-down car) may have none.
+        on_lanes = [obj for obj in nearby if getattr(obj, "lane", None) is not None]
+        found = FrontBackObjects.get_find_front_back_objs(
+            on_lanes, vehicle.lane, vehicle.position, max_distance=LEADER_RANGE_M
+        )
+        leader = found.front_object()
+        if leader is None:
+            return leader_vector(None, 0.0)
+        return leader_vector(float(found.front_min_distance()), float(vehicle.speed - leader.speed))
+
     class FusionObservation(BaseObservation):
         """The observation dict: only the enabled modalities are computed."""
 
@@ -191,6 +205,8 @@ def _metadrive_classes():
                 spaces["state"] = gym.spaces.Box(0.0, 1.0, shape=(STATE_DIM,), dtype=np.float32)
             if "lidar" in self.modalities:
                 spaces["lidar"] = gym.spaces.Box(0.0, 1.0, shape=(LIDAR_BEAMS,), dtype=np.float32)
+            if "leader" in self.modalities:
+                spaces["leader"] = gym.spaces.Box(0.0, 1.0, shape=(LEADER_DIM,), dtype=np.float32)
             if "bev" in self.modalities:
                 spaces["bev"] = gym.spaces.Box(0, 255, shape=BEV_SHAPE, dtype=np.uint8)
             return gym.spaces.Dict(spaces)
@@ -210,6 +226,8 @@ def _metadrive_classes():
                 obs["state"] = np.asarray(self._vector.state_observe(vehicle), dtype=np.float32)
             if "lidar" in self.modalities:
                 obs["lidar"] = np.asarray(self._vector.lidar_observe(vehicle), dtype=np.float32)
+            if "leader" in self.modalities:
+                obs["leader"] = observe_leader(vehicle)
             if self._bev is not None:
                 image = self._bev.observe(vehicle)
                 obs["bev"] = np.ascontiguousarray(np.rint(image * 255.0), dtype=np.uint8)

@@ -1,7 +1,8 @@
 """The state encoder phi: one encoder per observation modality, fused into one state vector.
 
 Paper, Definition "Factorizable State Space": the state splits into ego/navigation vector,
-240-beam lidar and an 84x84x5 bird's-eye view. Each gets its own encoder; their features are
+240-beam lidar and an 84x84x5 bird's-eye view (and, where a dataset records it, the lane's leader:
+fusiondrive.spec). Each gets its own encoder; their features are
 concatenated and mapped to the state representation ``z = phi(s)`` that the transformer embeds
 as the state token and that the bisimulation loss shapes.
 """
@@ -77,7 +78,7 @@ class StateEncoder(nn.Module):
         encoders: dict[str, nn.Module] = {}
         for m in self.modalities:
             shape = tuple(obs_shapes[m])
-            if m == "state":
+            if m in ("state", "leader"):
                 encoders[m] = mlp(shape[0], [config.hidden], config.feature_dim)
             elif m == "lidar":
                 if config.lidar_encoder == "conv":
