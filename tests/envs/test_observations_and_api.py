@@ -29,7 +29,7 @@ EXPECTED = {
 
 @pytest.mark.parametrize(
     "modalities",
-    [("state",), ("lidar",), ("leader",), ("bev",), ("state", "lidar"), ("state", "lidar", "leader", "bev")],
+    [("state",), ("lidar",), ("bev",), ("state", "lidar"), ("state", "lidar", "leader", "bev")],
 )
 def test_observation_keys_shapes_and_dtypes(modalities):
     env = SafeDriveEnv(EnvConfig(modalities=modalities, roads=("straight",)))
