@@ -19,6 +19,16 @@ DensityOption = Annotated[float | None, typer.Option("--density", help="traffic 
 TrafficStyleOption = Annotated[
     str | None, typer.Option("--traffic-style", help="surrounding traffic: calm, normal or aggressive")
 ]
+BevOption = Annotated[
+    bool | None, typer.Option("--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)")
+]
+LeaderOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--leader/--no-leader",
+        help="record the vehicle ahead in the ego's lane: gap, closing speed (default: the preset's)",
+    ),
+]
 
 
 def _split(value: str | None, flag: str = "--roads") -> list[str] | None:
@@ -47,16 +57,8 @@ def collect_command(
         int | None, typer.Option("--workers", help="simulator processes (default: the preset's)")
     ] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="collection seed 0..9 (default 0)")] = None,
-    bev: Annotated[
-        bool | None, typer.Option("--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)")
-    ] = None,
-    leader: Annotated[
-        bool | None,
-        typer.Option(
-            "--leader/--no-leader",
-            help="record the vehicle ahead in the ego's lane: gap, closing speed (default: the preset's)",
-        ),
-    ] = None,
+    bev: BevOption = None,
+    leader: LeaderOption = None,
     levels: Annotated[
         str | None, typer.Option("--levels", help="comma-separated driver levels (equal shares)")
     ] = None,
@@ -134,16 +136,8 @@ def drive_command(
     seed: Annotated[
         int | None, typer.Option("--seed", help="scenario seed block 0..9, as for collect (default 0)")
     ] = None,
-    bev: Annotated[
-        bool | None, typer.Option("--bev/--no-bev", help="record the 84x84x5 BEV (default: the preset's)")
-    ] = None,
-    leader: Annotated[
-        bool | None,
-        typer.Option(
-            "--leader/--no-leader",
-            help="record the vehicle ahead in the ego's lane: gap, closing speed (default: the preset's)",
-        ),
-    ] = None,
+    bev: BevOption = None,
+    leader: LeaderOption = None,
 ) -> None:
     """Drive the env yourself (arrow keys or WASD; a gamepad's left stick) and record every episode."""
     from fusiondrive.data.human import (
