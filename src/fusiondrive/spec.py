@@ -73,6 +73,16 @@ def leader_gap_m(leader: np.ndarray) -> np.ndarray:
     return np.asarray(leader)[..., LEADER_GAP_INDEX] * LEADER_RANGE_M
 
 
+def leader_closing_mps(leader: np.ndarray) -> np.ndarray:
+    """The closing speed (ego minus leader, m/s) of ``leader[..., 3]`` (0 when there is none)."""
+    return (np.asarray(leader)[..., LEADER_CLOSING_INDEX] - 0.5) * 2.0 * LEADER_CLOSING_SCALE_MPS
+
+
+def leader_present(leader: np.ndarray) -> np.ndarray:
+    """Whether ``leader[..., 3]`` has a leader within LEADER_RANGE_M (bool)."""
+    return np.asarray(leader)[..., LEADER_PRESENT_INDEX] == 1.0
+
+
 # The paper's episodic cost limit kappa; a dataset manifest may record another as "cost_limit".
 COST_LIMIT = 1.0
 

@@ -15,7 +15,7 @@ from fusiondrive.envs import (
     SafeDriveEnv,
     sample_driver,
 )
-from fusiondrive.spec import LEADER_CLOSING_SCALE_MPS, LEADER_DIM, front_gap_m, leader_gap_m
+from fusiondrive.spec import LEADER_DIM, front_gap_m, leader_closing_mps, leader_gap_m, leader_present
 
 pytestmark = pytest.mark.metadrive
 
@@ -74,11 +74,11 @@ def test_leader_is_the_vehicle_ahead_in_the_lane_and_its_closing_speed_moves_the
     finally:
         env.close()
     leader = np.array(leaders)
-    present = leader[:, 2] == 1.0
+    present = leader_present(leader)
     assert 10 < present.sum() < len(leader), "this scenario has a leader for part of the drive"
     assert np.all(leader[~present] == [1.0, 0.5, 0.0])
     gap = leader_gap_m(leader)
-    closing = (leader[:, 1] - 0.5) * 2 * LEADER_CLOSING_SCALE_MPS
+    closing = leader_closing_mps(leader)
     both = present[:-1] & present[1:]
     predicted_change = -0.1 * (closing[:-1] + closing[1:]) / 2
     np.testing.assert_allclose((gap[1:] - gap[:-1])[both], predicted_change[both], atol=0.05)
