@@ -59,6 +59,10 @@ class Policy(abc.ABC):
     def observe(self, rewards: np.ndarray, costs: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Receive the reward and cost ``[B]`` of the step just taken (default: ignore)."""
 
+    # Observation modalities the policy reads beyond those of its data (e.g. a guard's input that
+    # its model was not trained on); the evaluator asks the environment for them too.
+    extra_modalities: tuple[str, ...] = ()
+
     # Whether the policy's memory holds its own past actions (a sequence model's context). Such a
     # policy implements ``executed``; a memoryless one may leave both as they are.
     remembers_actions: bool = False
@@ -117,6 +121,7 @@ class EnsemblePolicy(Policy):
         self.ensemble_size = len(members)
         self.member_indices = tuple(range(len(members)))
         self.remembers_actions = any(m.remembers_actions for m in members)
+        self.extra_modalities = tuple(dict.fromkeys(m for member in members for m in member.extra_modalities))
 
     @property
     def members(self) -> list[Policy]:

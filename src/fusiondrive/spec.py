@@ -58,6 +58,9 @@ LEADER_DIM = 3
 LEADER_RANGE_M = 50.0
 LEADER_CLOSING_SCALE_MPS = 15.0
 LEADER_GAP_INDEX, LEADER_CLOSING_INDEX, LEADER_PRESENT_INDEX = 0, 1, 2
+# Seconds of simulated time per env step: MetaDrive's physics step (0.02 s) times its decision
+# repeat (5), both left at MetaDrive's defaults (tests/envs checks the env's config against it).
+STEP_SECONDS = 0.1
 
 
 def leader_vector(gap_m: float | None, closing_mps: float) -> np.ndarray:

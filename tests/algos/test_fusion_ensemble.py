@@ -217,7 +217,7 @@ def test_load_policy_acts_with_the_calibrated_members_unless_told_otherwise(ense
 
 
 def test_acting_settings_override_a_trained_run_and_training_settings_are_refused(ensemble_run, tmp_path):
-    _, single = ensemble_run
+    run, single = ensemble_run
     policy, info = load_policy(single)
     assert info.data_spec.speed_limit_kph == 40.0 and policy.speed_guard_limit is None
     policy, _ = load_policy(single, acting={"speed_guard_margin_kph": 2.0, "budget_frontier": True})
@@ -225,6 +225,12 @@ def test_acting_settings_override_a_trained_run_and_training_settings_are_refuse
     target = resolve_target(str(single), acting={"speed_guard_margin_kph": 2.0})
     assert target.acting == {"speed_guard_margin_kph": 2.0}
     assert resolve_target(str(single)).acting == {}
+    # The leader guard reads an observation the run was not trained on: the env is asked for it.
+    assert resolve_target(str(single)).env_config["modalities"] == ["state", "lidar"]
+    guarded = resolve_target(str(single), acting={"leader_guard_decel_mps2": 4.0})
+    assert guarded.env_config["modalities"] == ["state", "lidar", "leader"]
+    ensemble = resolve_target(f"{single},{run}", acting={"leader_guard_decel_mps2": 4.0})
+    assert ensemble.env_config["modalities"] == ["state", "lidar", "leader"]
     with pytest.raises(UserError, match="embed_dim: not an acting setting of fusion"):
         load_policy(single, acting={"embed_dim": 8})
     with pytest.raises(UserError, match="is an expert"):

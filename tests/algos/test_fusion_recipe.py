@@ -152,7 +152,13 @@ def test_weighted_batches_follow_the_weights_and_are_a_function_of_seed_and_step
 
 PRESET_DEPARTURES = {  # the switches only some presets turn on
     "cpu-ensemble": {"ensemble_size"},
-    "cpu-safe": {"imitate_below_cost", "dynamics_target", "budget_frontier", "speed_guard_margin_kph"},
+    "cpu-safe": {
+        "imitate_below_cost",
+        "dynamics_target",
+        "budget_frontier",
+        "speed_guard_margin_kph",
+        "leader_guard_decel_mps2",
+    },
 }
 
 
@@ -173,7 +179,7 @@ def test_fusion_paper_is_the_papers_text_and_fusion_is_not(preset):
     assert not hasattr(FusionAlgorithm(paper, tiny_spec()).model, "direct")
 
 
-def test_safe_preset_is_the_cpu_model_with_its_three_changes_and_no_cewm_drops_the_guard():
+def test_safe_preset_is_the_cpu_model_with_its_changes_and_no_cewm_drops_the_guards():
     entry = get_algorithm("fusion")
     cpu, safe = build_config(entry, "cpu"), build_config(entry, "cpu-safe")
     changed = {
@@ -181,12 +187,14 @@ def test_safe_preset_is_the_cpu_model_with_its_three_changes_and_no_cewm_drops_t
         "dynamics_target",
         "budget_frontier",
         "speed_guard_margin_kph",
+        "leader_guard_decel_mps2",
         "cost_budget",
     }
     assert dataclasses.replace(safe, **{k: getattr(cpu, k) for k in changed}) == cpu
     assert safe.cost_budget == 0.0  # the C0 it was measured at
     no_cewm = build_config(get_algorithm("fusion-no-cewm"), "cpu-safe")
     assert not no_cewm.use_cewm and no_cewm.speed_guard_margin_kph is None
+    assert no_cewm.leader_guard_decel_mps2 is None and safe.leader_guard_decel_mps2 == 4.0
     assert no_cewm.imitate_below_cost == 0.05
 
 

@@ -15,7 +15,14 @@ from fusiondrive.envs import (
     SafeDriveEnv,
     sample_driver,
 )
-from fusiondrive.spec import LEADER_DIM, front_gap_m, leader_closing_mps, leader_gap_m, leader_present
+from fusiondrive.spec import (
+    LEADER_DIM,
+    STEP_SECONDS,
+    front_gap_m,
+    leader_closing_mps,
+    leader_gap_m,
+    leader_present,
+)
 
 pytestmark = pytest.mark.metadrive
 
@@ -56,7 +63,7 @@ def test_observation_keys_shapes_and_dtypes(modalities):
 
 
 def test_leader_is_the_vehicle_ahead_in_the_lane_and_its_closing_speed_moves_the_gap():
-    """The gap shrinks by the closing speed times the step (0.1 s), and on a straight road the
+    """The gap shrinks by the closing speed times the step (STEP_SECONDS), and on a straight road the
     lidar's front return (bumper to bumper, any lane) is never farther than the leader (centre to
     centre, own lane)."""
     env = SafeDriveEnv(EnvConfig(modalities=("lidar", "leader"), roads=("straight",), traffic_density=0.3))
@@ -65,6 +72,8 @@ def test_leader_is_the_vehicle_ahead_in_the_lane_and_its_closing_speed_moves_the
         driver = IDMDriver(sample_driver("normal", np.random.default_rng(0)), seed=0)
         driver.reset(env)
         leaders, fronts = [obs["leader"]], [front_gap_m(obs["lidar"])]
+        md_config = env.metadrive.config
+        step_seconds = md_config["physics_world_step_size"] * md_config["decision_repeat"]
         for _ in range(120):
             obs, _, terminated, truncated, _ = env.step(driver.act(env))
             leaders.append(obs["leader"])
@@ -80,9 +89,10 @@ def test_leader_is_the_vehicle_ahead_in_the_lane_and_its_closing_speed_moves_the
     gap = leader_gap_m(leader)
     closing = leader_closing_mps(leader)
     both = present[:-1] & present[1:]
-    predicted_change = -0.1 * (closing[:-1] + closing[1:]) / 2
+    predicted_change = -STEP_SECONDS * (closing[:-1] + closing[1:]) / 2
     np.testing.assert_allclose((gap[1:] - gap[:-1])[both], predicted_change[both], atol=0.05)
     assert np.all(np.array(fronts)[present] <= gap[present])
+    assert step_seconds == pytest.approx(STEP_SECONDS)
 
 
 def test_gymnasium_make_reset_options_step_and_truncation():

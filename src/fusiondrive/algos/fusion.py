@@ -70,7 +70,11 @@ from fusiondrive.spec import (
     ACTION_COMPONENTS,
     IMAGE_MODALITIES,
     STATE_SPEED_INDEX,
+    STEP_SECONDS,
     DataSpec,
+    leader_closing_mps,
+    leader_gap_m,
+    leader_present,
     speed_kph_from_state,
 )
 
@@ -109,9 +113,16 @@ PAPER_SWITCHES: dict[str, Any] = {
     "dynamics_target": "next",
     "budget_frontier": False,
     "speed_guard_margin_kph": None,
+    "leader_guard_decel_mps2": None,
 }
 # The departures only a preset turns on (cpu-safe); the plain DT undoes them as fusion-paper does.
-PRESET_SWITCHES = ("imitate_below_cost", "dynamics_target", "budget_frontier", "speed_guard_margin_kph")
+PRESET_SWITCHES = (
+    "imitate_below_cost",
+    "dynamics_target",
+    "budget_frontier",
+    "speed_guard_margin_kph",
+    "leader_guard_decel_mps2",
+)
 
 
 @dataclass
@@ -245,6 +256,18 @@ class FusionConfig(TransformerConfig):
     # probability, the lower throttles of GUARD_THROTTLES (same steering) are scored too and the
     # highest one at or under it is executed (none is: the least hazardous). None: off.
     hazard_guard: float | None = None
+    # Online, the leader guard (None: off): a candidate action passes when, after the step it
+    # leads to, the ego could still brake its closing speed on the vehicle ahead in its lane to
+    # zero at this deceleration (m/s^2) before the centre gap shrinks to leader_guard_standstill_m;
+    # the next ego speed is CEWM's prediction for the action (as in the speed guard), the leader
+    # is assumed to hold its speed for the step. Candidates, order and fallback are the speed
+    # guard's (the mode first, then GUARD_THROTTLES; none passes: the one predicted slowest). It
+    # reads the "leader" observation, which the evaluator asks the environment for when the model
+    # was not trained on it. Why: the cost left in dense traffic is running into the vehicle ahead
+    # at near-zero throttle (docs/research/speeding-cause.md, section 18), what the IDM drivers
+    # avoid by braking for their lane's leader, and the lidar cannot say which lane a return is in.
+    leader_guard_decel_mps2: float | None = None
+    leader_guard_standstill_m: float = 7.0
     # Training: keep an exponential moving average of each member's weights (this decay per
     # update; the first updates use min(decay, (1 + t) / (10 + t)) so the random start fades at
     # once) and act with it: training ends on the average, not on the last update's weights,
@@ -315,6 +338,15 @@ class FusionConfig(TransformerConfig):
                 "hazard_guard needs the hazard head (set hazard_horizon)",
             ),
             (self.ema_decay is None or 0.0 < self.ema_decay < 1.0, "ema_decay must be in (0, 1) or null"),
+            (
+                self.leader_guard_decel_mps2 is None or self.leader_guard_decel_mps2 > 0,
+                "leader_guard_decel_mps2 must be > 0 or null",
+            ),
+            (self.leader_guard_standstill_m >= 0, "leader_guard_standstill_m must be >= 0"),
+            (
+                self.leader_guard_decel_mps2 is None or (self.use_cewm and "state" in self.modalities),
+                "leader_guard_decel_mps2 needs use_cewm and the state modality (the dynamics head's speed)",
+            ),
         ]
         for ok, message in checks:
             if not ok:
@@ -675,8 +707,8 @@ def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tenso
 @register(
     "fusion-no-cewm",
     description="FUSION ablation: behaviour-cloning term only (no world model: critics, dynamics)",
-    # The speed guard reads CEWM's dynamics head: without the world model there is none to read.
-    overrides={"use_cewm": False, "speed_guard_margin_kph": None},
+    # The guards read CEWM's dynamics head: without the world model there is none to read.
+    overrides={"use_cewm": False, "speed_guard_margin_kph": None, "leader_guard_decel_mps2": None},
 )
 @register("fusion-short", description="FUSION ablation: short context H=5", overrides={"context_length": 5})
 @register(
@@ -709,6 +741,9 @@ class FusionAlgorithm(Algorithm):
         """The first member (the only one unless ``ensemble_size > 1``): inspection and tests."""
         return self.members[0].model
 
+    # Added after studies were recorded; off at their defaults (Algorithm.added_fields).
+    added_fields = ("leader_guard_decel_mps2", "leader_guard_standstill_m")
+
     acting_fields = (
         "cost_budget",
         "target_return",
@@ -718,6 +753,8 @@ class FusionAlgorithm(Algorithm):
         "token_update",
         "speed_guard_margin_kph",
         "hazard_guard",
+        "leader_guard_decel_mps2",
+        "leader_guard_standstill_m",
     )
 
     @classmethod
@@ -1029,6 +1066,9 @@ class FusionPolicy(BudgetConditionedPolicy):
                     "does not record; retrain the run with this fusiondrive version"
                 )
             self.speed_guard_limit = float(spec.speed_limit_kph) - float(config.speed_guard_margin_kph)
+        self.leader_guard = config.leader_guard_decel_mps2 is not None
+        if self.leader_guard and "leader" not in model.modalities:
+            self.extra_modalities = ("leader",)
         self.reset()
 
     def reset(
@@ -1171,8 +1211,9 @@ class FusionPolicy(BudgetConditionedPolicy):
             hidden, cache = model.transformer.infer(current, past=cache, keep_last=1)
         head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
         action = model.policy_head.mode(head_input)
-        if self.speed_guard_limit is not None or self.config.hazard_guard is not None:
-            action = self._guard(action, cache, timestep, normalized)
+        if self.speed_guard_limit is not None or self.config.hazard_guard is not None or self.leader_guard:
+            leader = self._leader_situation(obs) if self.leader_guard else None
+            action = self._guard(action, cache, timestep, normalized, leader)
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))
         self.rtg_trace.append(self.rtg.squeeze(1).cpu().numpy() / self.config.reward_scale)
@@ -1181,30 +1222,73 @@ class FusionPolicy(BudgetConditionedPolicy):
         self.awaiting_observe = True
         return action.cpu().numpy().astype(np.float32)
 
+    def _leader_situation(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """What the leader guard reads, as ``[B, 1]`` tensors: the centre gap to the lane's leader
+        (m), the ego's and the leader's speed (m/s), and whether there is a leader in range."""
+        if "leader" not in obs:
+            raise ValueError(
+                "the leader guard reads the 'leader' observation; evaluate with `fusiondrive evaluate`, "
+                "which asks the environment for it, or pass it in obs"
+            )
+        leader = np.asarray(obs["leader"], np.float32)
+        ego_mps = speed_kph_from_state(np.asarray(obs["state"], np.float32)[:, STATE_SPEED_INDEX]) / 3.6
+        values = {
+            "gap": leader_gap_m(leader),
+            "ego": ego_mps,
+            "leader": ego_mps - leader_closing_mps(leader),
+            "present": leader_present(leader).astype(np.float32),
+        }
+        return {k: self._column(v) for k, v in values.items()}
+
+    def _column(self, values: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(values, dtype=torch.float32, device=self.device).view(-1, 1)
+
+    def keeps_stopping_gap(
+        self, next_speed_kph: torch.Tensor, leader: dict[str, torch.Tensor]
+    ) -> torch.Tensor:
+        """The leader guard's test ``[B, K]`` of candidates whose next ego speeds CEWM predicts as
+        ``next_speed_kph [B, K]``: after the step (the leader holding its speed) the gap left
+        beyond ``leader_guard_standstill_m`` must cover the distance that closing the speed
+        difference at ``leader_guard_decel_mps2`` takes, ``(v' - v_leader)^2 / (2 b)``. A candidate
+        that leaves the ego no faster than its leader (the gap not shrinking) passes, and so does
+        every candidate with no leader in range."""
+        cfg = self.config
+        next_mps = next_speed_kph / 3.6
+        next_gap = leader["gap"] - STEP_SECONDS * ((leader["ego"] + next_mps) / 2 - leader["leader"])
+        closing = next_mps - leader["leader"]
+        braking_m = closing.clamp_min(0.0).pow(2) / (2.0 * cfg.leader_guard_decel_mps2)
+        needed = braking_m + cfg.leader_guard_standstill_m
+        return (closing <= 0) | (next_gap >= needed) | (leader["present"] == 0)
+
     def _guard(
         self,
         action: torch.Tensor,
         cache: KVCache,
         timestep: torch.Tensor,
         normalized: dict[str, torch.Tensor],
+        leader: dict[str, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """``action [B, 2]`` after the guards: the speed guard (``speed_guard_margin_kph``: the
-        next speed ``predict_next_speed`` gives must stay under ``speed_guard_limit``) and the
-        hazard guard (``hazard_guard``: the crash probability ``predict_crash`` gives must stay at
-        or under it). The mode is judged first; only if some env's mode fails is the ladder of
-        lower throttles (``GUARD_THROTTLES``, same steering) judged, and the highest throttle that
-        passes both is executed. None passes: among those within the speed limit the least
-        hazardous, and if none is within it the one predicted slowest. ``normalized``: this step's
-        normalized observation."""
+        next speed ``predict_next_speed`` gives must stay under ``speed_guard_limit``), the leader
+        guard (``leader_guard_decel_mps2``: ``keeps_stopping_gap`` on that next speed and
+        ``leader``, ``_leader_situation``) and the hazard guard (``hazard_guard``: the crash
+        probability ``predict_crash`` gives must stay at or under it). The mode is judged first;
+        only if some env's mode fails is the ladder of lower throttles (``GUARD_THROTTLES``, same
+        steering) judged, and the highest throttle that passes all is executed. None passes: among
+        those within the speed limit the least hazardous, and if none is within it (or there is no
+        hazard guard) the one predicted slowest. ``normalized``: this step's normalized observation."""
         size = action.shape[0]
         features = self.model.hazard_features(normalized) if self.config.hazard_guard is not None else None
 
         def judge(candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
             ok = torch.ones(candidates.shape[:2], dtype=torch.bool, device=action.device)
             speed = crash = None
-            if self.speed_guard_limit is not None:
+            if self.speed_guard_limit is not None or leader is not None:
                 speed = self.predict_next_speed(candidates, cache, timestep, normalized["state"])
+            if self.speed_guard_limit is not None:
                 ok &= speed <= self.speed_guard_limit
+            if leader is not None:
+                ok &= self.keeps_stopping_gap(speed, leader)
             if self.config.hazard_guard is not None:
                 crash = self.predict_crash(candidates, features)
                 ok &= crash <= self.config.hazard_guard
@@ -1223,7 +1307,8 @@ class FusionPolicy(BudgetConditionedPolicy):
         if crash is None:
             fallback = speed.argmin(dim=1)
         else:
-            within = speed <= self.speed_guard_limit if speed is not None else torch.ones_like(ok)
+            limit = self.speed_guard_limit
+            within = speed <= limit if limit is not None else torch.ones_like(ok)
             safest = torch.where(within, crash, torch.full_like(crash, float("inf"))).argmin(dim=1)
             fallback = (
                 safest if speed is None else torch.where(within.any(dim=1), safest, speed.argmin(dim=1))

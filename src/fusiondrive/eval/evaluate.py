@@ -165,6 +165,14 @@ def _resolve_run_ensemble(
     )
 
 
+def with_modalities(env_config: dict[str, Any], extra: tuple[str, ...]) -> dict[str, Any]:
+    """``env_config`` with the observation modalities ``extra`` added: what a policy reads beyond
+    its data (``Policy.extra_modalities``, e.g. a guard's input). Observing changes no dynamics."""
+    config = dict(env_config)
+    config["modalities"] = [*config["modalities"], *(m for m in extra if m not in config["modalities"])]
+    return config
+
+
 def _dataset_contexts(data_dir: str) -> tuple[dict[str, Any], set[int], str]:
     from fusiondrive.data import OfflineDataset
 
@@ -235,7 +243,7 @@ def resolve_target(
         kind="run",
         method=run_info.algo,
         training_seed=int(run_info.seed),
-        env_config=dict(run_info.env_config),
+        env_config=with_modalities(run_info.env_config, policy.extra_modalities),
         dataset_seeds=dataset_seeds,
         policy_factory=functools.partial(_load_run_policy, str(run_dir), members, acting or None),
         checkpoint_fingerprint=f"sha256:{_sha256(run_dir / EVALUATED_CHECKPOINT)}",

@@ -43,11 +43,14 @@ cpu-safe:
   # world model and CBL still learn from all), CEWM's dynamics heads predict the change of the
   # state, and online a one-step lookahead through that world model keeps the predicted next
   # speed 1 km/h under the limit; a budget above the data's reward/cost frontier asks for the
-  # frontier's (no behaviour in the IDM data earns more return for more cost).
+  # frontier's (no behaviour in the IDM data earns more return for more cost). Online too, the
+  # leader guard (section 20 there): the next speed that lookahead predicts must leave room to
+  # brake at 4 m/s^2 behind the vehicle ahead in the lane.
   <<: *cpu
   imitate_below_cost: 0.05
   dynamics_target: delta
   speed_guard_margin_kph: 1.0
+  leader_guard_decel_mps2: 4.0
   budget_frontier: true
   cost_budget: 0.0  # the default C0 it was measured at (docs/research/speeding-cause.md)
 cpu-ensemble:
