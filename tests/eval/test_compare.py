@@ -157,3 +157,18 @@ def test_members_of_one_ensemble_are_separate_runs(tmp_path):
     _write(tmp_path / "m1.json", "fusion", 0, "policy-mismatch", seeds, pair, members=[0])
     with pytest.raises(UserError, match=r"training seed 0 \(members \[0\]\)"):
         compare(str(tmp_path / "pair.json"), f"{tmp_path}/m*.json")
+
+
+def test_what_a_method_observes_does_not_stop_a_pairing_but_how_the_traffic_drives_does(tmp_path):
+    """A policy that reads an extra observation (the leader guard's) or another sensor drives the
+    same scenarios: observation modalities are not part of the env config compared."""
+    guarded = {**ENV, "modalities": ["state", "lidar", "leader"]}
+    _write(tmp_path / "a.json", "fusion", 0, "policy-mismatch", [1, 2, 3], [1, 1, 1], env=guarded)
+    other_sensor = {**ENV, "modalities": ["state"]}
+    _write(tmp_path / "b.json", "bc-safe", 0, "policy-mismatch", [1, 2, 3], [0, 1, 1], env=other_sensor)
+    (result,) = compare(str(tmp_path / "a.json"), str(tmp_path / "b.json"))
+    assert result.gaps[0].metric == "success" and result.gaps[0].gap == pytest.approx(1 / 3)
+    denser = {**ENV, "traffic_density": 0.2, "modalities": ["state"]}
+    _write(tmp_path / "b.json", "bc-safe", 0, "policy-mismatch", [1, 2, 3], [0, 1, 1], env=denser)
+    with pytest.raises(UserError, match="different env configs"):
+        compare(str(tmp_path / "a.json"), str(tmp_path / "b.json"))

@@ -98,6 +98,15 @@ def _describe(key: tuple[Any, tuple[int, ...] | None]) -> str:
     return f"training seed {seed}" + ("" if members is None else f" (members {list(members)})")
 
 
+def driven_config(env_config: Any) -> Any:
+    """What an evaluation's env config says of the driving: everything but the observation
+    modalities, which change no dynamics (methods observing different sensors, or a policy that
+    reads an extra observation, ``Policy.extra_modalities``, drive the same scenarios)."""
+    if not isinstance(env_config, dict):
+        return env_config
+    return {k: v for k, v in env_config.items() if k != "modalities"}
+
+
 def load_sides(evaluations: list[dict[str, Any]], option: str, label: str | None = None) -> dict[str, Side]:
     """One method's evaluations, grouped by setting; episodes of one training seed may be split
     over several files (seed ranges), but a scenario seed may appear once per run."""
@@ -109,11 +118,12 @@ def load_sides(evaluations: list[dict[str, Any]], option: str, label: str | None
     for evaluation in evaluations:
         config = evaluation["config"]
         setting = str(config["setting"])
+        driven = driven_config(config.get("env_config"))
         side = sides.setdefault(
             setting,
-            Side(label or methods[0], setting, {}, config.get("env_config"), config.get("density_factor")),
+            Side(label or methods[0], setting, {}, driven, config.get("density_factor")),
         )
-        if config.get("env_config") != side.env_config or config.get("density_factor") != side.density_factor:
+        if driven != side.env_config or config.get("density_factor") != side.density_factor:
             raise UserError(
                 f"{option}: {evaluation['path']} was evaluated with another env config than the other "
                 f"{setting} files; compare evaluations of one env config"
