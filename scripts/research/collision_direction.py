@@ -17,12 +17,10 @@ import collections
 import statistics
 
 import numpy as np
+from _drive import drive
 
-from fusiondrive.envs.safe_drive import make_safe_drive_env
-from fusiondrive.eval.evaluate import plan_episodes, resolve_target, setting_env_config
-from fusiondrive.spec import ACTION_COMPONENTS, LIDAR_BEAMS, LIDAR_RANGE_M, front_gap_m
+from fusiondrive.spec import ACTION_COMPONENTS, LIDAR_BEAMS, LIDAR_RANGE_M, VALIDATION_SEED_START, front_gap_m
 
-VALIDATION_START = 2_000_000
 THROTTLE = ACTION_COMPONENTS.index("throttle")
 # Sectors of the nearest lidar return, in degrees clockwise from the heading.
 SECTORS = (("front", -30, 30), ("right", 30, 150), ("rear", 150, 210), ("left", 210, 330))
@@ -44,32 +42,28 @@ def main() -> None:
     parser.add_argument("--density-factor", type=float)
     parser.add_argument("--roads", default="curve,ramp,roundabout")
     parser.add_argument("--episodes", type=int, default=30)
-    parser.add_argument("--start-seed", type=int, default=VALIDATION_START)
+    parser.add_argument("--start-seed", type=int, default=VALIDATION_SEED_START)
     parser.add_argument("--act", action="append", default=[], help="acting setting KEY=VALUE")
     args = parser.parse_args()
-    if args.start_seed < VALIDATION_START:
-        raise SystemExit(f"--start-seed must be a validation seed (>= {VALIDATION_START})")
     acting = {k: float(v) for k, v in (item.split("=", 1) for item in args.act)}
-    info = resolve_target(args.target, args.data, None, acting or None)
-    roads = tuple(args.roads.split(","))
-    config = setting_env_config(info.env_config, args.setting, roads, args.density_factor)
-    env, policy = make_safe_drive_env(config), info.policy_factory()
     crashes, counts = [], collections.Counter()
-    for seed, road in plan_episodes(args.start_seed, args.episodes, config["roads"]):
-        obs, _ = env.reset(seed=seed, options={"road": road})
-        policy.reset(1, envs=[env])
-        speeds, throttles, gaps, done, info_step = [], [], [], False, {}
-        while not done:
-            action = policy.act({k: np.asarray(v)[None] for k, v in obs.items()})
-            obs, reward, terminated, truncated, info_step = env.step(np.asarray(action, np.float32)[0])
-            policy.observe(np.array([reward], np.float32), np.array([info_step["cost"]], np.float32))
-            speeds.append(float(info_step["speed_kph"]))
-            throttles.append(float(action[0, THROTTLE]))
-            gaps.append(float(front_gap_m(obs["lidar"])))
-            done = terminated or truncated or bool(info_step["collision"])
+    episodes = drive(
+        args.target,
+        setting=args.setting,
+        roads=tuple(args.roads.split(",")),
+        episodes=args.episodes,
+        density_factor=args.density_factor,
+        start_seed=args.start_seed,
+        data=args.data,
+        acting=acting,
+    )
+    for seed, road, steps, _ in episodes:
+        speeds = [float(step.info["speed_kph"]) for step in steps]
+        throttles = [float(step.action[THROTTLE]) for step in steps]
+        gaps = [float(front_gap_m(step.next_obs["lidar"])) for step in steps]
         counts[road] += 1
-        if info_step.get("collision"):
-            lidar = np.asarray(obs["lidar"])
+        if steps[-1].info.get("collision"):
+            lidar = np.asarray(steps[-1].next_obs["lidar"])
             beam = int(lidar.argmin())
             crashes.append(
                 {
@@ -85,7 +79,6 @@ def main() -> None:
                     "distance_m": float(lidar[beam]) * LIDAR_RANGE_M,
                 }
             )
-    env.close()
     print(f"{args.target} | {args.setting} x{args.density_factor or ''} | seeds {args.start_seed}..")
     for c in crashes:
         print(

@@ -13,13 +13,10 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
+from _drive import drive
 
-from fusiondrive.envs.safe_drive import make_safe_drive_env
-from fusiondrive.eval.evaluate import plan_episodes, resolve_target, setting_env_config, with_modalities
 from fusiondrive.spec import ACTION_COMPONENTS, leader_closing_mps, leader_gap_m
 
-VALIDATION_START = 2_000_000
 THROTTLE = ACTION_COMPONENTS.index("throttle")
 
 
@@ -32,32 +29,26 @@ def main() -> None:
     parser.add_argument("--density-factor", type=float, default=2.0)
     args = parser.parse_args()
     acting = {"leader_guard_decel_mps2": None if args.guard == "off" else float(args.guard)}
-    info = resolve_target(args.run, None, None, acting)
-    config = with_modalities(info.env_config, ("leader",))  # shown even when the guard is off
-    roads = tuple(args.roads.split(","))
-    config = setting_env_config(config, "dynamics-mismatch", roads, args.density_factor)
-    env, policy = make_safe_drive_env(config), info.policy_factory()
-    try:
-        for seed, road in plan_episodes(VALIDATION_START, args.episodes, config["roads"]):
-            obs, _ = env.reset(seed=seed, options={"road": road})
-            policy.reset(1, envs=[env])
-            trace, done, step_info = [], False, {}
-            while not done:
-                action = policy.act({k: np.asarray(v)[None] for k, v in obs.items()})
-                trace.append((float(leader_gap_m(obs["leader"])), float(leader_closing_mps(obs["leader"])),
-                              float(action[0, THROTTLE])))  # fmt: skip
-                obs, reward, terminated, truncated, step_info = env.step(np.asarray(action, np.float32)[0])
-                policy.observe(np.array([reward], np.float32), np.array([step_info["cost"]], np.float32))
-                done = terminated or truncated or bool(step_info["collision"])
-            acted = int(sum(bool(step[0]) for step in policy.guard_trace))
-            last = " ".join(f"{g:.0f}/{c:+.1f}/{t:+.1f}" for g, c, t in trace[-12::2])
-            print(
-                f"{road:<12} {seed} steps {len(trace):4d} collision {bool(step_info['collision'])!s:<5} "
-                f"guard acted {acted:3d} | last 1.2 s gap/closing/throttle: {last}",
-                flush=True,
-            )
-    finally:
-        env.close()
+    episodes = drive(
+        args.run,
+        setting="dynamics-mismatch",
+        roads=tuple(args.roads.split(",")),
+        episodes=args.episodes,
+        density_factor=args.density_factor,
+        acting=acting,
+        extra_modalities=("leader",),  # shown even when the guard is off
+    )
+    for seed, road, steps, policy in episodes:
+        acted = int(sum(bool(step[0]) for step in policy.guard_trace))
+        last = " ".join(
+            f"{leader_gap_m(s.obs['leader']):.0f}/{leader_closing_mps(s.obs['leader']):+.1f}/{s.action[THROTTLE]:+.1f}"
+            for s in steps[-12::2]
+        )
+        print(
+            f"{road:<12} {seed} steps {len(steps):4d} collision {bool(steps[-1].info['collision'])!s:<5} "
+            f"guard acted {acted:3d} | last 1.2 s gap/closing/throttle: {last}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":
