@@ -587,9 +587,9 @@ def _evaluate(
     seeds = [seed for seed, _ in plan]
     overlap = check_seed_overlap(seeds, info.dataset_seeds, allow_seed_overlap)
     policy_modalities = tuple(env_config["modalities"])
-    if record_frames and "bev" not in policy_modalities:
+    if record_frames:
         # Rendering the BEV changes no dynamics; the policy keeps seeing only its own modalities.
-        env_config["modalities"] = [*policy_modalities, "bev"]
+        env_config = with_modalities(env_config, ("bev",))
     out_path = Path(out) if out is not None else default_out_path(info, setting, start_seed, episodes)
     if out_path.suffix != ".json":
         raise UserError(f"--out must name a .json file, got {str(out_path)!r}")
