@@ -4,8 +4,13 @@ direction of the nearest lidar return at the crash (front: the ego ran into some
 rear: something ran into it; left or right: a merge, a lane change or a crossing vehicle).
 
     python scripts/research/collision_direction.py RUN --setting dynamics-mismatch --density-factor 2 \
-        --roads curve,ramp,roundabout --episodes 30 [--start-seed 2000000] [--act KEY=VALUE ...]
+        --roads curve,ramp,roundabout --episodes 30 [--start-seed 2000000] [--act KEY=VALUE ...] \
+        [--episode-summary] [--last-steps 12]
     python scripts/research/collision_direction.py expert:cautious --data DATA ...
+
+``--episode-summary`` adds a line per episode (outcome, length, top and mean speed, the share of
+steps at full throttle); ``--last-steps N`` the last N steps before each collision (speed,
+steering, throttle, the lane's leader).
 
 Validation scenario seeds only (from 2,000,000): the question is asked to choose what to try next.
 """
@@ -19,9 +24,20 @@ import statistics
 import numpy as np
 from _drive import drive
 
-from fusiondrive.spec import ACTION_COMPONENTS, LIDAR_BEAMS, LIDAR_RANGE_M, VALIDATION_SEED_START, front_gap_m
+from fusiondrive.spec import (
+    ACTION_COMPONENTS,
+    LIDAR_BEAMS,
+    LIDAR_RANGE_M,
+    VALIDATION_SEED_START,
+    front_gap_m,
+    leader_closing_mps,
+    leader_gap_m,
+    leader_present,
+)
 
 THROTTLE = ACTION_COMPONENTS.index("throttle")
+STEERING = ACTION_COMPONENTS.index("steering")
+FULL_THROTTLE = 0.9
 # Sectors of the nearest lidar return, in degrees clockwise from the heading.
 SECTORS = (("front", -30, 30), ("right", 30, 150), ("rear", 150, 210), ("left", 210, 330))
 
@@ -34,6 +50,28 @@ def sector(beam: int) -> str:
     return "front"
 
 
+def episode_line(seed: int, road: str, steps: list, speeds: list[float], throttles: list[float]) -> str:
+    last = steps[-1].info
+    outcome = "collision" if last.get("collision") else "arrived" if last.get("success") else "other"
+    full = statistics.mean(t > FULL_THROTTLE for t in throttles)
+    return (
+        f"  episode {road:<11} seed {seed} {outcome:<9} {len(steps):>4} steps, "
+        f"top {max(speeds):5.1f} km/h, mean {statistics.mean(speeds):5.1f} km/h, "
+        f"full throttle on {full:.0%} of steps"
+    )
+
+
+def step_line(step) -> str:
+    leader = np.asarray(step.obs["leader"])
+    if leader_present(leader):
+        gap, closing = float(leader_gap_m(leader)), float(leader_closing_mps(leader))
+        ahead = f"leader {gap:4.1f} m closing {closing:+.1f} m/s"
+    else:
+        ahead = "no leader in the lane"
+    speed, steering, throttle = float(step.info["speed_kph"]), step.action[STEERING], step.action[THROTTLE]
+    return f"    {speed:5.1f} km/h, steering {steering:+.2f}, throttle {throttle:+.2f}, {ahead}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("target", help="a run directory or expert:<level>")
@@ -44,6 +82,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--start-seed", type=int, default=VALIDATION_SEED_START)
     parser.add_argument("--act", action="append", default=[], help="acting setting KEY=VALUE")
+    parser.add_argument("--episode-summary", action="store_true", help="a line per episode")
+    parser.add_argument("--last-steps", type=int, default=0, help="print the last N steps of each collision")
     args = parser.parse_args()
     acting = {k: float(v) for k, v in (item.split("=", 1) for item in args.act)}
     crashes, counts = [], collections.Counter()
@@ -56,12 +96,19 @@ def main() -> None:
         start_seed=args.start_seed,
         data=args.data,
         acting=acting,
+        extra_modalities=("leader",) if args.last_steps else (),
     )
     for seed, road, steps, _ in episodes:
         speeds = [float(step.info["speed_kph"]) for step in steps]
         throttles = [float(step.action[THROTTLE]) for step in steps]
         gaps = [float(front_gap_m(step.next_obs["lidar"])) for step in steps]
         counts[road] += 1
+        if args.episode_summary:
+            print(episode_line(seed, road, steps, speeds, throttles))
+        if steps[-1].info.get("collision") and args.last_steps:
+            print(f"  last steps before the collision, {road} seed {seed}:")
+            for step in steps[-args.last_steps :]:
+                print(step_line(step))
         if steps[-1].info.get("collision"):
             lidar = np.asarray(steps[-1].next_obs["lidar"])
             beam = int(lidar.argmin())
