@@ -8,8 +8,8 @@
 # START_SEED: the first of the 120 scenarios (the earlier 60 start 60 below it); DATA: the dataset
 # the runs were trained on (the expert's env config comes from it). Writes
 # OUT/<expert|G-<run name>>-<pm|dm|st>.json, 120 episodes each, one worker; an existing file is
-# kept, so a stopped run resumes. Section 21 of docs/research/speeding-cause.md ran it for data-s7
-# (1000060) and data-s2 (1600060).
+# kept, so a stopped run resumes. Section 21 of docs/research/speeding-cause.md ran these same
+# evaluate commands (as a two-worker queue) for data-s7 (1000060) and data-s2 (1600060).
 set -eu
 OUT=$1
 START=$2
