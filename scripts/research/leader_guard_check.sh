@@ -16,14 +16,11 @@ RUNS=$3
 SETTINGS=${4:-"pm dm st"}
 mkdir -p "$OUT"
 export SDL_AUDIODRIVER=dummy
+# shellcheck source=scripts/research/_settings.sh
+. "$(dirname "$0")/_settings.sh"
 for run in $RUNS; do
   for setting in $SETTINGS; do
-    case $setting in
-      pm) flags="--setting policy-mismatch" ;;
-      dm) flags="--setting dynamics-mismatch" ;;
-      st) flags="--setting dynamics-mismatch --density-factor 2" ;;
-      *) echo "unknown setting $setting (pm, dm or st)" >&2; exit 2 ;;
-    esac
+    flags=$(setting_flags "$setting") || exit 2
     out="$OUT/G-$(basename "$run")-$setting.json"
     [ -f "$out" ] && continue
     # shellcheck disable=SC2086

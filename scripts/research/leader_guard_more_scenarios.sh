@@ -17,13 +17,8 @@ DATA=$3
 RUNS=$4
 mkdir -p "$OUT"
 export SDL_AUDIODRIVER=dummy
-flags() {
-  case $1 in
-    pm) echo "--setting policy-mismatch" ;;
-    dm) echo "--setting dynamics-mismatch" ;;
-    st) echo "--setting dynamics-mismatch --density-factor 2" ;;
-  esac
-}
+# shellcheck source=scripts/research/_settings.sh
+. "$(dirname "$0")/_settings.sh"
 evaluate() {
   local out=$1
   shift
@@ -34,9 +29,9 @@ evaluate() {
 # Settings in the outer loop: a stopped run leaves whole settings (every run and the expert) done.
 for setting in st dm pm; do
   # shellcheck disable=SC2046
-  evaluate "$OUT/expert-$setting.json" expert:cautious --data "$DATA" $(flags $setting)
+  evaluate "$OUT/expert-$setting.json" expert:cautious --data "$DATA" $(setting_flags $setting)
   for run in $RUNS; do
     # shellcheck disable=SC2046
-    evaluate "$OUT/G-$(basename "$run")-$setting.json" "$run" $(flags $setting) --act leader_guard_decel_mps2=4
+    evaluate "$OUT/G-$(basename "$run")-$setting.json" "$run" $(setting_flags $setting) --act leader_guard_decel_mps2=4
   done
 done
