@@ -105,11 +105,11 @@ def main() -> None:
         counts[road] += 1
         if args.episode_summary:
             print(episode_line(seed, road, steps, speeds, throttles))
-        if steps[-1].info.get("collision") and args.last_steps:
-            print(f"  last steps before the collision, {road} seed {seed}:")
-            for step in steps[-args.last_steps :]:
-                print(step_line(step))
         if steps[-1].info.get("collision"):
+            if args.last_steps:
+                print(f"  last steps before the collision, {road} seed {seed}:")
+                for step in steps[-args.last_steps :]:
+                    print(step_line(step))
             lidar = np.asarray(steps[-1].next_obs["lidar"])
             beam = int(lidar.argmin())
             crashes.append(
