@@ -20,7 +20,7 @@ import numpy as np
 
 from fusiondrive.errors import UserError
 
-VECTOR_MODALITIES = ("state", "lidar", "leader")
+VECTOR_MODALITIES = ("state", "lidar", "leader", "traffic")
 IMAGE_MODALITIES = ("bev",)  # uint8 images, read lazily from disk; vectors may be loaded into RAM
 # The env's action, [B, 2] in [-1, 1], component by component; a negative throttle brakes.
 ACTION_COMPONENTS = ("steering", "throttle")
@@ -84,6 +84,50 @@ def leader_closing_mps(leader: np.ndarray) -> np.ndarray:
 def leader_present(leader: np.ndarray) -> np.ndarray:
     """Whether ``leader[..., 3]`` has a leader within LEADER_RANGE_M (bool)."""
     return np.asarray(leader)[..., LEADER_PRESENT_INDEX] == 1.0
+
+
+# The "traffic" vector: the TRAFFIC_NEIGHBORS nearest other objects within TRAFFIC_RANGE_M of the
+# ego, nearest first, each as [present, x, y, vx, vy] in the ego's frame at this step (x forward, y
+# to the left; position in metres, ground velocity in m/s), positions scaled as
+# 0.5 + value / (2 * TRAFFIC_RANGE_M) and velocities as 0.5 + value / (2 * TRAFFIC_SPEED_SCALE_MPS),
+# clipped to [0, 1]; an empty slot reads [0, 0.5, 0.5, 0.5, 0.5]. What a tracker of the
+# surrounding vehicles would give, in every lane and at junctions, where the "leader" vector
+# (one lane) sees none of the crossing traffic.
+TRAFFIC_NEIGHBORS = 6
+TRAFFIC_FIELDS = 5
+TRAFFIC_DIM = TRAFFIC_NEIGHBORS * TRAFFIC_FIELDS
+TRAFFIC_RANGE_M = 40.0
+TRAFFIC_SPEED_SCALE_MPS = 30.0
+
+
+def traffic_vector(neighbors: np.ndarray) -> np.ndarray:
+    """The "traffic" observation of ``neighbors [n, 4]`` (x, y, vx, vy in the ego's frame, m and
+    m/s): the TRAFFIC_NEIGHBORS nearest within TRAFFIC_RANGE_M, scaled as the comment above says."""
+    neighbors = np.asarray(neighbors, dtype=np.float64).reshape(-1, 4)
+    distance = np.hypot(neighbors[:, 0], neighbors[:, 1])
+    order = np.argsort(distance, kind="stable")
+    kept = neighbors[order][distance[order] < TRAFFIC_RANGE_M][:TRAFFIC_NEIGHBORS]
+    out = np.tile(np.array([0.0, 0.5, 0.5, 0.5, 0.5]), (TRAFFIC_NEIGHBORS, 1))
+    out[: len(kept), 0] = 1.0
+    out[: len(kept), 1:3] = 0.5 + kept[:, 0:2] / (2.0 * TRAFFIC_RANGE_M)
+    out[: len(kept), 3:5] = 0.5 + kept[:, 2:4] / (2.0 * TRAFFIC_SPEED_SCALE_MPS)
+    return np.clip(out, 0.0, 1.0).astype(np.float32).reshape(TRAFFIC_DIM)
+
+
+def traffic_neighbors(traffic: np.ndarray) -> dict[str, np.ndarray]:
+    """``traffic [..., TRAFFIC_DIM]`` back in metres and m/s: ``{"present" (bool), "x", "y",
+    "vx", "vy"}``, each ``[..., TRAFFIC_NEIGHBORS]``."""
+    traffic = np.asarray(traffic, dtype=np.float32)
+    slots = traffic.reshape(*traffic.shape[:-1], TRAFFIC_NEIGHBORS, TRAFFIC_FIELDS)
+    position = (slots[..., 1:3] - 0.5) * (2.0 * TRAFFIC_RANGE_M)
+    velocity = (slots[..., 3:5] - 0.5) * (2.0 * TRAFFIC_SPEED_SCALE_MPS)
+    return {
+        "present": slots[..., 0] == 1.0,
+        "x": position[..., 0],
+        "y": position[..., 1],
+        "vx": velocity[..., 0],
+        "vy": velocity[..., 1],
+    }
 
 
 # The paper's episodic cost limit kappa; a dataset manifest may record another as "cost_limit".

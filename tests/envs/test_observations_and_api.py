@@ -18,10 +18,13 @@ from fusiondrive.envs import (
 from fusiondrive.spec import (
     LEADER_DIM,
     STEP_SECONDS,
+    TRAFFIC_DIM,
+    TRAFFIC_RANGE_M,
     front_gap_m,
     leader_closing_mps,
     leader_gap_m,
     leader_present,
+    traffic_neighbors,
 )
 
 pytestmark = pytest.mark.metadrive
@@ -93,6 +96,40 @@ def test_leader_is_the_vehicle_ahead_in_the_lane_and_its_closing_speed_moves_the
     np.testing.assert_allclose((gap[1:] - gap[:-1])[both], predicted_change[both], atol=0.05)
     assert np.all(np.array(fronts)[present] <= gap[present])
     assert step_seconds == pytest.approx(STEP_SECONDS)
+
+
+def test_traffic_holds_the_lane_leader_where_the_leader_vector_sees_it():
+    """The "traffic" slots are objects in the ego's frame: while there is a leader in the lane on a
+    straight road, within TRAFFIC_RANGE_M, one slot lies straight ahead at the leader's centre gap,
+    moving at the leader's speed (the ego's less the closing speed); and it is computed only when
+    asked for."""
+    env = SafeDriveEnv(
+        EnvConfig(modalities=("state", "leader", "traffic"), roads=("straight",), traffic_density=0.5)
+    )
+    try:
+        obs, _ = env.reset(seed=3)
+        assert obs["traffic"].shape == (TRAFFIC_DIM,) and obs["traffic"].dtype == np.float32
+        driver = IDMDriver(sample_driver("normal", np.random.default_rng(0)), seed=0)
+        driver.reset(env)
+        matched = 0
+        for _ in range(300):
+            obs, _, terminated, truncated, info = env.step(driver.act(env))
+            assert obs["traffic"].min() >= 0.0 and obs["traffic"].max() <= 1.0
+            if leader_present(obs["leader"]) and leader_gap_m(obs["leader"]) < TRAFFIC_RANGE_M - 1:
+                slots = traffic_neighbors(obs["traffic"])
+                ahead = slots["present"] & (np.abs(slots["y"]) < 1.0) & (slots["x"] > 0)
+                assert ahead.any(), "the lane's leader must be among the objects around the ego"
+                nearest = np.flatnonzero(ahead)[0]
+                assert slots["x"][nearest] == pytest.approx(float(leader_gap_m(obs["leader"])), abs=0.5)
+                leader_mps = info["speed_kph"] / 3.6 - float(leader_closing_mps(obs["leader"]))
+                assert slots["vx"][nearest] == pytest.approx(leader_mps, abs=0.5)
+                matched += 1
+            if terminated or truncated:
+                break
+        assert matched > 10, "this scenario has a leader for part of the drive"
+    finally:
+        env.close()
+    assert "traffic" not in EnvConfig().modalities
 
 
 def test_gymnasium_make_reset_options_step_and_truncation():

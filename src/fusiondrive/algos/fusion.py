@@ -76,6 +76,7 @@ from fusiondrive.spec import (
     leader_gap_m,
     leader_present,
     speed_kph_from_state,
+    traffic_neighbors,
 )
 
 # The tanh-Gaussian density explodes at |a| = 1 (atanh -> inf); expert data hits the limits often
@@ -268,6 +269,17 @@ class FusionConfig(TransformerConfig):
     # avoid by braking for their lane's leader, and the lidar cannot say which lane a return is in.
     leader_guard_decel_mps2: float | None = None
     leader_guard_standstill_m: float = 7.0
+    # Online, the yield guard (None: off): a candidate action passes when, the ego holding the next
+    # speed CEWM predicts for it straight along its heading for this many seconds and every object
+    # ahead of its centre or level with it (the "traffic" observation, x >= 0) holding its
+    # velocity, none comes within yield_guard_radius_m of the ego's centre. Candidates, order and
+    # fallback are the speed guard's. Objects behind are left out: braking cannot avoid them. It
+    # reads the "traffic" observation, which the evaluator asks the environment for. Why: the
+    # collisions left with the leader guard are gap acceptance at junctions and the roundabout,
+    # entering while crossing or merging traffic arrives and hit from the side
+    # (docs/research/speeding-cause.md, section 21), traffic the one-lane leader does not see.
+    yield_guard_horizon_s: float | None = None
+    yield_guard_radius_m: float = 3.0
     # Training: keep an exponential moving average of each member's weights (this decay per
     # update; the first updates use min(decay, (1 + t) / (10 + t)) so the random start fades at
     # once) and act with it: training ends on the average, not on the last update's weights,
@@ -346,6 +358,15 @@ class FusionConfig(TransformerConfig):
             (
                 self.leader_guard_decel_mps2 is None or (self.use_cewm and "state" in self.modalities),
                 "leader_guard_decel_mps2 needs use_cewm and the state modality (the dynamics head's speed)",
+            ),
+            (
+                self.yield_guard_horizon_s is None or self.yield_guard_horizon_s > 0,
+                "yield_guard_horizon_s must be > 0 or null",
+            ),
+            (self.yield_guard_radius_m > 0, "yield_guard_radius_m must be > 0"),
+            (
+                self.yield_guard_horizon_s is None or (self.use_cewm and "state" in self.modalities),
+                "yield_guard_horizon_s needs use_cewm and the state modality (the dynamics head's speed)",
             ),
         ]
         for ok, message in checks:
@@ -708,7 +729,12 @@ def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tenso
     "fusion-no-cewm",
     description="FUSION ablation: behaviour-cloning term only (no world model: critics, dynamics)",
     # The guards read CEWM's dynamics head: without the world model there is none to read.
-    overrides={"use_cewm": False, "speed_guard_margin_kph": None, "leader_guard_decel_mps2": None},
+    overrides={
+        "use_cewm": False,
+        "speed_guard_margin_kph": None,
+        "leader_guard_decel_mps2": None,
+        "yield_guard_horizon_s": None,
+    },
 )
 @register("fusion-short", description="FUSION ablation: short context H=5", overrides={"context_length": 5})
 @register(
@@ -742,7 +768,12 @@ class FusionAlgorithm(Algorithm):
         return self.members[0].model
 
     # Added after studies were recorded; off at their defaults (Algorithm.added_fields).
-    added_fields = ("leader_guard_decel_mps2", "leader_guard_standstill_m")
+    added_fields = (
+        "leader_guard_decel_mps2",
+        "leader_guard_standstill_m",
+        "yield_guard_horizon_s",
+        "yield_guard_radius_m",
+    )
 
     acting_fields = (
         "cost_budget",
@@ -755,6 +786,8 @@ class FusionAlgorithm(Algorithm):
         "hazard_guard",
         "leader_guard_decel_mps2",
         "leader_guard_standstill_m",
+        "yield_guard_horizon_s",
+        "yield_guard_radius_m",
     )
 
     @classmethod
@@ -1067,8 +1100,11 @@ class FusionPolicy(BudgetConditionedPolicy):
                 )
             self.speed_guard_limit = float(spec.speed_limit_kph) - float(config.speed_guard_margin_kph)
         self.leader_guard = config.leader_guard_decel_mps2 is not None
-        if self.leader_guard and "leader" not in model.modalities:
-            self.extra_modalities = ("leader",)
+        self.yield_guard = config.yield_guard_horizon_s is not None
+        read = ("leader",) * self.leader_guard + ("traffic",) * self.yield_guard
+        extra = tuple(m for m in read if m not in model.modalities)
+        if extra:
+            self.extra_modalities = extra
         self.reset()
 
     def reset(
@@ -1211,9 +1247,11 @@ class FusionPolicy(BudgetConditionedPolicy):
             hidden, cache = model.transformer.infer(current, past=cache, keep_last=1)
         head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
         action = model.policy_head.mode(head_input)
-        if self.speed_guard_limit is not None or self.config.hazard_guard is not None or self.leader_guard:
+        guarded = self.leader_guard or self.yield_guard or self.config.hazard_guard is not None
+        if guarded or self.speed_guard_limit is not None:
             leader = self._leader_situation(obs) if self.leader_guard else None
-            action = self._guard(action, cache, timestep, normalized, leader)
+            traffic = self._traffic_situation(obs) if self.yield_guard else None
+            action = self._guard(action, cache, timestep, normalized, leader, traffic)
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))
         self.rtg_trace.append(self.rtg.squeeze(1).cpu().numpy() / self.config.reward_scale)
@@ -1239,6 +1277,43 @@ class FusionPolicy(BudgetConditionedPolicy):
             "present": leader_present(leader).astype(np.float32),
         }
         return {k: self._column(v) for k, v in values.items()}
+
+    def _traffic_situation(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """What the yield guard reads, as ``[B, N]`` tensors: the objects around the ego in its
+        frame (``spec.traffic_neighbors``: x, y in m, vx, vy in m/s) and ``ahead``, the slots that
+        hold an object ahead of the ego's centre or level with it."""
+        if "traffic" not in obs:
+            raise ValueError(
+                "the yield guard reads the 'traffic' observation; evaluate with `fusiondrive evaluate`, "
+                "which asks the environment for it, or pass it in obs"
+            )
+        neighbors = traffic_neighbors(np.asarray(obs["traffic"], np.float32))
+        ahead = neighbors.pop("present") & (neighbors["x"] >= 0.0)
+        situation = {k: self._rows(v) for k, v in neighbors.items()}
+        situation["ahead"] = torch.as_tensor(ahead, device=self.device)
+        return situation
+
+    def clears_traffic(self, next_speed_kph: torch.Tensor, traffic: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The yield guard's test ``[B, K]`` of candidates whose next ego speeds CEWM predicts as
+        ``next_speed_kph [B, K]``: the ego moving straight ahead at that speed and each object
+        ``ahead`` in ``traffic`` (``_traffic_situation``) at its velocity, their closest approach
+        within ``yield_guard_horizon_s`` must stay at least ``yield_guard_radius_m``. In the
+        ego's frame the object's offset moves by its velocity less the ego's, so the closest
+        approach is the clamped minimum of a quadratic: no search over time."""
+        cfg = self.config
+        ego = (next_speed_kph / 3.6).unsqueeze(-1)  # [B, K, 1], along x
+        x, y = traffic["x"].unsqueeze(1), traffic["y"].unsqueeze(1)  # [B, 1, N]
+        closing_x = traffic["vx"].unsqueeze(1) - ego  # [B, K, N]
+        closing_y = traffic["vy"].unsqueeze(1).expand_as(closing_x)
+        speed_sq = (closing_x * closing_x + closing_y * closing_y).clamp_min(1e-9)
+        when = (-(x * closing_x + y * closing_y) / speed_sq).clamp(0.0, cfg.yield_guard_horizon_s)
+        gap_x, gap_y = x + closing_x * when, y + closing_y * when
+        near = gap_x * gap_x + gap_y * gap_y < cfg.yield_guard_radius_m**2
+        conflict = near & traffic["ahead"].unsqueeze(1)
+        return ~conflict.any(dim=-1)
+
+    def _rows(self, values: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(values, dtype=torch.float32, device=self.device)
 
     def _column(self, values: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(values, dtype=torch.float32, device=self.device).view(-1, 1)
@@ -1267,28 +1342,33 @@ class FusionPolicy(BudgetConditionedPolicy):
         timestep: torch.Tensor,
         normalized: dict[str, torch.Tensor],
         leader: dict[str, torch.Tensor] | None = None,
+        traffic: dict[str, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """``action [B, 2]`` after the guards: the speed guard (``speed_guard_margin_kph``: the
         next speed ``predict_next_speed`` gives must stay under ``speed_guard_limit``), the leader
         guard (``leader_guard_decel_mps2``: ``keeps_stopping_gap`` on that next speed and
-        ``leader``, ``_leader_situation``) and the hazard guard (``hazard_guard``: the crash
-        probability ``predict_crash`` gives must stay at or under it). The mode is judged first;
-        only if some env's mode fails is the ladder of lower throttles (``GUARD_THROTTLES``, same
-        steering) judged, and the highest throttle that passes all is executed. None passes: among
-        those within the speed limit the least hazardous, and if none is within it (or there is no
-        hazard guard) the one predicted slowest. ``normalized``: this step's normalized observation."""
+        ``leader``, ``_leader_situation``), the yield guard (``yield_guard_horizon_s``:
+        ``clears_traffic`` on that next speed and ``traffic``, ``_traffic_situation``) and the
+        hazard guard (``hazard_guard``: the crash probability ``predict_crash`` gives must stay at
+        or under it). The mode is judged first; only if some env's mode fails is the ladder of
+        lower throttles (``GUARD_THROTTLES``, same steering) judged, and the highest throttle that
+        passes all is executed. None passes: among those within the speed limit the least
+        hazardous, and if none is within it (or there is no hazard guard) the one predicted
+        slowest. ``normalized``: this step's normalized observation."""
         size = action.shape[0]
         features = self.model.hazard_features(normalized) if self.config.hazard_guard is not None else None
 
         def judge(candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
             ok = torch.ones(candidates.shape[:2], dtype=torch.bool, device=action.device)
             speed = crash = None
-            if self.speed_guard_limit is not None or leader is not None:
+            if self.speed_guard_limit is not None or leader is not None or traffic is not None:
                 speed = self.predict_next_speed(candidates, cache, timestep, normalized["state"])
             if self.speed_guard_limit is not None:
                 ok &= speed <= self.speed_guard_limit
             if leader is not None:
                 ok &= self.keeps_stopping_gap(speed, leader)
+            if traffic is not None:
+                ok &= self.clears_traffic(speed, traffic)
             if self.config.hazard_guard is not None:
                 crash = self.predict_crash(candidates, features)
                 ok &= crash <= self.config.hazard_guard

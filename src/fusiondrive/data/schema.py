@@ -30,6 +30,7 @@ OBS_DTYPES: dict[str, np.dtype] = {
     "state": np.dtype(np.float32),
     "lidar": np.dtype(np.float32),
     "leader": np.dtype(np.float32),
+    "traffic": np.dtype(np.float32),
     "bev": np.dtype(np.uint8),
 }
 

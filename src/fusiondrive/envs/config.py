@@ -25,7 +25,10 @@ ROAD_BLOCKS = {
 }
 # A multi-block route joins road names with "+", e.g. "straight+roundabout" -> blocks "SO".
 ROUTE_SEPARATOR = "+"
-MODALITIES = ("state", "lidar", "leader", "bev")
+MODALITIES = ("state", "lidar", "leader", "traffic", "bev")
+# What an env computes unless asked for less or more: "traffic" is computed only when asked for
+# (the evaluator asks for it for a policy that reads it), so default configs stay as recorded.
+DEFAULT_MODALITIES = ("state", "lidar", "leader", "bev")
 TRAFFIC_MODES = ("continuous", "trigger")
 # MetaDrive's traffic_density is the probability that a spawn slot holds a vehicle.
 MIN_TRAFFIC_DENSITY = 0.0  # exclusive: an empty road is not a traffic context
@@ -116,7 +119,7 @@ class EnvConfig:
     traffic_density: float = 0.15
     traffic_style: str = "normal"
     horizon: int = 1000
-    modalities: tuple[str, ...] = MODALITIES
+    modalities: tuple[str, ...] = DEFAULT_MODALITIES
     reward: RewardConfig = field(default_factory=RewardConfig)
     cost: CostConfig = field(default_factory=CostConfig)
     # --- MetaDrive behaviours set on purpose (docs/env.md, "MetaDrive behaviours") ---

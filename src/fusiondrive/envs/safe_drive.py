@@ -19,7 +19,16 @@ from fusiondrive.envs.assets import assets_available, ensure_offline_assets, req
 from fusiondrive.envs.config import TRAFFIC_STYLES, EnvConfig, TrafficStyle, road_blocks
 from fusiondrive.envs.reward_cost import compute_cost, compute_reward, mps_to_kph
 from fusiondrive.errors import UserError
-from fusiondrive.spec import ACTION_COMPONENTS, LEADER_DIM, LEADER_RANGE_M, LIDAR_BEAMS, leader_vector
+from fusiondrive.spec import (
+    ACTION_COMPONENTS,
+    LEADER_DIM,
+    LEADER_RANGE_M,
+    LIDAR_BEAMS,
+    TRAFFIC_DIM,
+    TRAFFIC_RANGE_M,
+    leader_vector,
+    traffic_vector,
+)
 
 # Ego state (9) + navigation to the next two checkpoints (2 x 5); layout in docs/env.md.
 STATE_DIM = 19
@@ -177,6 +186,22 @@ def _metadrive_classes():
             return leader_vector(None, 0.0)
         return leader_vector(float(found.front_min_distance()), float(vehicle.speed - leader.speed))
 
+    def observe_traffic(vehicle) -> np.ndarray:
+        """The objects around the ego (``spec.traffic_vector``): positions and ground velocities in
+        the ego's frame, from the simulator's state of each object (its physics body)."""
+        heading = float(vehicle.heading_theta)
+        forward = np.array([np.cos(heading), np.sin(heading)])
+        left = np.array([-forward[1], forward[0]])
+        origin = np.asarray(vehicle.position, dtype=np.float64)
+        rows = []
+        for obj in vehicle.lidar.get_surrounding_objects(vehicle, radius=int(TRAFFIC_RANGE_M)):
+            if obj is vehicle or not hasattr(obj, "velocity"):
+                continue
+            offset = np.asarray(obj.position, dtype=np.float64) - origin
+            velocity = np.asarray(obj.velocity, dtype=np.float64)
+            rows.append([offset @ forward, offset @ left, velocity @ forward, velocity @ left])
+        return traffic_vector(np.asarray(rows, dtype=np.float64).reshape(-1, 4))
+
     class FusionObservation(BaseObservation):
         """The observation dict: only the enabled modalities are computed."""
 
@@ -207,6 +232,8 @@ def _metadrive_classes():
                 spaces["lidar"] = gym.spaces.Box(0.0, 1.0, shape=(LIDAR_BEAMS,), dtype=np.float32)
             if "leader" in self.modalities:
                 spaces["leader"] = gym.spaces.Box(0.0, 1.0, shape=(LEADER_DIM,), dtype=np.float32)
+            if "traffic" in self.modalities:
+                spaces["traffic"] = gym.spaces.Box(0.0, 1.0, shape=(TRAFFIC_DIM,), dtype=np.float32)
             if "bev" in self.modalities:
                 spaces["bev"] = gym.spaces.Box(0, 255, shape=BEV_SHAPE, dtype=np.uint8)
             return gym.spaces.Dict(spaces)
@@ -228,6 +255,8 @@ def _metadrive_classes():
                 obs["lidar"] = np.asarray(self._vector.lidar_observe(vehicle), dtype=np.float32)
             if "leader" in self.modalities:
                 obs["leader"] = observe_leader(vehicle)
+            if "traffic" in self.modalities:
+                obs["traffic"] = observe_traffic(vehicle)
             if self._bev is not None:
                 image = self._bev.observe(vehicle)
                 obs["bev"] = np.ascontiguousarray(np.rint(image * 255.0), dtype=np.uint8)
