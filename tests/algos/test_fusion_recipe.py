@@ -158,6 +158,7 @@ PRESET_DEPARTURES = {  # the switches only some presets turn on
         "budget_frontier",
         "speed_guard_margin_kph",
         "leader_guard_decel_mps2",
+        "yield_guard_horizon_s",
     },
 }
 
@@ -188,6 +189,7 @@ def test_safe_preset_is_the_cpu_model_with_its_changes_and_no_cewm_drops_the_gua
         "budget_frontier",
         "speed_guard_margin_kph",
         "leader_guard_decel_mps2",
+        "yield_guard_horizon_s",
         "cost_budget",
     }
     assert dataclasses.replace(safe, **{k: getattr(cpu, k) for k in changed}) == cpu
@@ -195,6 +197,7 @@ def test_safe_preset_is_the_cpu_model_with_its_changes_and_no_cewm_drops_the_gua
     no_cewm = build_config(get_algorithm("fusion-no-cewm"), "cpu-safe")
     assert not no_cewm.use_cewm and no_cewm.speed_guard_margin_kph is None
     assert no_cewm.leader_guard_decel_mps2 is None and safe.leader_guard_decel_mps2 == 4.0
+    assert no_cewm.yield_guard_horizon_s is None and safe.yield_guard_horizon_s == 1.5
     assert no_cewm.imitate_below_cost == 0.05
 
 

@@ -9,7 +9,7 @@ import torch
 from fusiondrive.algos.fusion import GUARD_THROTTLES, THROTTLE, FusionAlgorithm, FusionConfig
 from fusiondrive.errors import UserError
 from fusiondrive.models.distributions import gaussian_nll
-from fusiondrive.spec import STATE_SPEED_INDEX, leader_vector, speed_kph_from_state
+from fusiondrive.spec import STATE_SPEED_INDEX, leader_vector, speed_kph_from_state, traffic_vector
 from tests.algos.helpers_fusion import TINY, make_batch, tiny_spec, window_batch
 
 
@@ -192,12 +192,14 @@ def test_the_cpu_safe_preset_trains_and_acts_with_its_guard(tmp_path):
     policy, info = load_policy(run)
     assert info.config["dynamics_target"] == "delta" and policy.speed_guard_limit == 39.0
     assert policy.default_cost_budget == 0.0
-    assert policy.extra_modalities == ("leader",)  # the leader guard's input (test_fusion_leader_guard.py)
+    # The leader and yield guards' inputs (test_fusion_leader_guard.py, test_fusion_yield_guard.py).
+    assert policy.extra_modalities == ("leader", "traffic")
     policy.reset(2)
     rng = np.random.default_rng(2)
     for _ in range(3):
         leaders = np.stack([leader_vector(rng.uniform(5, 40), rng.uniform(-3, 8)) for _ in range(2)])
-        action = policy.act({**random_obs(rng), "leader": leaders})
+        traffic = np.stack([traffic_vector(rng.uniform(-30, 30, (4, 4))) for _ in range(2)])
+        action = policy.act({**random_obs(rng), "leader": leaders, "traffic": traffic})
         policy.observe(np.zeros(2), np.zeros(2))
         assert action.shape == (2, 2) and np.all(np.abs(action) <= 1)
     assert len(policy.guard_trace) == 3

@@ -115,6 +115,7 @@ PAPER_SWITCHES: dict[str, Any] = {
     "budget_frontier": False,
     "speed_guard_margin_kph": None,
     "leader_guard_decel_mps2": None,
+    "yield_guard_horizon_s": None,
 }
 # The departures only a preset turns on (cpu-safe); the plain DT undoes them as fusion-paper does.
 PRESET_SWITCHES = (
@@ -123,6 +124,7 @@ PRESET_SWITCHES = (
     "budget_frontier",
     "speed_guard_margin_kph",
     "leader_guard_decel_mps2",
+    "yield_guard_horizon_s",
 )
 
 

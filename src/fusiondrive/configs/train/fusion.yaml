@@ -45,12 +45,15 @@ cpu-safe:
   # speed 1 km/h under the limit; a budget above the data's reward/cost frontier asks for the
   # frontier's (no behaviour in the IDM data earns more return for more cost). Online too, the
   # leader guard (section 20 there): the next speed that lookahead predicts must leave room to
-  # brake at 4 m/s^2 behind the vehicle ahead in the lane.
+  # brake at 4 m/s^2 behind the vehicle ahead in the lane; and the yield guard (section 22): held
+  # for 1.5 s, that speed must not bring the ego within 3 m of any object ahead or beside it
+  # moving at its own velocity (crossing and merging traffic at junctions).
   <<: *cpu
   imitate_below_cost: 0.05
   dynamics_target: delta
   speed_guard_margin_kph: 1.0
   leader_guard_decel_mps2: 4.0
+  yield_guard_horizon_s: 1.5
   budget_frontier: true
   cost_budget: 0.0  # the default C0 it was measured at (docs/research/speeding-cause.md)
 cpu-ensemble:
