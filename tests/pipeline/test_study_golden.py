@@ -17,10 +17,12 @@ leaves beside the study on failure.
 
 The numbers depend on the CPU kernels torch picks: an AVX2 machine (an AMD EPYC here) trains
 weights that differ from an AVX-512 machine's in the last bits, and the tiny policies' episodes
-then differ too. So there is one golden copy per CPU capability (``tiny_study.<capability>.txt``,
-``torch.backends.cpu.get_cpu_capability()``), each matched byte for byte. On a capability with
-no copy, everything but the numbers and the weight-derived fingerprints must still match a
-recorded copy (``masked``), and the test says which file to add.
+then differ too; an AMD EPYC with AVX-512 differs from the Intel Xeon with AVX-512 that recorded
+the first copy. So there is one golden copy per CPU capability and vendor
+(``tiny_study.<capability>.<vendor>.txt``: ``torch.backends.cpu.get_cpu_capability()`` and
+``/proc/cpuinfo``'s ``vendor_id``), each matched byte for byte. On a machine with no copy,
+everything but the numbers and the weight-derived fingerprints must still match a recorded copy
+(``masked``), and the test says which file to add.
 """
 
 from __future__ import annotations
@@ -41,7 +43,21 @@ pytestmark = pytest.mark.metadrive
 
 GOLDEN_DIR = Path(__file__).with_name("golden")
 CAPABILITY = torch.backends.cpu.get_cpu_capability()  # e.g. AVX2, AVX512
-GOLDEN = GOLDEN_DIR / f"tiny_study.{CAPABILITY}.txt"
+
+
+def cpu_vendor() -> str:
+    """``vendor_id`` of /proc/cpuinfo (e.g. GenuineIntel, AuthenticAMD); "unknown" elsewhere."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                return line.split(":", 1)[1].strip() or "unknown"
+    except OSError:
+        pass
+    return "unknown"
+
+
+MACHINE = f"{CAPABILITY}.{cpu_vendor()}"
+GOLDEN = GOLDEN_DIR / f"tiny_study.{MACHINE}.txt"
 
 SPEC = {
     "name": "golden",
@@ -129,7 +145,7 @@ def test_a_small_studys_registry_and_job_states_match_the_golden_copy(tmp_path):
                 f"is {actual}"
             )
         actual.write_text(text)
-        print(f"no golden copy for CPU capability {CAPABILITY}, numbers unchecked: add {actual} as {GOLDEN}")
+        print(f"no golden copy for CPU {MACHINE}, numbers unchecked: add {actual} as {GOLDEN}")
     # Every training and evaluation job reported its progress, to its end; collection none.
     expected = {"train": "4/4 updates", "calibrate": "2/2 episodes", "evaluate": "2/2 episodes"}
     expected["curve"] = "1/1 episodes"
