@@ -1318,7 +1318,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         return torch.as_tensor(values, dtype=torch.float32, device=self.device)
 
     def _column(self, values: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(values, dtype=torch.float32, device=self.device).view(-1, 1)
+        return self._rows(values).view(-1, 1)
 
     def keeps_stopping_gap(
         self, next_speed_kph: torch.Tensor, leader: dict[str, torch.Tensor]

@@ -173,9 +173,15 @@ def _metadrive_classes():
             policy.TIME_WANTED = style.time_wanted
             return policy
 
-    def observe_leader(vehicle) -> np.ndarray:
-        """The vehicle ahead in the ego's lane or its successor, found as IDMPolicy finds its own."""
-        nearby = vehicle.lidar.get_surrounding_objects(vehicle, radius=int(LEADER_RANGE_M))
+    def surrounding_objects(vehicle) -> set:
+        """The simulator's objects within the reach of both the "leader" and the "traffic" vectors:
+        one physics query per step for both (each vector applies its own range)."""
+        reach = int(max(LEADER_RANGE_M, TRAFFIC_RANGE_M))
+        return vehicle.lidar.get_surrounding_objects(vehicle, radius=reach)
+
+    def observe_leader(vehicle, nearby) -> np.ndarray:
+        """The vehicle ahead in the ego's lane or its successor, found as IDMPolicy finds its own,
+        among ``nearby`` (``surrounding_objects``)."""
         # Only objects on a lane can lead; static ones (cones, a broken-down car) may have none.
         on_lanes = [obj for obj in nearby if getattr(obj, "lane", None) is not None]
         found = FrontBackObjects.get_find_front_back_objs(
@@ -186,15 +192,16 @@ def _metadrive_classes():
             return leader_vector(None, 0.0)
         return leader_vector(float(found.front_min_distance()), float(vehicle.speed - leader.speed))
 
-    def observe_traffic(vehicle) -> np.ndarray:
-        """The objects around the ego (``spec.traffic_vector``): positions and ground velocities in
-        the ego's frame, from the simulator's state of each object (its physics body)."""
+    def observe_traffic(vehicle, nearby) -> np.ndarray:
+        """The objects around the ego (``spec.traffic_vector``, which keeps those within its range)
+        among ``nearby`` (``surrounding_objects``): positions and ground velocities in the ego's
+        frame, from the simulator's state of each object (its physics body)."""
         heading = float(vehicle.heading_theta)
         forward = np.array([np.cos(heading), np.sin(heading)])
         left = np.array([-forward[1], forward[0]])
         origin = np.asarray(vehicle.position, dtype=np.float64)
         rows = []
-        for obj in vehicle.lidar.get_surrounding_objects(vehicle, radius=int(TRAFFIC_RANGE_M)):
+        for obj in nearby:
             if obj is vehicle or not hasattr(obj, "velocity"):
                 continue
             offset = np.asarray(obj.position, dtype=np.float64) - origin
@@ -253,10 +260,12 @@ def _metadrive_classes():
                 obs["state"] = np.asarray(self._vector.state_observe(vehicle), dtype=np.float32)
             if "lidar" in self.modalities:
                 obs["lidar"] = np.asarray(self._vector.lidar_observe(vehicle), dtype=np.float32)
+            if "leader" in self.modalities or "traffic" in self.modalities:
+                nearby = surrounding_objects(vehicle)
             if "leader" in self.modalities:
-                obs["leader"] = observe_leader(vehicle)
+                obs["leader"] = observe_leader(vehicle, nearby)
             if "traffic" in self.modalities:
-                obs["traffic"] = observe_traffic(vehicle)
+                obs["traffic"] = observe_traffic(vehicle, nearby)
             if self._bev is not None:
                 image = self._bev.observe(vehicle)
                 obs["bev"] = np.ascontiguousarray(np.rint(image * 255.0), dtype=np.uint8)
