@@ -200,6 +200,13 @@ class FusionConfig(TransformerConfig):
     # fared. Why: docs/research/speeding-mode.md (a model copied the fast drivers' throttle from
     # their states whatever its cost token said).
     imitate_below_cost: float | None = None
+    # Entries of the "state" vector phi does not read (indices, docs/env.md; they read as the
+    # data's mean, 0 after normalization). The dynamics heads still predict them and the guards
+    # still read the true state. Why: entries 4-6 are the steering the car holds and the last
+    # action applied, which tell the policy its own previous action at every step: imitating
+    # smooth drivers, "repeat the last action" explains most of each action, and a model that
+    # leans on it reacts late (causal confusion, de Haan et al. 2019).
+    state_input_drop: tuple[int, ...] = ()
     # Extra factor on the weight of episodes that did not reach the goal (1: none). A crash or a
     # departure costs exactly 1, so the cost weight barely separates a careful success from a
     # careless failure at a roundabout; this says which of the two to reproduce.
@@ -331,6 +338,15 @@ class FusionConfig(TransformerConfig):
                 self.imitate_below_cost is None or self.imitate_below_cost > 0,
                 "imitate_below_cost must be > 0 or null",
             ),
+            (
+                not self.state_input_drop or "state" in self.modalities,
+                "state_input_drop needs the state modality",
+            ),
+            (
+                all(isinstance(i, int) and i >= 0 for i in self.state_input_drop)
+                and len(set(self.state_input_drop)) == len(self.state_input_drop),
+                "state_input_drop must be distinct state indices >= 0",
+            ),
             (self.train_precision in PRECISIONS, f"train_precision must be one of {PRECISIONS}"),
             (self.ensemble_action in ENSEMBLE_ACTIONS, f"ensemble_action must be one of {ENSEMBLE_ACTIONS}"),
             (
@@ -405,6 +421,19 @@ class FusionModel(nn.Module):
             lidar_encoder=config.lidar_encoder,
         )
         self.encoder = StateEncoder(encoder_config, spec.obs_shapes)
+        self.state_keep: torch.Tensor | None
+        self.register_buffer("state_keep", None, persistent=False)
+        if config.state_input_drop:
+            state_dim = spec.obs_shapes["state"][0]
+            if max(config.state_input_drop) >= state_dim:
+                raise UserError(
+                    f"state_input_drop {list(config.state_input_drop)}: the state has {state_dim} entries; "
+                    f"use indices 0..{state_dim - 1} (docs/env.md)"
+                )
+            keep = torch.ones(state_dim)
+            keep[list(config.state_input_drop)] = 0.0
+            # Not persistent: the config says which entries are dropped, checkpoints stay as they were.
+            self.register_buffer("state_keep", keep, persistent=False)
         sizes = {"ctg": 1, "rtg": 1, "state": config.latent_dim, "action": spec.action_dim}
         self.embed = nn.ModuleDict({k: nn.Linear(sizes[k], width) for k in self.token_kinds})
         # Timesteps past the env horizon (a longer evaluation) share the last embedding.
@@ -507,7 +536,13 @@ class FusionModel(nn.Module):
     def encode(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Raw observations ``{m: [N, ...]}`` -> ``(phi(s) [N, latent], normalized obs)``."""
         normalized = self.normalizer(obs)
-        return self.encoder(normalized), normalized
+        return self.encoder(self.encoder_input(normalized)), normalized
+
+    def encoder_input(self, normalized: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """What phi reads of normalized observations: ``state_input_drop``'s entries set to 0."""
+        if self.state_keep is None:
+            return normalized
+        return {**normalized, "state": normalized["state"] * self.state_keep}
 
     def dynamics_targets(
         self, batch: SequenceBatch, out: ModelOutput
@@ -580,7 +615,7 @@ class FusionModel(nn.Module):
         mask = batch.mask
         size, horizon = mask.shape
         obs = {m: batch.obs[m].flatten(0, 1) for m in self.modalities}
-        features = self.encoder.components(self.normalizer(obs))
+        features = self.encoder.components(self.encoder_input(self.normalizer(obs)))
         latent = self.encoder.fuse_components(features).view(size, horizon, -1)
         features = {m: f.view(size, horizon, -1) for m, f in features.items()}
         values = {
@@ -775,6 +810,7 @@ class FusionAlgorithm(Algorithm):
         "leader_guard_standstill_m",
         "yield_guard_horizon_s",
         "yield_guard_radius_m",
+        "state_input_drop",
     )
 
     acting_fields = (
