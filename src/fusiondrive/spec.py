@@ -20,7 +20,7 @@ import numpy as np
 
 from fusiondrive.errors import UserError
 
-VECTOR_MODALITIES = ("state", "lidar", "leader", "traffic")
+VECTOR_MODALITIES = ("state", "lidar", "leader", "traffic", "route")
 IMAGE_MODALITIES = ("bev",)  # uint8 images, read lazily from disk; vectors may be loaded into RAM
 # The env's action, [B, 2] in [-1, 1], component by component; a negative throttle brakes.
 ACTION_COMPONENTS = ("steering", "throttle")
@@ -128,6 +128,44 @@ def traffic_neighbors(traffic: np.ndarray) -> dict[str, np.ndarray]:
         "vx": velocity[..., 0],
         "vy": velocity[..., 1],
     }
+
+
+# The "route" vector: the bends of the lanes the ego will drive, along its route: the lane it is
+# on and the ROUTE_LANES - 1 lanes that lane continues into on the route, each as
+# [curvature, distance]: ROUTE_CURVATURE_SCALE_M / radius (0 for a straight lane, clipped to 1) and
+# the distance from the ego to the lane's start along the lanes / ROUTE_RANGE_M (0 for the lane it
+# is on). A lane that starts ROUTE_RANGE_M or more ahead, or that the route does not reach, reads
+# [0, 1]: straight and out of range. What a map-based planner knows about the road ahead; the
+# state vector's checkpoint entries give a bend radius too, but of the road's first lane, scaled by
+# the road's width, which the ego's own lane differs from by up to the road's width.
+ROUTE_LANES = 3
+ROUTE_FIELDS = 2
+ROUTE_DIM = ROUTE_LANES * ROUTE_FIELDS
+ROUTE_RANGE_M = 50.0
+ROUTE_CURVATURE_SCALE_M = 1.0  # radii down to 1 m are told apart; MetaDrive's tightest bend is 5 m
+
+
+def route_vector(bends: list[tuple[float, float]]) -> np.ndarray:
+    """The "route" observation of ``bends``, ``(radius m, distance m)`` per lane from the ego's own
+    (``radius`` inf for a straight lane), as the comment above says; those past ROUTE_LANES or
+    ROUTE_RANGE_M are left out."""
+    out = np.tile(np.array([0.0, 1.0]), (ROUTE_LANES, 1))
+    kept = [(r, d) for r, d in bends[:ROUTE_LANES] if d < ROUTE_RANGE_M]
+    for slot, (radius, distance) in enumerate(kept):
+        curvature = ROUTE_CURVATURE_SCALE_M / radius if radius > 0 else 1.0
+        out[slot] = [curvature, max(distance, 0.0) / ROUTE_RANGE_M]
+    return np.clip(out, 0.0, 1.0).astype(np.float32).reshape(ROUTE_DIM)
+
+
+def route_bends(route: np.ndarray) -> dict[str, np.ndarray]:
+    """``route [..., ROUTE_DIM]`` back in metres: ``{"radius", "distance"}``, each ``[...,
+    ROUTE_LANES]``; a straight lane or an empty slot has radius inf."""
+    route = np.asarray(route, dtype=np.float32)
+    slots = route.reshape(*route.shape[:-1], ROUTE_LANES, ROUTE_FIELDS)
+    curvature = slots[..., 0]
+    with np.errstate(divide="ignore"):
+        radius = np.where(curvature > 0, ROUTE_CURVATURE_SCALE_M / curvature, np.inf)
+    return {"radius": radius.astype(np.float32), "distance": slots[..., 1] * ROUTE_RANGE_M}
 
 
 # The paper's episodic cost limit kappa; a dataset manifest may record another as "cost_limit".

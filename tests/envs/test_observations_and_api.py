@@ -17,6 +17,8 @@ from fusiondrive.envs import (
 )
 from fusiondrive.spec import (
     LEADER_DIM,
+    ROUTE_DIM,
+    ROUTE_RANGE_M,
     STEP_SECONDS,
     TRAFFIC_DIM,
     TRAFFIC_RANGE_M,
@@ -24,6 +26,7 @@ from fusiondrive.spec import (
     leader_closing_mps,
     leader_gap_m,
     leader_present,
+    route_bends,
     traffic_neighbors,
 )
 
@@ -130,6 +133,42 @@ def test_traffic_holds_the_lane_leader_where_the_leader_vector_sees_it():
     finally:
         env.close()
     assert "traffic" not in EnvConfig().modalities
+
+
+def test_route_holds_the_radius_of_the_ego_lane_and_the_distance_to_the_next_one():
+    """The "route" slots: the ego's own lane first (its radius, inf when straight), then the lane
+    it continues into on its route, as far ahead as the rest of the ego's lane; through the
+    roundabout the ego drives curved lanes, and sees a bend ahead before it enters one; and it is
+    computed only when asked for."""
+    env = SafeDriveEnv(EnvConfig(modalities=("state", "route"), roads=("roundabout",), traffic_density=0.05))
+    try:
+        obs, _ = env.reset(seed=11)
+        assert obs["route"].shape == (ROUTE_DIM,) and obs["route"].dtype == np.float32
+        driver = IDMDriver(sample_driver("cautious", np.random.default_rng(0)), seed=0)
+        driver.reset(env)
+        curved = bend_ahead = checked = 0
+        for _ in range(400):
+            obs, _, terminated, truncated, _ = env.step(driver.act(env))
+            bends = route_bends(obs["route"])
+            lane = env.vehicle.lane
+            radius = float(lane.radius) if type(lane).__name__ == "CircularLane" else np.inf
+            assert bends["radius"][0] == pytest.approx(radius, rel=1e-4)
+            assert bends["distance"][0] == 0.0
+            left = float(lane.length - lane.local_coordinates(env.vehicle.position)[0])
+            route = list(env.vehicle.navigation.checkpoints)
+            roads = list(zip(route[:-1], route[1:], strict=True))
+            continues = tuple(lane.index[:2]) in roads[:-1]  # the route goes on after this road
+            if continues and 0.0 < left < ROUTE_RANGE_M - 1:
+                assert bends["distance"][1] == pytest.approx(left, abs=0.05)
+                checked += 1
+            curved += np.isfinite(radius)
+            bend_ahead += bool(np.isinf(radius) and np.isfinite(bends["radius"][1:]).any())
+            if terminated or truncated:
+                break
+        assert curved > 10 and bend_ahead > 5 and checked > 20, (curved, bend_ahead, checked)
+    finally:
+        env.close()
+    assert "route" not in EnvConfig().modalities
 
 
 def test_gymnasium_make_reset_options_step_and_truncation():

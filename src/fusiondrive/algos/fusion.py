@@ -75,6 +75,7 @@ from fusiondrive.spec import (
     leader_closing_mps,
     leader_gap_m,
     leader_present,
+    route_bends,
     speed_kph_from_state,
     traffic_neighbors,
 )
@@ -289,6 +290,17 @@ class FusionConfig(TransformerConfig):
     # (docs/research/speeding-cause.md, section 21), traffic the one-lane leader does not see.
     yield_guard_horizon_s: float | None = None
     yield_guard_radius_m: float = 3.0
+    # Online, the curve guard (None: off): a candidate action passes when the next speed CEWM
+    # predicts for it, v', keeps the lateral acceleration of the bend the ego is in at or under
+    # this (v'^2 / R <= a) and leaves room to slow to each bend ahead on its route at
+    # curve_guard_decel_mps2 (v'^2 <= a R + 2 b d, d the distance left to the bend after the step).
+    # Candidates, order and fallback are the speed guard's. It reads the "route" observation (the
+    # radii of the ego's lane and the next lanes of its route), which the evaluator asks the
+    # environment for. Why: the departures left at the roundabout are hard steering with the
+    # throttle rising, at 24-38 km/h in the ring's exits (docs/research/speeding-cause.md, section
+    # 23), and the imitated drivers do not slow for a bend (IDM keeps its target speed).
+    curve_guard_lateral_mps2: float | None = None
+    curve_guard_decel_mps2: float = 2.0
     # Training: keep an exponential moving average of each member's weights (this decay per
     # update; the first updates use min(decay, (1 + t) / (10 + t)) so the random start fades at
     # once) and act with it: training ends on the average, not on the last update's weights,
@@ -385,6 +397,15 @@ class FusionConfig(TransformerConfig):
             (
                 self.yield_guard_horizon_s is None or (self.use_cewm and "state" in self.modalities),
                 "yield_guard_horizon_s needs use_cewm and the state modality (the dynamics head's speed)",
+            ),
+            (
+                self.curve_guard_lateral_mps2 is None or self.curve_guard_lateral_mps2 > 0,
+                "curve_guard_lateral_mps2 must be > 0 or null",
+            ),
+            (self.curve_guard_decel_mps2 > 0, "curve_guard_decel_mps2 must be > 0"),
+            (
+                self.curve_guard_lateral_mps2 is None or (self.use_cewm and "state" in self.modalities),
+                "curve_guard_lateral_mps2 needs use_cewm and the state modality (the dynamics head's speed)",
             ),
         ]
         for ok, message in checks:
@@ -771,6 +792,7 @@ def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tenso
         "speed_guard_margin_kph": None,
         "leader_guard_decel_mps2": None,
         "yield_guard_horizon_s": None,
+        "curve_guard_lateral_mps2": None,
     },
 )
 @register("fusion-short", description="FUSION ablation: short context H=5", overrides={"context_length": 5})
@@ -811,6 +833,8 @@ class FusionAlgorithm(Algorithm):
         "yield_guard_horizon_s",
         "yield_guard_radius_m",
         "state_input_drop",
+        "curve_guard_lateral_mps2",
+        "curve_guard_decel_mps2",
     )
 
     acting_fields = (
@@ -826,6 +850,8 @@ class FusionAlgorithm(Algorithm):
         "leader_guard_standstill_m",
         "yield_guard_horizon_s",
         "yield_guard_radius_m",
+        "curve_guard_lateral_mps2",
+        "curve_guard_decel_mps2",
     )
 
     @classmethod
@@ -1139,7 +1165,10 @@ class FusionPolicy(BudgetConditionedPolicy):
             self.speed_guard_limit = float(spec.speed_limit_kph) - float(config.speed_guard_margin_kph)
         self.leader_guard = config.leader_guard_decel_mps2 is not None
         self.yield_guard = config.yield_guard_horizon_s is not None
-        read = ("leader",) * self.leader_guard + ("traffic",) * self.yield_guard
+        self.curve_guard = config.curve_guard_lateral_mps2 is not None
+        read = (
+            ("leader",) * self.leader_guard + ("traffic",) * self.yield_guard + ("route",) * self.curve_guard
+        )
         extra = tuple(m for m in read if m not in model.modalities)
         if extra:
             self.extra_modalities = extra
@@ -1285,11 +1314,14 @@ class FusionPolicy(BudgetConditionedPolicy):
             hidden, cache = model.transformer.infer(current, past=cache, keep_last=1)
         head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
         action = model.policy_head.mode(head_input)
-        guarded = self.leader_guard or self.yield_guard or self.config.hazard_guard is not None
+        guarded = (
+            self.leader_guard or self.yield_guard or self.curve_guard or self.config.hazard_guard is not None
+        )
         if guarded or self.speed_guard_limit is not None:
             leader = self._leader_situation(obs) if self.leader_guard else None
             traffic = self._traffic_situation(obs) if self.yield_guard else None
-            action = self._guard(action, cache, timestep, normalized, leader, traffic)
+            route = self._route_situation(obs) if self.curve_guard else None
+            action = self._guard(action, cache, timestep, normalized, leader, traffic, route)
         action_token = model.embed_token("action", action.unsqueeze(1), timestep)
         self.history.append(torch.cat([current, action_token], dim=1))
         self.rtg_trace.append(self.rtg.squeeze(1).cpu().numpy() / self.config.reward_scale)
@@ -1350,6 +1382,35 @@ class FusionPolicy(BudgetConditionedPolicy):
         conflict = near & traffic["ahead"].unsqueeze(1)
         return ~conflict.any(dim=-1)
 
+    def _route_situation(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """What the curve guard reads, as ``[B, ROUTE_LANES]`` tensors: the radius (m, inf when
+        straight) of the ego's lane and of the next lanes on its route, and the distance to each
+        lane's start (m; 0 for the ego's own); and ``ego [B, 1]``, the ego's speed (m/s)."""
+        if "route" not in obs:
+            raise ValueError(
+                "the curve guard reads the 'route' observation; evaluate with `fusiondrive evaluate`, "
+                "which asks the environment for it, or pass it in obs"
+            )
+        situation = {k: self._rows(v) for k, v in route_bends(np.asarray(obs["route"], np.float32)).items()}
+        ego_kph = speed_kph_from_state(np.asarray(obs["state"], np.float32)[:, STATE_SPEED_INDEX])
+        situation["ego"] = self._column(ego_kph / 3.6)
+        return situation
+
+    def keeps_curve_speed(self, next_speed_kph: torch.Tensor, route: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The curve guard's test ``[B, K]`` of candidates whose next ego speeds CEWM predicts as
+        ``next_speed_kph [B, K]``: ``v'^2 <= a R + 2 b d`` for
+        every lane of ``route`` (``_route_situation``), with ``d`` the distance to the lane's start
+        left after the step (0 for the lane the ego is on: there the bend's own bound,
+        ``v'^2 / R <= a``). Straight lanes bound nothing."""
+        cfg = self.config
+        next_mps = next_speed_kph / 3.6
+        travelled = STEP_SECONDS * (route["ego"] + next_mps) / 2  # [B, K]
+        radius = route["radius"].unsqueeze(1)  # [B, 1, L]
+        left = (route["distance"].unsqueeze(1) - travelled.unsqueeze(-1)).clamp_min(0.0)
+        left = torch.where(route["distance"].unsqueeze(1) > 0, left, torch.zeros_like(left))
+        allowed_sq = cfg.curve_guard_lateral_mps2 * radius + 2.0 * cfg.curve_guard_decel_mps2 * left
+        return (next_mps.unsqueeze(-1).pow(2) <= allowed_sq).all(dim=-1)
+
     def _rows(self, values: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(values, dtype=torch.float32, device=self.device)
 
@@ -1381,25 +1442,28 @@ class FusionPolicy(BudgetConditionedPolicy):
         normalized: dict[str, torch.Tensor],
         leader: dict[str, torch.Tensor] | None = None,
         traffic: dict[str, torch.Tensor] | None = None,
+        route: dict[str, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """``action [B, 2]`` after the guards: the speed guard (``speed_guard_margin_kph``: the
         next speed ``predict_next_speed`` gives must stay under ``speed_guard_limit``), the leader
         guard (``leader_guard_decel_mps2``: ``keeps_stopping_gap`` on that next speed and
         ``leader``, ``_leader_situation``), the yield guard (``yield_guard_horizon_s``:
-        ``clears_traffic`` on that next speed and ``traffic``, ``_traffic_situation``) and the
-        hazard guard (``hazard_guard``: the crash probability ``predict_crash`` gives must stay at
-        or under it). The mode is judged first; only if some env's mode fails is the ladder of
-        lower throttles (``GUARD_THROTTLES``, same steering) judged, and the highest throttle that
-        passes all is executed. None passes: among those within the speed limit the least
-        hazardous, and if none is within it (or there is no hazard guard) the one predicted
-        slowest. ``normalized``: this step's normalized observation."""
+        ``clears_traffic`` on that next speed and ``traffic``, ``_traffic_situation``), the curve
+        guard (``curve_guard_lateral_mps2``: ``keeps_curve_speed`` on that next speed and
+        ``route``, ``_route_situation``) and the hazard guard (``hazard_guard``: the crash
+        probability ``predict_crash`` gives must stay at or under it). The mode is judged first;
+        only if some env's mode fails is the ladder of lower throttles (``GUARD_THROTTLES``, same
+        steering) judged, and the highest throttle that passes all is executed. None passes: among
+        those within the speed limit the least hazardous, and if none is within it (or there is no
+        hazard guard) the one predicted slowest. ``normalized``: this step's normalized
+        observation."""
         size = action.shape[0]
         features = self.model.hazard_features(normalized) if self.config.hazard_guard is not None else None
 
         def judge(candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
             ok = torch.ones(candidates.shape[:2], dtype=torch.bool, device=action.device)
             speed = crash = None
-            if self.speed_guard_limit is not None or leader is not None or traffic is not None:
+            if self.speed_guard_limit is not None or any(x is not None for x in (leader, traffic, route)):
                 speed = self.predict_next_speed(candidates, cache, timestep, normalized["state"])
             if self.speed_guard_limit is not None:
                 ok &= speed <= self.speed_guard_limit
@@ -1407,6 +1471,8 @@ class FusionPolicy(BudgetConditionedPolicy):
                 ok &= self.keeps_stopping_gap(speed, leader)
             if traffic is not None:
                 ok &= self.clears_traffic(speed, traffic)
+            if route is not None:
+                ok &= self.keeps_curve_speed(speed, route)
             if self.config.hazard_guard is not None:
                 crash = self.predict_crash(candidates, features)
                 ok &= crash <= self.config.hazard_guard

@@ -53,13 +53,14 @@ ACTION_TOLERANCE = 1e-6
 def native_obs_shapes() -> dict[str, tuple[int, ...]]:
     """The observation shapes ``SafeDriveEnv`` produces, per modality."""
     from fusiondrive.envs import BEV_SHAPE, LIDAR_BEAMS, STATE_DIM
-    from fusiondrive.spec import LEADER_DIM, TRAFFIC_DIM
+    from fusiondrive.spec import LEADER_DIM, ROUTE_DIM, TRAFFIC_DIM
 
     return {
         "state": (STATE_DIM,),
         "lidar": (LIDAR_BEAMS,),
         "leader": (LEADER_DIM,),
         "traffic": (TRAFFIC_DIM,),
+        "route": (ROUTE_DIM,),
         "bev": tuple(BEV_SHAPE),
     }
 

@@ -31,6 +31,7 @@ OBS_DTYPES: dict[str, np.dtype] = {
     "lidar": np.dtype(np.float32),
     "leader": np.dtype(np.float32),
     "traffic": np.dtype(np.float32),
+    "route": np.dtype(np.float32),
     "bev": np.dtype(np.uint8),
 }
 

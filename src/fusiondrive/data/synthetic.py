@@ -14,7 +14,7 @@ import numpy as np
 
 from fusiondrive.data import schema
 from fusiondrive.data.storage import EpisodeRecord, write_manifest, write_shard
-from fusiondrive.spec import LEADER_DIM, TRAFFIC_DIM
+from fusiondrive.spec import LEADER_DIM, ROUTE_DIM, TRAFFIC_DIM
 
 SYNTHETIC_STATE_DIM = 19
 LEVELS = ("cautious", "normal", "aggressive", "reckless")
@@ -60,6 +60,8 @@ def synthetic_episode(rng: np.random.Generator, index: int, spec: SyntheticSpec)
             frames = rng.random((length + 1, LEADER_DIM), dtype=np.float32)
         elif m == "traffic":
             frames = rng.random((length + 1, TRAFFIC_DIM), dtype=np.float32)
+        elif m == "route":
+            frames = rng.random((length + 1, ROUTE_DIM), dtype=np.float32)
         else:
             frames = rng.normal(size=(length + 1, SYNTHETIC_STATE_DIM)).astype(np.float32)
         observations[m], finals[m] = frames[:-1], frames[-1]

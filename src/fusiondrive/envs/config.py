@@ -25,9 +25,10 @@ ROAD_BLOCKS = {
 }
 # A multi-block route joins road names with "+", e.g. "straight+roundabout" -> blocks "SO".
 ROUTE_SEPARATOR = "+"
-MODALITIES = ("state", "lidar", "leader", "traffic", "bev")
-# What an env computes unless asked for less or more: "traffic" is computed only when asked for
-# (the evaluator asks for it for a policy that reads it), so default configs stay as recorded.
+MODALITIES = ("state", "lidar", "leader", "traffic", "route", "bev")
+# What an env computes unless asked for less or more: "traffic" and "route" are computed only when
+# asked for (the evaluator asks for them for a policy that reads them), so default configs stay as
+# recorded.
 DEFAULT_MODALITIES = ("state", "lidar", "leader", "bev")
 TRAFFIC_MODES = ("continuous", "trigger")
 # MetaDrive's traffic_density is the probability that a spawn slot holds a vehicle.

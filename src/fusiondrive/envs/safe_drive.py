@@ -24,9 +24,13 @@ from fusiondrive.spec import (
     LEADER_DIM,
     LEADER_RANGE_M,
     LIDAR_BEAMS,
+    ROUTE_DIM,
+    ROUTE_LANES,
+    ROUTE_RANGE_M,
     TRAFFIC_DIM,
     TRAFFIC_RANGE_M,
     leader_vector,
+    route_vector,
     traffic_vector,
 )
 
@@ -56,6 +60,7 @@ def _metadrive_classes():
     if _FusionMetaDrive is not None:
         return _FusionMetaDrive
 
+    from metadrive.component.lane.circular_lane import CircularLane
     from metadrive.component.map.pg_map import PGMap
     from metadrive.envs.base_env import BaseEnv
     from metadrive.envs.metadrive_env import MetaDriveEnv
@@ -209,6 +214,39 @@ def _metadrive_classes():
             rows.append([offset @ forward, offset @ left, velocity @ forward, velocity @ left])
         return traffic_vector(np.asarray(rows, dtype=np.float64).reshape(-1, 4))
 
+    def observe_route(vehicle) -> np.ndarray:
+        """The bends ahead on the ego's route (``spec.route_vector``): the lane the ego is on, then
+        the lane it continues into on each next road of the navigation's route (the one whose start
+        meets its end; none does: the one with its lane number, or the road's last), until
+        ROUTE_LANES lanes or ROUTE_RANGE_M."""
+        lane = vehicle.lane
+        navigation = vehicle.navigation
+        route = list(navigation.checkpoints)
+        graph = navigation.map.road_network.graph
+        along, _ = lane.local_coordinates(vehicle.position)
+        bends = [(_lane_radius(lane), 0.0)]
+        distance = max(float(lane.length) - float(along), 0.0)
+        start, end, index = lane.index
+        on_route = [k for k in range(len(route) - 1) if (route[k], route[k + 1]) == (start, end)]
+        # The next roads of the route after the ego's (none when the ego is off its route).
+        after = route[on_route[0] + 1 :] if on_route else []
+        following = list(zip(after[:-1], after[1:], strict=True))
+        for road_start, road_end in following:
+            if len(bends) >= ROUTE_LANES or distance >= ROUTE_RANGE_M:
+                break
+            lanes = graph[road_start][road_end]
+            joined = [candidate for candidate in lanes if lane.is_previous_lane_of(candidate)]
+            lane = joined[0] if joined else lanes[min(index, len(lanes) - 1)]
+            index = lane.index[-1]
+            bends.append((_lane_radius(lane), distance))
+            distance += float(lane.length)
+        return route_vector(bends)
+
+    def _lane_radius(lane) -> float:
+        """The radius of ``lane`` in metres (PG maps build every bend as one CircularLane per
+        lane, each with its own radius); inf for a straight lane."""
+        return float(lane.radius) if isinstance(lane, CircularLane) else float("inf")
+
     class FusionObservation(BaseObservation):
         """The observation dict: only the enabled modalities are computed."""
 
@@ -241,6 +279,8 @@ def _metadrive_classes():
                 spaces["leader"] = gym.spaces.Box(0.0, 1.0, shape=(LEADER_DIM,), dtype=np.float32)
             if "traffic" in self.modalities:
                 spaces["traffic"] = gym.spaces.Box(0.0, 1.0, shape=(TRAFFIC_DIM,), dtype=np.float32)
+            if "route" in self.modalities:
+                spaces["route"] = gym.spaces.Box(0.0, 1.0, shape=(ROUTE_DIM,), dtype=np.float32)
             if "bev" in self.modalities:
                 spaces["bev"] = gym.spaces.Box(0, 255, shape=BEV_SHAPE, dtype=np.uint8)
             return gym.spaces.Dict(spaces)
@@ -266,6 +306,8 @@ def _metadrive_classes():
                 obs["leader"] = observe_leader(vehicle, nearby)
             if "traffic" in self.modalities:
                 obs["traffic"] = observe_traffic(vehicle, nearby)
+            if "route" in self.modalities:
+                obs["route"] = observe_route(vehicle)
             if self._bev is not None:
                 image = self._bev.observe(vehicle)
                 obs["bev"] = np.ascontiguousarray(np.rint(image * 255.0), dtype=np.uint8)

@@ -78,7 +78,7 @@ class StateEncoder(nn.Module):
         encoders: dict[str, nn.Module] = {}
         for m in self.modalities:
             shape = tuple(obs_shapes[m])
-            if m in ("state", "leader", "traffic"):
+            if m in ("state", "leader", "traffic", "route"):
                 encoders[m] = mlp(shape[0], [config.hidden], config.feature_dim)
             elif m == "lidar":
                 if config.lidar_encoder == "conv":
