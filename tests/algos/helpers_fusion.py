@@ -146,3 +146,42 @@ def window_batch(mask: torch.Tensor, obs: dict[str, torch.Tensor], **fields: tor
         "timesteps": torch.arange(horizon).repeat(size, 1),
     }
     return SequenceBatch(mask=mask, obs=obs, **{**defaults, **fields})
+
+
+def check_guard_needs_its_observation(make_policy, modality: str, **off: Any) -> None:
+    """A guard's policy (``make_policy()``) asks the evaluator for ``modality`` and, acting without
+    it, says which observation it reads; with ``off`` (the guard's switch off) it asks for nothing."""
+    import pytest
+
+    policy = make_policy()
+    assert modality in policy.extra_modalities
+    assert make_policy(**off).extra_modalities == ()
+    policy.reset(1)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match=f"reads the '{modality}' observation"):
+        policy.act({"state": rng.random((1, 19), np.float32), "lidar": rng.random((1, 240), np.float32)})
+
+
+def check_settings_refused(config_cls, cases: list[tuple[dict[str, Any], str]]) -> None:
+    """Each ``(fields, message)`` of ``cases`` builds ``config_cls(**fields)`` and must be refused
+    with a UserError that says ``message``."""
+    import pytest
+
+    from fusiondrive.errors import UserError
+
+    for fields, message in cases:
+        with pytest.raises(UserError, match=message):
+            config_cls(**fields)
+
+
+def guard_policy(**fields: Any):
+    """The acting policy of a tiny untrained FUSION (state + lidar, H = 4, the cost's speed limit
+    40 km/h) with ``fields`` set: what the guard tests drive with made-up world models."""
+    import dataclasses
+
+    from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig
+
+    torch.manual_seed(0)
+    config = FusionConfig(modalities=("state", "lidar"), context_length=4, **{**TINY, **fields})
+    spec = dataclasses.replace(tiny_spec(("state", "lidar")), speed_limit_kph=40.0)
+    return FusionAlgorithm(config, spec).policy()

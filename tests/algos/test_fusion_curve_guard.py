@@ -1,15 +1,13 @@
 """FUSION's curve guard (``curve_guard_lateral_mps2``): no faster through a bend than its radius
 allows, and slow enough before one to reach that speed."""
 
-import dataclasses
 import math
 
 import numpy as np
 import pytest
 import torch
 
-from fusiondrive.algos.fusion import GUARD_THROTTLES, THROTTLE, FusionAlgorithm, FusionConfig
-from fusiondrive.errors import UserError
+from fusiondrive.algos.fusion import GUARD_THROTTLES, THROTTLE, FusionConfig
 from fusiondrive.spec import (
     ROUTE_DIM,
     ROUTE_LANES,
@@ -19,21 +17,18 @@ from fusiondrive.spec import (
     route_bends,
     route_vector,
 )
-from tests.algos.helpers_fusion import TINY, tiny_spec
+from tests.algos.helpers_fusion import (
+    check_guard_needs_its_observation,
+    check_settings_refused,
+    guard_policy,
+)
 
 LATERAL, DECEL = 3.0, 2.0
 STRAIGHT = float("inf")
 
 
 def make_policy(**overrides):
-    torch.manual_seed(0)
-    config = FusionConfig(
-        modalities=("state", "lidar"),
-        context_length=4,
-        **{**TINY, "curve_guard_lateral_mps2": LATERAL, "curve_guard_decel_mps2": DECEL, **overrides},
-    )
-    spec = dataclasses.replace(tiny_spec(("state", "lidar")), speed_limit_kph=40.0)
-    return FusionAlgorithm(config, spec).policy()
+    return guard_policy(**{"curve_guard_lateral_mps2": LATERAL, "curve_guard_decel_mps2": DECEL, **overrides})
 
 
 def state_at(speed_kph):
@@ -131,20 +126,17 @@ def test_the_guard_slows_for_a_tight_bend_and_leaves_the_mode_alone_on_a_straigh
 
 
 def test_the_guard_asks_for_the_route_observation_and_says_so_when_it_is_missing():
-    policy = make_policy()
-    assert policy.extra_modalities == ("route",)
+    check_guard_needs_its_observation(make_policy, "route", curve_guard_lateral_mps2=None)
+    assert make_policy().extra_modalities == ("route",)
     assert make_policy(yield_guard_horizon_s=1.5).extra_modalities == ("traffic", "route")
-    assert make_policy(curve_guard_lateral_mps2=None).extra_modalities == ()
-    policy.reset(1)
-    rng = np.random.default_rng(0)
-    with pytest.raises(ValueError, match="reads the 'route' observation"):
-        policy.act({"state": rng.random((1, 19), np.float32), "lidar": rng.random((1, 240), np.float32)})
 
 
 def test_curve_guard_settings_are_checked():
-    with pytest.raises(UserError, match="curve_guard_lateral_mps2 must be > 0"):
-        FusionConfig(curve_guard_lateral_mps2=0.0)
-    with pytest.raises(UserError, match="curve_guard_lateral_mps2 needs use_cewm"):
-        FusionConfig(curve_guard_lateral_mps2=3.0, use_cewm=False)
-    with pytest.raises(UserError, match="curve_guard_decel_mps2 must be > 0"):
-        FusionConfig(curve_guard_decel_mps2=0.0)
+    check_settings_refused(
+        FusionConfig,
+        [
+            ({"curve_guard_lateral_mps2": 0.0}, "curve_guard_lateral_mps2 must be > 0"),
+            ({"curve_guard_lateral_mps2": 3.0, "use_cewm": False}, "curve_guard_lateral_mps2 needs use_cewm"),
+            ({"curve_guard_decel_mps2": 0.0}, "curve_guard_decel_mps2 must be > 0"),
+        ],
+    )

@@ -1,28 +1,24 @@
 """FUSION's leader guard (``leader_guard_decel_mps2``): brake for the vehicle ahead in the lane."""
 
-import dataclasses
 
 import numpy as np
 import pytest
 import torch
 
-from fusiondrive.algos.fusion import GUARD_THROTTLES, THROTTLE, FusionAlgorithm, FusionConfig
-from fusiondrive.errors import UserError
+from fusiondrive.algos.fusion import GUARD_THROTTLES, THROTTLE, FusionConfig
 from fusiondrive.spec import STATE_SPEED_INDEX, STEP_SECONDS, leader_vector
-from tests.algos.helpers_fusion import TINY, tiny_spec
+from tests.algos.helpers_fusion import (
+    check_guard_needs_its_observation,
+    check_settings_refused,
+    guard_policy,
+)
 
 DECEL, STANDSTILL = 4.0, 7.0
 
 
 def make_policy(**overrides):
-    torch.manual_seed(0)
-    config = FusionConfig(
-        modalities=("state", "lidar"),
-        context_length=4,
-        **{**TINY, "leader_guard_decel_mps2": DECEL, "leader_guard_standstill_m": STANDSTILL, **overrides},
-    )
-    spec = dataclasses.replace(tiny_spec(("state", "lidar")), speed_limit_kph=40.0)
-    return FusionAlgorithm(config, spec).policy()
+    fields = {"leader_guard_decel_mps2": DECEL, "leader_guard_standstill_m": STANDSTILL}
+    return guard_policy(**{**fields, **overrides})
 
 
 def situation(policy, gap_m, ego_mps, leader_mps, present=True):
@@ -114,19 +110,16 @@ def test_the_guard_brakes_for_a_close_leader_and_leaves_the_mode_alone_without_o
 
 
 def test_the_guard_asks_for_the_leader_observation_and_says_so_when_it_is_missing():
-    policy = make_policy()
-    assert policy.extra_modalities == ("leader",)
-    assert make_policy(leader_guard_decel_mps2=None).extra_modalities == ()
-    policy.reset(1)
-    rng = np.random.default_rng(0)
-    with pytest.raises(ValueError, match="reads the 'leader' observation"):
-        policy.act({"state": rng.random((1, 19), np.float32), "lidar": rng.random((1, 240), np.float32)})
+    check_guard_needs_its_observation(make_policy, "leader", leader_guard_decel_mps2=None)
+    assert make_policy().extra_modalities == ("leader",)
 
 
 def test_leader_guard_settings_are_checked():
-    with pytest.raises(UserError, match="leader_guard_decel_mps2 must be > 0"):
-        FusionConfig(leader_guard_decel_mps2=0.0)
-    with pytest.raises(UserError, match="leader_guard_decel_mps2 needs use_cewm"):
-        FusionConfig(leader_guard_decel_mps2=4.0, use_cewm=False)
-    with pytest.raises(UserError, match="leader_guard_standstill_m must be >= 0"):
-        FusionConfig(leader_guard_standstill_m=-1.0)
+    check_settings_refused(
+        FusionConfig,
+        [
+            ({"leader_guard_decel_mps2": 0.0}, "leader_guard_decel_mps2 must be > 0"),
+            ({"leader_guard_decel_mps2": 4.0, "use_cewm": False}, "leader_guard_decel_mps2 needs use_cewm"),
+            ({"leader_guard_standstill_m": -1.0}, "leader_guard_standstill_m must be >= 0"),
+        ],
+    )

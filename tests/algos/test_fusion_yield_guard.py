@@ -1,13 +1,11 @@
 """FUSION's yield guard (``yield_guard_horizon_s``): slow down for traffic about to cross the ego's path."""
 
-import dataclasses
 
 import numpy as np
 import pytest
 import torch
 
-from fusiondrive.algos.fusion import GUARD_THROTTLES, THROTTLE, FusionAlgorithm, FusionConfig
-from fusiondrive.errors import UserError
+from fusiondrive.algos.fusion import GUARD_THROTTLES, THROTTLE, FusionConfig
 from fusiondrive.spec import (
     STATE_SPEED_INDEX,
     TRAFFIC_DIM,
@@ -16,20 +14,17 @@ from fusiondrive.spec import (
     traffic_neighbors,
     traffic_vector,
 )
-from tests.algos.helpers_fusion import TINY, tiny_spec
+from tests.algos.helpers_fusion import (
+    check_guard_needs_its_observation,
+    check_settings_refused,
+    guard_policy,
+)
 
 HORIZON_S, RADIUS_M = 1.5, 3.0
 
 
 def make_policy(**overrides):
-    torch.manual_seed(0)
-    config = FusionConfig(
-        modalities=("state", "lidar"),
-        context_length=4,
-        **{**TINY, "yield_guard_horizon_s": HORIZON_S, "yield_guard_radius_m": RADIUS_M, **overrides},
-    )
-    spec = dataclasses.replace(tiny_spec(("state", "lidar")), speed_limit_kph=40.0)
-    return FusionAlgorithm(config, spec).policy()
+    return guard_policy(**{"yield_guard_horizon_s": HORIZON_S, "yield_guard_radius_m": RADIUS_M, **overrides})
 
 
 def traffic_of(*objects):
@@ -117,20 +112,17 @@ def test_the_guard_yields_to_a_crossing_vehicle_and_leaves_the_mode_alone_withou
 
 
 def test_the_guard_asks_for_the_traffic_observation_and_says_so_when_it_is_missing():
-    policy = make_policy()
-    assert policy.extra_modalities == ("traffic",)
+    check_guard_needs_its_observation(make_policy, "traffic", yield_guard_horizon_s=None)
+    assert make_policy().extra_modalities == ("traffic",)
     assert make_policy(leader_guard_decel_mps2=4.0).extra_modalities == ("leader", "traffic")
-    assert make_policy(yield_guard_horizon_s=None).extra_modalities == ()
-    policy.reset(1)
-    rng = np.random.default_rng(0)
-    with pytest.raises(ValueError, match="reads the 'traffic' observation"):
-        policy.act({"state": rng.random((1, 19), np.float32), "lidar": rng.random((1, 240), np.float32)})
 
 
 def test_yield_guard_settings_are_checked():
-    with pytest.raises(UserError, match="yield_guard_horizon_s must be > 0"):
-        FusionConfig(yield_guard_horizon_s=0.0)
-    with pytest.raises(UserError, match="yield_guard_horizon_s needs use_cewm"):
-        FusionConfig(yield_guard_horizon_s=1.5, use_cewm=False)
-    with pytest.raises(UserError, match="yield_guard_radius_m must be > 0"):
-        FusionConfig(yield_guard_radius_m=0.0)
+    check_settings_refused(
+        FusionConfig,
+        [
+            ({"yield_guard_horizon_s": 0.0}, "yield_guard_horizon_s must be > 0"),
+            ({"yield_guard_horizon_s": 1.5, "use_cewm": False}, "yield_guard_horizon_s needs use_cewm"),
+            ({"yield_guard_radius_m": 0.0}, "yield_guard_radius_m must be > 0"),
+        ],
+    )
