@@ -6,13 +6,16 @@ Imported by the test_fusion*/test_trainer*/test_dt*/test_cdt files and the basel
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 import torch
 
+from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig
 from fusiondrive.data.batch import SequenceBatch
 from fusiondrive.data.schema import SHARD_PATTERN
 from fusiondrive.data.storage import write_manifest, write_shard
@@ -22,6 +25,7 @@ from fusiondrive.data.synthetic import (
     synthetic_episode,
     write_synthetic_dataset,
 )
+from fusiondrive.errors import UserError
 from fusiondrive.spec import LEADER_DIM, DataSpec
 
 torch.set_num_threads(1)  # the CI box is shared; OpenMP threads thrash under contention
@@ -151,8 +155,6 @@ def window_batch(mask: torch.Tensor, obs: dict[str, torch.Tensor], **fields: tor
 def check_guard_needs_its_observation(make_policy, modality: str, **off: Any) -> None:
     """A guard's policy (``make_policy()``) asks the evaluator for ``modality`` and, acting without
     it, says which observation it reads; with ``off`` (the guard's switch off) it asks for nothing."""
-    import pytest
-
     policy = make_policy()
     assert modality in policy.extra_modalities
     assert make_policy(**off).extra_modalities == ()
@@ -165,10 +167,6 @@ def check_guard_needs_its_observation(make_policy, modality: str, **off: Any) ->
 def check_settings_refused(config_cls, cases: list[tuple[dict[str, Any], str]]) -> None:
     """Each ``(fields, message)`` of ``cases`` builds ``config_cls(**fields)`` and must be refused
     with a UserError that says ``message``."""
-    import pytest
-
-    from fusiondrive.errors import UserError
-
     for fields, message in cases:
         with pytest.raises(UserError, match=message):
             config_cls(**fields)
@@ -177,10 +175,6 @@ def check_settings_refused(config_cls, cases: list[tuple[dict[str, Any], str]]) 
 def guard_policy(**fields: Any):
     """The acting policy of a tiny untrained FUSION (state + lidar, H = 4, the cost's speed limit
     40 km/h) with ``fields`` set: what the guard tests drive with made-up world models."""
-    import dataclasses
-
-    from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig
-
     torch.manual_seed(0)
     config = FusionConfig(modalities=("state", "lidar"), context_length=4, **{**TINY, **fields})
     spec = dataclasses.replace(tiny_spec(("state", "lidar")), speed_limit_kph=40.0)

@@ -1339,7 +1339,7 @@ class FusionPolicy(BudgetConditionedPolicy):
                 "which asks the environment for it, or pass it in obs"
             )
         leader = np.asarray(obs["leader"], np.float32)
-        ego_mps = speed_kph_from_state(np.asarray(obs["state"], np.float32)[:, STATE_SPEED_INDEX]) / 3.6
+        ego_mps = self._ego_mps(obs)
         values = {
             "gap": leader_gap_m(leader),
             "ego": ego_mps,
@@ -1392,8 +1392,7 @@ class FusionPolicy(BudgetConditionedPolicy):
                 "which asks the environment for it, or pass it in obs"
             )
         situation = {k: self._rows(v) for k, v in route_bends(np.asarray(obs["route"], np.float32)).items()}
-        ego_kph = speed_kph_from_state(np.asarray(obs["state"], np.float32)[:, STATE_SPEED_INDEX])
-        situation["ego"] = self._column(ego_kph / 3.6)
+        situation["ego"] = self._column(self._ego_mps(obs))
         return situation
 
     def keeps_curve_speed(self, next_speed_kph: torch.Tensor, route: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -1410,6 +1409,11 @@ class FusionPolicy(BudgetConditionedPolicy):
         left = torch.where(route["distance"].unsqueeze(1) > 0, left, torch.zeros_like(left))
         allowed_sq = cfg.curve_guard_lateral_mps2 * radius + 2.0 * cfg.curve_guard_decel_mps2 * left
         return (next_mps.unsqueeze(-1).pow(2) <= allowed_sq).all(dim=-1)
+
+    @staticmethod
+    def _ego_mps(obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The ego's speed ``[B]`` in m/s, from the raw ``state`` observation."""
+        return speed_kph_from_state(np.asarray(obs["state"], np.float32)[:, STATE_SPEED_INDEX]) / 3.6
 
     def _rows(self, values: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(values, dtype=torch.float32, device=self.device)
