@@ -171,8 +171,12 @@ def route_bends(route: np.ndarray) -> dict[str, np.ndarray]:
 # The paper's episodic cost limit kappa; a dataset manifest may record another as "cost_limit".
 COST_LIMIT = 1.0
 
-# Collected scenario seeds are seed * 100_000 + i, all below this; evaluation draws from here up.
+# Collected scenario seeds of collection seeds 0-9 are seed * 100_000 + i, all below this;
+# evaluation draws from here up.
 EVAL_SEED_START = 1_000_000
+# Collection seeds 10 and up put their scenario seeds from here up (data/collect.py,
+# ``scenario_seed``): evaluation ranges (test, validation, calibration) stay below it.
+HIGH_DATA_SEED_START = 10_000_000
 # Validation scenario seeds (model selection, budget calibration, checkpoint curves) start here:
 # their own range, above the test seeds [EVAL_SEED_START, VALIDATION_SEED_START), never mixed.
 VALIDATION_SEED_START = 2_000_000

@@ -28,7 +28,7 @@ def _run(capsys: pytest.CaptureFixture, args: list[str]) -> tuple[int, str]:
         (["--preset", "smoke", "--density", "50"], "traffic_density must be in"),
         (["--preset", "smoke", "--episodes", "0"], "--episodes must be an integer in [1"),
         (["--preset", "smoke", "--episodes", "-3"], "--episodes must be an integer in [1"),
-        (["--preset", "smoke", "--seed", "12"], "--seed must be an integer in [0, 9]"),
+        (["--preset", "smoke", "--seed", "100"], "--seed must be an integer in [0, 99]"),
         (["--preset", "smoke", "--workers", "0"], "workers must be a positive integer"),
         (["--preset", "smoke", "--backend", "spark"], "unknown backend 'spark'"),
     ],

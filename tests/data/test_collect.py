@@ -19,6 +19,7 @@ from fusiondrive.data.collect import EVAL_SEED_START, SEED_BLOCK, build_spec, co
 from fusiondrive.data.info import validate_dataset
 from fusiondrive.data.sampler import OfflineDataset
 from fusiondrive.executor import ExecutorConfig
+from fusiondrive.spec import HIGH_DATA_SEED_START, VALIDATION_SEED_START
 
 # Two work units of two episodes: enough to kill a run between its units, small enough to be quick.
 EPISODES = 4
@@ -50,6 +51,12 @@ def test_episode_plan_is_a_function_of_seed_and_index() -> None:
     other = build_spec("quick", seed=3)
     assert plan_episode(other, 5).scenario_seed == 3 * SEED_BLOCK + 5 < EVAL_SEED_START
     assert plan_episode(other, 5).driver != plans[5].driver
+    # Collection seeds 10-99 take blocks above every evaluation range, disjoint from each other.
+    tenth, last = build_spec("quick", seed=10), build_spec("quick", seed=99)
+    assert plan_episode(tenth, 5).scenario_seed == HIGH_DATA_SEED_START + 5
+    assert plan_episode(last, SEED_BLOCK - 1).scenario_seed == HIGH_DATA_SEED_START + 90 * SEED_BLOCK - 1
+    assert HIGH_DATA_SEED_START > VALIDATION_SEED_START
+    assert plan_episode(tenth, 5).driver != plan_episode(build_spec("quick", seed=0), 5).driver
     levels = {plan_episode(spec, i).driver["level"] for i in range(100)}
     assert levels == set(spec.level_mixture)  # the mixture really mixes
 

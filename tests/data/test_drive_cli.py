@@ -47,7 +47,7 @@ def test_options_reach_the_drive_spec_and_quitting_is_reported(tmp_path: Path, m
         (["--driver", "a b"], "--driver 'a b' is not a usable name"),
         (["--driver", "x", "--roads", "moon"], "unknown road 'moon'"),
         (["--driver", "x", "--traffic-style", "wild"], "unknown traffic_style 'wild'"),
-        (["--driver", "x", "--seed", "12"], "--seed must be an integer in [0, 9]"),
+        (["--driver", "x", "--seed", "100"], "--seed must be an integer in [0, 99]"),
         (["--driver", "x", "--episodes", "0"], "--episodes must be an integer"),
     ],
 )

@@ -9,7 +9,7 @@ from fusiondrive.cli import main
 from fusiondrive.errors import UserError
 from fusiondrive.pipeline import load_spec, make_plan, parse_spec
 from fusiondrive.pipeline.spec import TEST_SEED_START
-from fusiondrive.spec import VALIDATION_SEED_START
+from fusiondrive.spec import HIGH_DATA_SEED_START, VALIDATION_SEED_START
 from tests.pipeline.helpers import spec_with
 
 
@@ -26,6 +26,11 @@ from tests.pipeline.helpers import spec_with
         ({"dataset__episodes": 0}, "dataset.episodes must be an integer >= 1"),
         ({"seeds": [0, 0]}, "repeat a seed"),
         ({"evaluate__start_seed": 5}, "overlaps the data seeds"),
+        ({"evaluate__start_seed": HIGH_DATA_SEED_START - 1}, "reach the data seeds of collection seeds 10"),
+        (
+            {"curves": {"checkpoints": 2, "episodes": 10, "start_seed": HIGH_DATA_SEED_START - 5}},
+            "curves seeds 9999995..10000004 overlap the data seeds",
+        ),
         (
             {"curves": {"checkpoints": 2, "episodes": 10, "start_seed": TEST_SEED_START + 1}},
             "curves seeds 1000001..1000010 overlap the test seeds 1000000..1000001",

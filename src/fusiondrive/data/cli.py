@@ -56,7 +56,7 @@ def collect_command(
     workers: Annotated[
         int | None, typer.Option("--workers", help="simulator processes (default: the preset's)")
     ] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="collection seed 0..9 (default 0)")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="collection seed 0..99 (default 0)")] = None,
     bev: BevOption = None,
     leader: LeaderOption = None,
     levels: Annotated[
@@ -134,7 +134,7 @@ def drive_command(
     density: DensityOption = None,
     traffic_style: TrafficStyleOption = None,
     seed: Annotated[
-        int | None, typer.Option("--seed", help="scenario seed block 0..9, as for collect (default 0)")
+        int | None, typer.Option("--seed", help="scenario seed block 0..99, as for collect (default 0)")
     ] = None,
     bev: BevOption = None,
     leader: LeaderOption = None,

@@ -1,9 +1,11 @@
 """The collector: IDM drivers of mixed quality drive ``SafeDriveEnv``; episodes become shards.
 
 Episode ``i`` of a collection is fully determined by (collection seed, i): its scenario seed
-(``seed * SEED_BLOCK + i``), its road (``roads[i % len(roads)]``, so roads get equal shares),
-its driver level (drawn from the preset's mixture) and the driver's sampled parameters, all
-from ``numpy.random.default_rng([seed, i])``. Episodes are grouped into work units of a few
+(``scenario_seed``: ``seed * SEED_BLOCK + i`` for seeds 0-9, below the evaluation seeds; for
+seeds 10-99 a block from ``HIGH_DATA_SEED_START`` up, above every evaluation range), its road
+(``roads[i % len(roads)]``, so roads get equal shares), its driver level (drawn from the
+preset's mixture) and the driver's sampled parameters, all from
+``numpy.random.default_rng([seed, i])``. Episodes are grouped into work units of a few
 episodes; a worker process (one simulator each) runs a unit and writes it as its own shard
 atomically. A killed run re-run with the same command finds the finished shards, runs only
 the missing units and writes the manifest last, so no episode is lost, duplicated or torn.
@@ -42,16 +44,34 @@ from fusiondrive.data.storage import (
 from fusiondrive.errors import Interrupted, UserError
 from fusiondrive.executor import ExecutorConfig, run_tasks
 from fusiondrive.fsio import write_errors
-from fusiondrive.spec import EVAL_SEED_START
+from fusiondrive.spec import EVAL_SEED_START, HIGH_DATA_SEED_START
 
 log = logging.getLogger(__name__)
 
 PRESETS = ("smoke", "quick", "paper")
-# Data scenario seeds are seed * SEED_BLOCK + i; seeds 0..MAX_COLLECTION_SEED keep every data seed
-# below EVAL_SEED_START, the range evaluation should draw its scenario seeds from.
+# Data scenario seeds are seed * SEED_BLOCK + i for collection seeds 0..LOW_COLLECTION_SEEDS - 1,
+# every one below EVAL_SEED_START, where evaluation draws its scenario seeds from. Ten datasets
+# are not enough for fresh replications, and there is no room left below EVAL_SEED_START, so seeds
+# from LOW_COLLECTION_SEEDS up take blocks from HIGH_DATA_SEED_START, above every evaluation range
+# (seeds 0-9 keep their old scenarios, so their datasets are collected as before).
 SEED_BLOCK = 100_000
-MAX_COLLECTION_SEED = 9
+LOW_COLLECTION_SEEDS = 10
+MAX_COLLECTION_SEED = 99
 MAX_EPISODES = SEED_BLOCK
+
+
+def scenario_seed(seed: int, index: int) -> int:
+    """The scenario seed of episode ``index`` of collection seed ``seed``."""
+    if seed < LOW_COLLECTION_SEEDS:
+        return seed * SEED_BLOCK + index
+    return HIGH_DATA_SEED_START + (seed - LOW_COLLECTION_SEEDS) * SEED_BLOCK + index
+
+
+def scenario_seed_rule(seed: int) -> str:
+    """``scenario_seed`` in words, as a dataset manifest records it."""
+    if seed < LOW_COLLECTION_SEEDS:
+        return f"seed * {SEED_BLOCK} + episode index"
+    return f"{HIGH_DATA_SEED_START} + (seed - {LOW_COLLECTION_SEEDS}) * {SEED_BLOCK} + episode index"
 
 
 @dataclass(frozen=True)
@@ -99,7 +119,7 @@ def plan_episode(spec: CollectionSpec, index: int) -> EpisodePlan:
     roads = spec.env_config["roads"]
     return EpisodePlan(
         index=index,
-        scenario_seed=spec.seed * SEED_BLOCK + index,
+        scenario_seed=scenario_seed(spec.seed, index),
         road=roads[index % len(roads)],
         driver=driver.to_dict(),
         driver_seed=int(rng.integers(0, 2**31 - 1)),
@@ -154,8 +174,8 @@ def build_spec(
     seed = base.seed if seed is None else seed
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_COLLECTION_SEED:
         raise UserError(
-            f"--seed must be an integer in [0, {MAX_COLLECTION_SEED}], got {seed!r} (data scenario seeds are "
-            f"seed*{SEED_BLOCK}+i and must stay below {EVAL_SEED_START}, where evaluation seeds start)"
+            f"--seed must be an integer in [0, {MAX_COLLECTION_SEED}], got {seed!r} (each seed owns a block "
+            f"of {SEED_BLOCK} scenario seeds outside the evaluation ranges)"
         )
     env = dict(base.env)
     if roads is not None:
@@ -426,7 +446,7 @@ def _collect_locked(
     remove_stale_temp_files(out)  # a worker killed while writing leaves its temp file behind
     collection = {
         **dataclasses.asdict(spec),
-        "scenario_seed_rule": f"seed * {SEED_BLOCK} + episode index",
+        "scenario_seed_rule": scenario_seed_rule(spec.seed),
         "road_rule": "roads[episode index % len(roads)]",
         "evaluation_seed_start": EVAL_SEED_START,
         "driver_levels": _level_definitions(spec),

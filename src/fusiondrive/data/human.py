@@ -1,7 +1,7 @@
 """``fusiondrive drive``: a person drives the env; every finished episode becomes a shard.
 
 A drive dataset follows the collector's scenario plan: episode ``i`` with seed ``S`` is scenario
-seed ``S * SEED_BLOCK + i`` on road ``roads[i % len(roads)]``, so human and IDM episodes of the
+seed ``collect.scenario_seed(S, i)`` on road ``roads[i % len(roads)]``, so human and IDM episodes of the
 same seed drive the same scenarios. Each finished episode is written at once as its own shard
 (atomically, with the collector's writer) and the manifest is rewritten after it, so after every
 episode the directory is a complete, valid dataset: quitting (Esc, closing the window, Ctrl-C)
@@ -28,10 +28,11 @@ from fusiondrive import locks
 from fusiondrive.data import schema
 from fusiondrive.data.collect import (
     MAX_EPISODES,
-    SEED_BLOCK,
     build_spec,
     claim_directory,
     damaged_shards,
+    scenario_seed,
+    scenario_seed_rule,
 )
 from fusiondrive.data.recorder import EpisodeRecorder
 from fusiondrive.data.storage import (
@@ -70,7 +71,7 @@ class DriveSpec:
     def scenario(self, index: int) -> tuple[int, str]:
         """Scenario seed and road of episode ``index`` (the collector's rule)."""
         roads = self.env_config["roads"]
-        return self.seed * SEED_BLOCK + index, roads[index % len(roads)]
+        return scenario_seed(self.seed, index), roads[index % len(roads)]
 
 
 def build_drive_spec(
@@ -328,7 +329,7 @@ def drive(
 def _write_manifest(out: Path, spec: DriveSpec, created_by: str) -> dict[str, Any]:
     collection = {
         **spec.record(),
-        "scenario_seed_rule": f"seed * {SEED_BLOCK} + episode index",
+        "scenario_seed_rule": scenario_seed_rule(spec.seed),
         "road_rule": "roads[episode index % len(roads)]",
         "evaluation_seed_start": EVAL_SEED_START,
     }

@@ -20,7 +20,7 @@ import yaml
 
 from fusiondrive.errors import UserError
 from fusiondrive.eval.registry import PAPER_SETTINGS, STUDY_SETTINGS
-from fusiondrive.spec import EVAL_SEED_START, VALIDATION_SEED_START
+from fusiondrive.spec import EVAL_SEED_START, HIGH_DATA_SEED_START, VALIDATION_SEED_START
 
 SPEC_DIR = Path(__file__).resolve().parents[1] / "configs" / "study"
 BUILTIN_SPECS = ("smoke", "quick", "standard", "paper")
@@ -432,8 +432,9 @@ def _parse_shift(
 def _check_seed_ranges(
     source: str, start: int, episodes: int, validation: dict[str, tuple[int, int]]
 ) -> None:
-    """Test seeds sit above the data seeds, and no validation range (``{section: (start,
-    episodes)}``, 0 episodes = unused) overlaps them."""
+    """Test seeds sit between the two blocks of data seeds (below ``TEST_SEED_START``, and from
+    ``HIGH_DATA_SEED_START`` up), and no validation range (``{section: (start, episodes)}``, 0
+    episodes = unused) overlaps them or the data seeds."""
     test = range(start, start + episodes)
     if start < TEST_SEED_START:
         raise spec_error(
@@ -441,13 +442,21 @@ def _check_seed_ranges(
             f"evaluate.start_seed {start} overlaps the data seeds (< {TEST_SEED_START}); test seeds start at "
             f"{TEST_SEED_START}",
         )
+    if test.stop > HIGH_DATA_SEED_START:
+        raise spec_error(
+            source,
+            f"evaluate seeds {start}..{test.stop - 1} reach the data seeds of collection seeds 10 and up "
+            f"(>= {HIGH_DATA_SEED_START}); start the test seeds lower",
+        )
     for section, (vstart, vepisodes) in validation.items():
         if not vepisodes:
             continue
         seeds = range(vstart, vstart + vepisodes)
-        if vstart < TEST_SEED_START:
+        if vstart < TEST_SEED_START or seeds.stop > HIGH_DATA_SEED_START:
             raise spec_error(
-                source, f"{section}.start_seed {vstart} overlaps the data seeds (< {TEST_SEED_START})"
+                source,
+                f"{section} seeds {vstart}..{seeds.stop - 1} overlap the data seeds (< {TEST_SEED_START} "
+                f"or >= {HIGH_DATA_SEED_START})",
             )
         if seeds.start < test.stop and test.start < seeds.stop:
             raise spec_error(
