@@ -2,9 +2,10 @@
 files of ``acting_check.sh``: the same runs evaluated with a setting (tag A) and without it (tag B)
 on the same scenario seeds.
 
-    python scripts/research/guard_rule.py OUT A B [--kappa 1]
+    python scripts/research/guard_rule.py OUT A B [--also OUT2 ...] [--kappa 1]
 
-Prints, per setting and pooled over every (run, setting, scenario) pair: success with and
+``--also`` adds the files of more folders (another sample of runs or scenarios) to the same
+pairs. Prints, per setting and pooled over every (folder, run, setting, scenario) pair: success with and
 without, the paired success gain and its standard error (std of the per-pair differences over
 sqrt(pairs)); each run's mean cost with the setting; and the timeouts on each side.
 """
@@ -37,22 +38,26 @@ def main() -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("with_tag")
     parser.add_argument("without_tag")
+    parser.add_argument("--also", type=Path, nargs="*", default=[], help="more folders of the same files")
     parser.add_argument("--kappa", type=float, default=1.0)
     args = parser.parse_args()
     name = re.compile(rf"^{re.escape(args.with_tag)}-(.+)-({'|'.join(SETTINGS)})\.json$")
-    found = sorted((m.group(1), m.group(2)) for p in args.out.iterdir() if (m := name.match(p.name)))
-    if not found:
-        raise SystemExit(f"no {args.with_tag}-RUN-SETTING.json files in {args.out}")
+    found = []
+    for folder in [args.out, *args.also]:
+        files = sorted((m.group(1), m.group(2)) for p in folder.iterdir() if (m := name.match(p.name)))
+        if not files:
+            raise SystemExit(f"no {args.with_tag}-RUN-SETTING.json files in {folder}")
+        found += [(folder, run, setting) for run, setting in files]
     pooled: list[float] = []
     by_setting: dict[str, list[float]] = defaultdict(list)
     success = defaultdict(lambda: [0, 0, 0])  # setting -> [with, without, n]
     timeouts = [0, 0]
     costs = []
-    for run, setting in found:
-        partner = args.out / f"{args.without_tag}-{run}-{setting}.json"
+    for folder, run, setting in found:
+        partner = folder / f"{args.without_tag}-{run}-{setting}.json"
         if not partner.exists():
             raise SystemExit(f"{partner} is missing: evaluate the run without the setting first")
-        a, b = episodes(args.out / f"{args.with_tag}-{run}-{setting}.json"), episodes(partner)
+        a, b = episodes(folder / f"{args.with_tag}-{run}-{setting}.json"), episodes(partner)
         if set(a) != set(b):
             raise SystemExit(f"{run} {setting}: the two files hold different scenario seeds")
         for seed in sorted(a):
