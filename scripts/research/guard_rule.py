@@ -13,17 +13,18 @@ sqrt(pairs)); each run's mean cost with the setting; and the timeouts on each si
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import re
 from collections import defaultdict
 from pathlib import Path
 
+from fusiondrive.eval import load_evaluation
+
 SETTINGS = ("pm", "dm", "st")
 
 
 def episodes(path: Path) -> dict[int, dict]:
-    return {int(e["seed"]): e for e in json.loads(path.read_text())["episodes"]}
+    return {int(e["seed"]): e for e in load_evaluation(path)["episodes"]}
 
 
 def paired(diffs: list[float]) -> tuple[float, float]:
@@ -49,8 +50,7 @@ def main() -> None:
             raise SystemExit(f"no {args.with_tag}-RUN-SETTING.json files in {folder}")
         found += [(folder, run, setting) for run, setting in files]
     pooled: list[float] = []
-    by_setting: dict[str, list[float]] = defaultdict(list)
-    success = defaultdict(lambda: [0, 0, 0])  # setting -> [with, without, n]
+    by_setting: dict[str, list[tuple[float, float]]] = defaultdict(list)  # (with, without) per pair
     timeouts = [0, 0]
     costs = []
     for folder, run, setting in found:
@@ -61,13 +61,9 @@ def main() -> None:
         if set(a) != set(b):
             raise SystemExit(f"{run} {setting}: the two files hold different scenario seeds")
         for seed in sorted(a):
-            d = float(a[seed]["success"]) - float(b[seed]["success"])
-            pooled.append(d)
-            by_setting[setting].append(d)
-            s = success[setting]
-            s[0] += a[seed]["success"]
-            s[1] += b[seed]["success"]
-            s[2] += 1
+            pair = float(a[seed]["success"]), float(b[seed]["success"])
+            pooled.append(pair[0] - pair[1])
+            by_setting[setting].append(pair)
             timeouts[0] += a[seed]["timeout"]
             timeouts[1] += b[seed]["timeout"]
         costs.append((run, setting, sum(e["cost"] for e in a.values()) / len(a)))
@@ -77,9 +73,11 @@ def main() -> None:
     for setting in SETTINGS:
         if setting not in by_setting:
             continue
-        w, wo, n = success[setting]
-        gain, se = paired(by_setting[setting])
-        print(f"| {setting} | {n} | {w / n:.3f} | {wo / n:.3f} | {gain:+.3f} ± {se:.3f} |")
+        pairs = by_setting[setting]
+        n = len(pairs)
+        gain, se = paired([w - wo for w, wo in pairs])
+        with_rate, without_rate = sum(w for w, _ in pairs) / n, sum(wo for _, wo in pairs) / n
+        print(f"| {setting} | {n} | {with_rate:.3f} | {without_rate:.3f} | {gain:+.3f} ± {se:.3f} |")
     gain, se = paired(pooled)
     print(f"| pooled | {len(pooled)} | | | {gain:+.4f} ± {se:.4f} |")
     print(f"timeouts with / without: {timeouts[0]} / {timeouts[1]}")
