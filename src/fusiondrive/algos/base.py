@@ -147,6 +147,13 @@ class Algorithm(abc.ABC):
         return False
 
     @classmethod
+    def imitated_episodes(cls, dataset: Any, config: AlgoConfig) -> np.ndarray | None:
+        """Per dataset episode, whether the policy's loss imitates it (every window still feeds
+        the algorithm's other terms), or None: no such rule. The sequence sampler hands each
+        window its episode's flag (``SequenceBatch.episode_imitated``)."""
+        return None
+
+    @classmethod
     def sample_weights(cls, dataset: Any, config: AlgoConfig, episodes: np.ndarray) -> np.ndarray | None:
         """Relative sampling weight of each training episode (``episodes``), or None for uniform
         draws over every step of them; the trainer gives each step its episode's weight."""

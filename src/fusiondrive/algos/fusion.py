@@ -112,6 +112,7 @@ PAPER_SWITCHES: dict[str, Any] = {
     "ensemble_size": 1,
     "token_update": "auto",
     "imitate_below_cost": None,
+    "imitate_levels": None,
     "dynamics_target": "next",
     "budget_frontier": False,
     "speed_guard_margin_kph": None,
@@ -121,6 +122,7 @@ PAPER_SWITCHES: dict[str, Any] = {
 # The departures only a preset turns on (cpu-safe); the plain DT undoes them as fusion-paper does.
 PRESET_SWITCHES = (
     "imitate_below_cost",
+    "imitate_levels",
     "dynamics_target",
     "budget_frontier",
     "speed_guard_margin_kph",
@@ -201,6 +203,12 @@ class FusionConfig(TransformerConfig):
     # fared. Why: docs/research/speeding-mode.md (a model copied the fast drivers' throttle from
     # their states whatever its cost token said).
     imitate_below_cost: float | None = None
+    # The action loss counts only windows of episodes whose driver level (the dataset's `levels`:
+    # cautious, normal, aggressive, reckless; human) is one of these (None: every level); like
+    # imitate_below_cost, the world model and CBL still learn from every window. Why: a model
+    # takes the pace of whichever drivers it copies, and the fast drivers' clean episodes teach
+    # full throttle in their states (docs/research/speeding-cause.md, sections 3 and 28).
+    imitate_levels: tuple[str, ...] | None = None
     # Entries of the "state" vector phi does not read (indices, docs/env.md; they read as the
     # data's mean, 0 after normalization). The dynamics heads still predict them and the guards
     # still read the true state. Why: entries 4-6 are the steering the car holds and the last
@@ -349,6 +357,16 @@ class FusionConfig(TransformerConfig):
             (
                 self.imitate_below_cost is None or self.imitate_below_cost > 0,
                 "imitate_below_cost must be > 0 or null",
+            ),
+            (
+                self.imitate_levels is None
+                or (
+                    len(self.imitate_levels) > 0
+                    and all(isinstance(level, str) for level in self.imitate_levels)
+                    and len(set(self.imitate_levels)) == len(self.imitate_levels)
+                ),
+                "imitate_levels must be a non-empty list of distinct driver levels, "
+                "e.g. [cautious, normal], or null",
             ),
             (
                 not self.state_input_drop or "state" in self.modalities,
@@ -859,6 +877,20 @@ class FusionAlgorithm(Algorithm):
         return config.use_cost_token
 
     @classmethod
+    def imitated_episodes(cls, dataset: Any, config: FusionConfig) -> np.ndarray | None:
+        if config.imitate_levels is None:
+            return None
+        levels = np.asarray(dataset.episode_levels, dtype=str)
+        present = set(levels.tolist())
+        missing = [level for level in config.imitate_levels if level not in present]
+        if missing:
+            raise UserError(
+                f"imitate_levels names {', '.join(missing)}, which no episode of this dataset has "
+                f"(its levels: {', '.join(sorted(present))}); name levels it has"
+            )
+        return np.isin(levels, list(config.imitate_levels))
+
+    @classmethod
     def sample_weights(cls, dataset: Any, config: FusionConfig, episodes: np.ndarray) -> np.ndarray | None:
         if config.episode_weighting == "uniform" and config.episode_weight_front_gap_quantile is None:
             return None
@@ -970,13 +1002,20 @@ class FusionAlgorithm(Algorithm):
         self, batch: SequenceBatch, weights: torch.Tensor, count: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The action loss's step weights and their count: ``weights`` without the windows of
-        episodes whose cost (raw units, as the sampler gives it) is at or above ``imitate_below_cost``."""
-        limit = self.config.imitate_below_cost
-        if limit is None:
+        episodes whose cost (raw units, as the sampler gives it) is at or above ``imitate_below_cost``
+        and of episodes whose driver level is not in ``imitate_levels`` (``imitated_episodes``)."""
+        cfg = self.config
+        if cfg.imitate_below_cost is None and cfg.imitate_levels is None:
             return weights, count
-        if batch.episode_cost is None:
-            raise ValueError("imitate_below_cost needs the windows' episode_cost (sampler batches have it)")
-        kept = weights * (batch.episode_cost < limit).float().unsqueeze(1)
+        kept = weights
+        if cfg.imitate_below_cost is not None:
+            if batch.episode_cost is None:
+                raise ValueError("imitate_below_cost needs the windows' episode_cost (sampler batches do)")
+            kept = kept * (batch.episode_cost < cfg.imitate_below_cost).float().unsqueeze(1)
+        if cfg.imitate_levels is not None:
+            if batch.episode_imitated is None:
+                raise ValueError("imitate_levels needs the windows' episode_imitated (sampler batches do)")
+            kept = kept * batch.episode_imitated.unsqueeze(1)
         return kept, kept.sum().clamp_min(1.0)
 
     def update(self, batch: SequenceBatch, step: int) -> dict[str, float]:

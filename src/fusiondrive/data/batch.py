@@ -100,6 +100,9 @@ class SequenceBatch(_Batch):
     # None in a hand-made batch that has no episode behind it.
     episode_return: Tensor | None = None  # float [B]
     episode_cost: Tensor | None = None  # float [B]
+    # 1 where the policy imitates the window's episode, 0 where it does not (the algorithm's
+    # ``imitated_episodes``, e.g. FUSION's imitate_levels); None: no such rule.
+    episode_imitated: Tensor | None = None  # float [B]
     # Steps from each step to the episode's next collision or departure (0: at this step; inf: none
     # follows): FUSION's hazard head learns "a crash within k steps" from it.
     steps_to_crash: Tensor | None = None  # float [B, H]
@@ -127,6 +130,7 @@ class SequenceBatch(_Batch):
             timeouts=batch["timeouts"].float(),
             episode_return=optional("episode_return"),
             episode_cost=optional("episode_cost"),
+            episode_imitated=optional("episode_imitated"),
             steps_to_crash=optional("steps_to_crash"),
         )
 

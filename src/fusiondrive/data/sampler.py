@@ -320,6 +320,7 @@ class SequenceSampler(Dataset):
         reward_scale: float = 1.0,
         cost_scale: float = 1.0,
         episode_filter: Any = None,
+        imitated: np.ndarray | None = None,
     ):
         if not isinstance(horizon, int) or horizon < 1:
             raise UserError(f"the sequence horizon must be a positive integer, got {horizon!r}")
@@ -330,6 +331,11 @@ class SequenceSampler(Dataset):
         self.cost_scale = float(cost_scale)
         self.episodes = _episode_list(dataset, episode_filter)
         self.step_indices = _step_indices(dataset, self.episodes)
+        # Per dataset episode, whether the policy imitates it (``Algorithm.imitated_episodes``);
+        # each window then carries its episode's flag as ``episode_imitated``.
+        if imitated is not None and np.shape(imitated) != (dataset.num_episodes,):
+            raise ValueError(f"imitated needs one flag per dataset episode ({dataset.num_episodes})")
+        self.imitated = None if imitated is None else np.asarray(imitated, dtype=bool)
 
     def __len__(self) -> int:
         return len(self.step_indices)
@@ -376,6 +382,8 @@ class SequenceSampler(Dataset):
         # The window's whole episode outcome (raw units): CDT relabels on the episodes' frontier.
         batch["episode_return"] = torch.from_numpy(ds.episode_returns[episode].astype(np.float32))
         batch["episode_cost"] = torch.from_numpy(ds.episode_costs[episode].astype(np.float32))
+        if self.imitated is not None:
+            batch["episode_imitated"] = torch.from_numpy(self.imitated[episode].astype(np.float32))
         return batch
 
 
