@@ -324,6 +324,38 @@ def test_imitate_below_cost_drops_only_the_costly_windows_from_the_action_loss()
         make_algo(imitate_below_cost=0.0)
 
 
+def test_imitate_levels_drops_the_other_drivers_windows_from_the_action_loss():
+    batch = make_batch(tiny_spec(("state", "lidar")), size=4, horizon=4)
+    # Windows 0 and 2 come from episodes of an imitated level (what the sampler's flag says).
+    batch = dataclasses.replace(
+        batch, episode_cost=torch.zeros(4), episode_imitated=torch.tensor([1.0, 0.0, 1.0, 0.0])
+    )
+    plain = make_algo(use_cbl=False)
+    picky = make_algo(use_cbl=False, imitate_levels=("cautious", "normal"))  # same seed: same weights
+    for algo in (plain, picky):
+        algo.model.eval()
+    every, kept = plain.compute_losses(batch, False), picky.compute_losses(batch, False)
+    for term in ("rtg", "ctg", "dyn"):  # the world model still learns from every window
+        assert kept[term].item() == pytest.approx(every[term].item())
+    chosen = dataclasses.replace(batch, mask=batch.mask & torch.tensor([True, False, True, False])[:, None])
+    assert kept["act"].item() == pytest.approx(plain.compute_losses(chosen, False)["act"].item(), rel=1e-5)
+    assert kept["act"].item() != pytest.approx(every["act"].item())
+    # With imitate_below_cost too, a window must pass both: only window 0 is cheap and imitated.
+    both = make_algo(use_cbl=False, imitate_levels=("cautious",), imitate_below_cost=1.0)
+    both.model.eval()
+    costly = dataclasses.replace(batch, episode_cost=torch.tensor([0.0, 0.0, 5.0, 0.0]))
+    first = dataclasses.replace(batch, mask=batch.mask & torch.tensor([True, False, False, False])[:, None])
+    assert both.compute_losses(costly, False)["act"].item() == pytest.approx(
+        plain.compute_losses(first, False)["act"].item(), rel=1e-5
+    )
+    # A batch with no flags (hand-made, no sampler behind it) is refused, not silently imitated.
+    with pytest.raises(ValueError, match="episode_imitated"):
+        picky.compute_losses(dataclasses.replace(batch, episode_imitated=None), False)
+    for bad in ((), ("cautious", "cautious")):
+        with pytest.raises(UserError, match="imitate_levels"):
+            make_algo(imitate_levels=bad)
+
+
 def _window_batch(policy, obs_list, actions, start, end):
     """The training-style batch of steps start..end-1 with the tokens the policy used."""
     cfg = policy.config

@@ -53,6 +53,28 @@ def test_sequence_batch_from_the_sampler(dataset: OfflineDataset):
     assert torch.equal(batch.mask, raw["mask"])
 
 
+def test_sequence_windows_carry_their_episodes_imitation_flag(dataset: OfflineDataset):
+    from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig
+    from fusiondrive.errors import UserError
+
+    config = FusionConfig(modalities=("state",), imitate_levels=("cautious", "aggressive"))
+    flags = FusionAlgorithm.imitated_episodes(dataset, config)
+    levels = list(dataset.episode_levels)
+    assert flags.tolist() == [level in ("cautious", "aggressive") for level in levels] and 0 < flags.sum() < 4
+    sampler = SequenceSampler(dataset, 5, ("state",), imitated=flags)
+    items = list(range(len(sampler)))
+    batch = SequenceBatch.from_sampler(sampler.batch(items))
+    episode = dataset.step_episode[sampler.step_indices]
+    assert torch.equal(batch.episode_imitated, torch.from_numpy(flags[episode].astype("float32")))
+    assert SequenceSampler(dataset, 5, ("state",)).batch([0]).get("episode_imitated") is None
+    assert FusionAlgorithm.imitated_episodes(dataset, FusionConfig(modalities=("state",))) is None
+    with pytest.raises(UserError, match="imitate_levels names human, which no episode of this dataset has"):
+        human = FusionConfig(modalities=("state",), imitate_levels=("human",))
+        FusionAlgorithm.imitated_episodes(dataset, human)
+    with pytest.raises(ValueError, match="one flag per dataset episode"):
+        SequenceSampler(dataset, 5, ("state",), imitated=flags[:2])
+
+
 def test_transition_batch_from_the_sampler(dataset: OfflineDataset):
     sampler = TransitionSampler(dataset, ("state", "bev"))
     assert sampler.batch_type is TransitionBatch
@@ -68,7 +90,8 @@ def test_transition_batch_from_the_sampler(dataset: OfflineDataset):
 
 
 def test_to_moves_every_field(dataset: OfflineDataset):
-    sequence = SequenceBatch.collate([SequenceSampler(dataset, 3)[1]])
+    flags = [True] * dataset.num_episodes  # every optional field present
+    sequence = SequenceBatch.collate([SequenceSampler(dataset, 3, imitated=flags)[1]])
     transition = TransitionBatch.collate([TransitionSampler(dataset)[2]])
     for batch in (sequence, transition):
         moved = batch.to("meta")
@@ -81,7 +104,7 @@ def test_to_moves_every_field(dataset: OfflineDataset):
 
 
 def test_a_loader_batch_is_what_the_trainer_builds(dataset: OfflineDataset):
-    sampler = SequenceSampler(dataset, 4)
+    sampler = SequenceSampler(dataset, 4, imitated=[True, False] * (dataset.num_episodes // 2))
     raw = next(iter(DataLoader(sampler, batch_size=5)))
     batch = sampler.batch_type.from_sampler(raw)
     same = SequenceBatch.collate([sampler[i] for i in range(5)])

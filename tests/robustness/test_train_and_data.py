@@ -140,6 +140,11 @@ def test_checkpoint_with_non_finite_weights_is_never_written(tmp_path) -> None:
         (["--workers", "-1"], "--workers must be an integer >= 0"),
         (["--val-fraction", "1.5"], "--val-fraction must be in [0, 1)"),
         (["--set", "context_length=abc"], "config value context_length must be of type int, got 'abc'"),
+        (
+            ["--set", "imitate_levels=[human]"],
+            "imitate_levels names human, which no episode of this dataset has (its levels: aggressive, "
+            "cautious, normal, reckless); name levels it has",
+        ),
     ],
 )
 def test_bad_training_flags(tmp_path, dataset_dir, capsys, extra, message) -> None:
