@@ -1,11 +1,11 @@
 """FUSION's yield guard (``yield_guard_horizon_s``): slow down for traffic about to cross the ego's path."""
 
-
 import numpy as np
 import pytest
 import torch
 
 from fusiondrive.algos.fusion import GUARD_THROTTLES, THROTTLE, FusionConfig
+from fusiondrive.errors import UserError
 from fusiondrive.spec import (
     STATE_SPEED_INDEX,
     TRAFFIC_DIM,
@@ -109,6 +109,46 @@ def test_the_guard_yields_to_a_crossing_vehicle_and_leaves_the_mode_alone_withou
     assert passing and passing[0] < ladder[0], "this crossing must stop the mode and let a slower action by"
     assert fired and executed[THROTTLE] == pytest.approx(passing[0])
     assert executed[0] == pytest.approx(mode[0])  # steering untouched
+
+
+def test_the_clearest_fallback_keeps_the_throttle_that_stays_farthest_when_none_clears():
+    lidar = np.random.default_rng(4).random((1, 240), np.float32)
+    # A vehicle crossing from the right 8 m ahead; with a 30 m radius no candidate clears it.
+    crossing = (8.0, -9.0, 0.0, 7.0)
+
+    def act(fallback, objects, **fields):
+        policy = make_policy(yield_guard_radius_m=30.0, yield_guard_fallback=fallback, **fields)
+        # A made-up world model: next speed (km/h) = 36 + 18 * throttle, 5 to 15 m/s.
+        policy.predict_next_speed = lambda candidates, *rest: 36.0 + 18.0 * candidates[:, :, THROTTLE]
+        state = np.zeros((1, 19), np.float32)
+        state[0, STATE_SPEED_INDEX] = (36.0 + 1.0) / 81.0
+        policy.reset(1)
+        action = policy.act({"state": state, "lidar": lidar, "traffic": traffic_of(*objects)})
+        policy.observe(np.zeros(1), np.zeros(1))
+        return action[0], policy
+
+    mode, policy = act("clearest", ())
+    own = float(mode[THROTTLE])
+    ladder = [own] + [min(own, t) for t in GUARD_THROTTLES]
+    speeds = torch.tensor([[36.0 + 18.0 * t for t in ladder]])
+    situation = policy._traffic_situation({"traffic": traffic_of(crossing)})
+    assert not bool(policy.clears_traffic(speeds, situation).any()), "nothing may clear this crossing"
+    clearance = policy.traffic_clearance_sq(speeds, situation)[0]
+    assert len(set(clearance.tolist())) > 1, "the candidates must differ in how close they come"
+    slowest, _ = act("slowest", (crossing,))
+    assert slowest[THROTTLE] == pytest.approx(min(ladder))  # the default: the slowest candidate
+    clearest, _ = act("clearest", (crossing,))
+    assert clearest[THROTTLE] == pytest.approx(ladder[int(clearance.argmax())])
+    assert clearest[THROTTLE] != pytest.approx(slowest[THROTTLE]) and clearest[0] == pytest.approx(mode[0])
+    # Only candidates every other guard accepts are kept: under the speed guard's limit (40 - 3.9
+    # km/h, which the mode's 36.1 km/h exceeds) the clearest of those within it.
+    capped, _ = act("clearest", (crossing,), speed_guard_margin_kph=3.9)
+    within = [k for k, t in enumerate(ladder) if 36.0 + 18.0 * t <= 40.0 - 3.9]
+    assert 0 < len(within) < len(ladder)
+    assert capped[THROTTLE] == pytest.approx(ladder[max(within, key=lambda k: float(clearance[k]))])
+    assert capped[THROTTLE] < clearest[THROTTLE]
+    with pytest.raises(UserError, match="yield_guard_fallback"):
+        FusionConfig(modalities=("state",), yield_guard_fallback="nearest")
 
 
 def test_the_guard_asks_for_the_traffic_observation_and_says_so_when_it_is_missing():

@@ -101,6 +101,7 @@ BISIM_SCALES = ("per_dim", "sum")
 DYNAMICS_TARGETS = ("next", "delta")
 COST_TOKENS = ("ctg", "budget")
 EPISODE_WEIGHTINGS = ("uniform", "cost")
+YIELD_GUARD_FALLBACKS = ("slowest", "clearest")
 # The paper's text, switch by switch: `fusion-paper` registers these on top of any preset.
 PAPER_SWITCHES: dict[str, Any] = {
     "cost_token": "ctg",
@@ -112,7 +113,6 @@ PAPER_SWITCHES: dict[str, Any] = {
     "ensemble_size": 1,
     "token_update": "auto",
     "imitate_below_cost": None,
-    "imitate_levels": None,
     "dynamics_target": "next",
     "budget_frontier": False,
     "speed_guard_margin_kph": None,
@@ -122,7 +122,6 @@ PAPER_SWITCHES: dict[str, Any] = {
 # The departures only a preset turns on (cpu-safe); the plain DT undoes them as fusion-paper does.
 PRESET_SWITCHES = (
     "imitate_below_cost",
-    "imitate_levels",
     "dynamics_target",
     "budget_frontier",
     "speed_guard_margin_kph",
@@ -298,6 +297,13 @@ class FusionConfig(TransformerConfig):
     # (docs/research/speeding-cause.md, section 21), traffic the one-lane leader does not see.
     yield_guard_horizon_s: float | None = None
     yield_guard_radius_m: float = 3.0
+    # What the guards execute when no candidate passes them all: "slowest" (every guard's
+    # fallback: the candidate predicted slowest) or "clearest": among the candidates that pass
+    # every guard but the yield guard, the one whose closest predicted approach to the traffic
+    # ahead is largest (ties: the higher throttle); none passes the others either: the slowest.
+    # Why: braking cannot clear a vehicle whose path comes to the ego, and stopping leaves the
+    # car in that path (docs/research/speeding-cause.md, section 28).
+    yield_guard_fallback: str = "slowest"
     # Online, the curve guard (None: off): a candidate action passes when the next speed CEWM
     # predicts for it, v', keeps the lateral acceleration of the bend the ego is in at or under
     # this (v'^2 / R <= a) and leaves room to slow to each bend ahead on its route at
@@ -412,6 +418,10 @@ class FusionConfig(TransformerConfig):
                 "yield_guard_horizon_s must be > 0 or null",
             ),
             (self.yield_guard_radius_m > 0, "yield_guard_radius_m must be > 0"),
+            (
+                self.yield_guard_fallback in YIELD_GUARD_FALLBACKS,
+                f"yield_guard_fallback must be one of {YIELD_GUARD_FALLBACKS}",
+            ),
             (
                 self.yield_guard_horizon_s is None or (self.use_cewm and "state" in self.modalities),
                 "yield_guard_horizon_s needs use_cewm and the state modality (the dynamics head's speed)",
@@ -1406,9 +1416,18 @@ class FusionPolicy(BudgetConditionedPolicy):
         """The yield guard's test ``[B, K]`` of candidates whose next ego speeds CEWM predicts as
         ``next_speed_kph [B, K]``: the ego moving straight ahead at that speed and each object
         ``ahead`` in ``traffic`` (``_traffic_situation``) at its velocity, their closest approach
-        within ``yield_guard_horizon_s`` must stay at least ``yield_guard_radius_m``. In the
-        ego's frame the object's offset moves by its velocity less the ego's, so the closest
-        approach is the clamped minimum of a quadratic: no search over time."""
+        within ``yield_guard_horizon_s`` (``traffic_clearance``) must stay at least
+        ``yield_guard_radius_m``."""
+        return self.traffic_clearance_sq(next_speed_kph, traffic) >= self.config.yield_guard_radius_m**2
+
+    def traffic_clearance_sq(
+        self, next_speed_kph: torch.Tensor, traffic: dict[str, torch.Tensor]
+    ) -> torch.Tensor:
+        """``[B, K]``: the squared closest approach (m^2, centre to centre) within
+        ``yield_guard_horizon_s`` of any object ``ahead`` in ``traffic`` to the ego moving
+        straight ahead at each candidate's next speed ``next_speed_kph [B, K]`` (inf: no object
+        ahead). In the ego's frame the object's offset moves by its velocity less the ego's, so
+        the closest approach is the clamped minimum of a quadratic: no search over time."""
         cfg = self.config
         ego = (next_speed_kph / 3.6).unsqueeze(-1)  # [B, K, 1], along x
         x, y = traffic["x"].unsqueeze(1), traffic["y"].unsqueeze(1)  # [B, 1, N]
@@ -1417,9 +1436,9 @@ class FusionPolicy(BudgetConditionedPolicy):
         speed_sq = (closing_x * closing_x + closing_y * closing_y).clamp_min(1e-9)
         when = (-(x * closing_x + y * closing_y) / speed_sq).clamp(0.0, cfg.yield_guard_horizon_s)
         gap_x, gap_y = x + closing_x * when, y + closing_y * when
-        near = gap_x * gap_x + gap_y * gap_y < cfg.yield_guard_radius_m**2
-        conflict = near & traffic["ahead"].unsqueeze(1)
-        return ~conflict.any(dim=-1)
+        distance_sq = gap_x * gap_x + gap_y * gap_y
+        ahead = traffic["ahead"].unsqueeze(1)
+        return torch.where(ahead, distance_sq, torch.full_like(distance_sq, float("inf"))).amin(dim=-1)
 
     def _route_situation(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         """What the curve guard reads, as ``[B, ROUTE_LANES]`` tensors: the radius (m, inf when
@@ -1498,12 +1517,16 @@ class FusionPolicy(BudgetConditionedPolicy):
         only if some env's mode fails is the ladder of lower throttles (``GUARD_THROTTLES``, same
         steering) judged, and the highest throttle that passes all is executed. None passes: among
         those within the speed limit the least hazardous, and if none is within it (or there is no
-        hazard guard) the one predicted slowest. ``normalized``: this step's normalized
-        observation."""
+        hazard guard) the one predicted slowest; with ``yield_guard_fallback: clearest``, if some
+        pass every guard but the yield guard, the one of those with the largest
+        ``traffic_clearance_sq`` instead. ``normalized``: this step's normalized observation."""
         size = action.shape[0]
         features = self.model.hazard_features(normalized) if self.config.hazard_guard is not None else None
+        clearance_sq = None  # [B, K] of the last judged candidates, when the yield guard is on
+        others_ok: list[torch.Tensor] = []  # per judge call: the candidates every other guard passes
 
         def judge(candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+            nonlocal clearance_sq
             ok = torch.ones(candidates.shape[:2], dtype=torch.bool, device=action.device)
             speed = crash = None
             if self.speed_guard_limit is not None or any(x is not None for x in (leader, traffic, route)):
@@ -1512,14 +1535,16 @@ class FusionPolicy(BudgetConditionedPolicy):
                 ok &= speed <= self.speed_guard_limit
             if leader is not None:
                 ok &= self.keeps_stopping_gap(speed, leader)
-            if traffic is not None:
-                ok &= self.clears_traffic(speed, traffic)
             if route is not None:
                 ok &= self.keeps_curve_speed(speed, route)
             if self.config.hazard_guard is not None:
                 crash = self.predict_crash(candidates, features)
                 ok &= crash <= self.config.hazard_guard
-            return ok, speed, crash
+            if traffic is None:
+                return ok, speed, crash
+            clearance_sq = self.traffic_clearance_sq(speed, traffic)
+            others_ok.append(ok)
+            return ok & (clearance_sq >= self.config.yield_guard_radius_m**2), speed, crash
 
         # Most steps pass: the mode alone is judged first (one row per env).
         if bool(judge(action.unsqueeze(1))[0].all()):
@@ -1540,6 +1565,12 @@ class FusionPolicy(BudgetConditionedPolicy):
             fallback = (
                 safest if speed is None else torch.where(within.any(dim=1), safest, speed.argmin(dim=1))
             )
+        if self.config.yield_guard_fallback == "clearest" and clearance_sq is not None:
+            # Braking only helps against a conflict it can clear: keep the clearest of the
+            # candidates the other guards accept (argmax takes the first, highest throttle, of ties).
+            others = others_ok[-1]
+            score = torch.where(others, clearance_sq, torch.full_like(clearance_sq, -1.0))
+            fallback = torch.where(others.any(dim=1), score.argmax(dim=1), fallback)
         choice = torch.where(ok.any(dim=1), ok.float().argmax(dim=1), fallback)
         self.guard_trace.append((choice != 0).cpu().numpy())
         return candidates[torch.arange(size, device=action.device), choice]
