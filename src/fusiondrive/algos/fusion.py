@@ -863,6 +863,8 @@ class FusionAlgorithm(Algorithm):
         "state_input_drop",
         "curve_guard_lateral_mps2",
         "curve_guard_decel_mps2",
+        "imitate_levels",
+        "yield_guard_fallback",
     )
 
     acting_fields = (
@@ -878,6 +880,7 @@ class FusionAlgorithm(Algorithm):
         "leader_guard_standstill_m",
         "yield_guard_horizon_s",
         "yield_guard_radius_m",
+        "yield_guard_fallback",
         "curve_guard_lateral_mps2",
         "curve_guard_decel_mps2",
     )
