@@ -68,8 +68,8 @@ def test_sequence_windows_carry_their_episodes_imitation_flag(dataset: OfflineDa
     assert torch.equal(batch.episode_imitated, torch.from_numpy(flags[episode].astype("float32")))
     assert SequenceSampler(dataset, 5, ("state",)).batch([0]).get("episode_imitated") is None
     assert FusionAlgorithm.imitated_episodes(dataset, FusionConfig(modalities=("state",))) is None
+    human = FusionConfig(modalities=("state",), imitate_levels=("human",))
     with pytest.raises(UserError, match="imitate_levels names human, which no episode of this dataset has"):
-        human = FusionConfig(modalities=("state",), imitate_levels=("human",))
         FusionAlgorithm.imitated_episodes(dataset, human)
     with pytest.raises(ValueError, match="one flag per dataset episode"):
         SequenceSampler(dataset, 5, ("state",), imitated=flags[:2])

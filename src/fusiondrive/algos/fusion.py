@@ -1419,7 +1419,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         """The yield guard's test ``[B, K]`` of candidates whose next ego speeds CEWM predicts as
         ``next_speed_kph [B, K]``: the ego moving straight ahead at that speed and each object
         ``ahead`` in ``traffic`` (``_traffic_situation``) at its velocity, their closest approach
-        within ``yield_guard_horizon_s`` (``traffic_clearance``) must stay at least
+        within ``yield_guard_horizon_s`` (``traffic_clearance_sq``) must stay at least
         ``yield_guard_radius_m``."""
         return self.traffic_clearance_sq(next_speed_kph, traffic) >= self.config.yield_guard_radius_m**2
 
@@ -1525,11 +1525,12 @@ class FusionPolicy(BudgetConditionedPolicy):
         ``traffic_clearance_sq`` instead. ``normalized``: this step's normalized observation."""
         size = action.shape[0]
         features = self.model.hazard_features(normalized) if self.config.hazard_guard is not None else None
-        clearance_sq = None  # [B, K] of the last judged candidates, when the yield guard is on
-        others_ok: list[torch.Tensor] = []  # per judge call: the candidates every other guard passes
 
-        def judge(candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-            nonlocal clearance_sq
+        def judge(candidates: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            """``(ok, speed, crash, others, clearance_sq)`` per candidate: ``ok`` passes every
+            guard, ``others`` every guard but the yield guard; ``clearance_sq`` is the yield
+            guard's ``traffic_clearance_sq`` (None without it), ``speed`` and ``crash`` the
+            predictions the guards read (None when none reads them)."""
             ok = torch.ones(candidates.shape[:2], dtype=torch.bool, device=action.device)
             speed = crash = None
             if self.speed_guard_limit is not None or any(x is not None for x in (leader, traffic, route)):
@@ -1544,10 +1545,9 @@ class FusionPolicy(BudgetConditionedPolicy):
                 crash = self.predict_crash(candidates, features)
                 ok &= crash <= self.config.hazard_guard
             if traffic is None:
-                return ok, speed, crash
+                return ok, speed, crash, ok, None
             clearance_sq = self.traffic_clearance_sq(speed, traffic)
-            others_ok.append(ok)
-            return ok & (clearance_sq >= self.config.yield_guard_radius_m**2), speed, crash
+            return ok & (clearance_sq >= self.config.yield_guard_radius_m**2), speed, crash, ok, clearance_sq
 
         # Most steps pass: the mode alone is judged first (one row per env).
         if bool(judge(action.unsqueeze(1))[0].all()):
@@ -1558,7 +1558,7 @@ class FusionPolicy(BudgetConditionedPolicy):
         throttles = torch.cat([own, torch.minimum(own, ladder)], dim=1)  # [B, K], highest first
         candidates = action.unsqueeze(1).repeat(1, throttles.shape[1], 1)
         candidates[:, :, THROTTLE] = throttles
-        ok, speed, crash = judge(candidates)
+        ok, speed, crash, others, clearance_sq = judge(candidates)
         if crash is None:
             fallback = speed.argmin(dim=1)
         else:
@@ -1571,7 +1571,6 @@ class FusionPolicy(BudgetConditionedPolicy):
         if self.config.yield_guard_fallback == "clearest" and clearance_sq is not None:
             # Braking only helps against a conflict it can clear: keep the clearest of the
             # candidates the other guards accept (argmax takes the first, highest throttle, of ties).
-            others = others_ok[-1]
             score = torch.where(others, clearance_sq, torch.full_like(clearance_sq, -1.0))
             fallback = torch.where(others.any(dim=1), score.argmax(dim=1), fallback)
         choice = torch.where(ok.any(dim=1), ok.float().argmax(dim=1), fallback)
