@@ -356,6 +356,37 @@ def test_imitate_levels_drops_the_other_drivers_windows_from_the_action_loss():
             make_algo(imitate_levels=bad)
 
 
+def test_pace_input_conditions_the_policy_in_training_and_online():
+    algo = make_algo(use_cbl=False, pace_input=True, pace_kph=25.0)
+    model = algo.model.eval()
+    batch = make_batch(algo.spec, size=3, horizon=4)
+    slow = dataclasses.replace(batch, episode_pace_kph=torch.full((3,), 25.0))
+    fast = dataclasses.replace(batch, episode_pace_kph=torch.full((3,), 45.0))
+    mode = {name: model.policy(model(b), b).mode() for name, b in (("slow", slow), ("fast", fast))}
+    assert not torch.allclose(mode["slow"], mode["fast"])  # the pace is read: another pace, another action
+    # Online, told pace_kph, the first action is the training forward of (C_0, R_0, s_0) at that pace.
+    rng = np.random.default_rng(4)
+    obs = {"state": rng.normal(size=(3, 19)).astype(np.float32), "lidar": rng.random((3, 240), np.float32)}
+    first_actions = {}
+    for pace in (25.0, 45.0):
+        algo.config = dataclasses.replace(algo.config, pace_kph=pace)
+        policy = algo.policy()
+        policy.reset(3, target_return=20.0, cost_budget=0.0)
+        first_actions[pace] = policy.act(obs)
+        first = _window_batch(policy, [obs], [first_actions[pace]], 0, 1)
+        first = dataclasses.replace(first, episode_pace_kph=torch.full((3,), pace))
+        expected = model.policy(model(first), first).mode()[:, -1]
+        np.testing.assert_allclose(first_actions[pace], expected.detach().numpy(), atol=1e-5)
+    assert not np.allclose(first_actions[25.0], first_actions[45.0])
+    # A window without its episode's pace is refused, not read as some default.
+    with pytest.raises(ValueError, match="episode_pace_kph"):
+        algo.compute_losses(batch, False)
+    with pytest.raises(UserError, match="pace_input needs pace_kph"):
+        make_algo(pace_input=True)
+    with pytest.raises(UserError, match="pace_kph is read only with pace_input"):
+        make_algo(pace_kph=25.0)
+
+
 def _window_batch(policy, obs_list, actions, start, end):
     """The training-style batch of steps start..end-1 with the tokens the policy used."""
     cfg = policy.config

@@ -3,6 +3,7 @@ observations and every dtype settled once; ``.to(device)`` moves every field."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader, default_collate
@@ -75,6 +76,30 @@ def test_sequence_windows_carry_their_episodes_imitation_flag(dataset: OfflineDa
         SequenceSampler(dataset, 5, ("state",), imitated=flags[:2])
 
 
+def test_sequence_windows_carry_their_episodes_pace(dataset: OfflineDataset):
+    from types import SimpleNamespace
+
+    from fusiondrive.algos.fusion import FusionAlgorithm, FusionConfig
+    from fusiondrive.errors import UserError
+
+    config = FusionConfig(modalities=("state",), pace_input=True, pace_kph=25.0)
+    paces = FusionAlgorithm.episode_paces(dataset, config)
+    assert np.array_equal(paces, np.asarray(dataset.episodes["target_speed_kph"]))
+    assert len(set(paces.tolist())) == dataset.num_episodes  # distinct: the test can tell them apart
+    sampler = SequenceSampler(dataset, 5, ("state",), paces=paces)
+    batch = SequenceBatch.from_sampler(sampler.batch(list(range(len(sampler)))))
+    episode = dataset.step_episode[sampler.step_indices]
+    assert torch.equal(batch.episode_pace_kph, torch.from_numpy(paces[episode].astype("float32")))
+    assert SequenceSampler(dataset, 5, ("state",)).batch([0]).get("episode_pace_kph") is None
+    assert FusionAlgorithm.episode_paces(dataset, FusionConfig(modalities=("state",))) is None
+    # A human episode has no target speed: refused with what to do, not trained on a NaN.
+    with_human = SimpleNamespace(episodes={"target_speed_kph": np.array([25.0, np.nan, 31.0])})
+    with pytest.raises(UserError, match="1 episodes of this dataset have none .* train without pace_input"):
+        FusionAlgorithm.episode_paces(with_human, config)
+    with pytest.raises(ValueError, match="one value per dataset episode"):
+        SequenceSampler(dataset, 5, ("state",), paces=paces[:2])
+
+
 def test_transition_batch_from_the_sampler(dataset: OfflineDataset):
     sampler = TransitionSampler(dataset, ("state", "bev"))
     assert sampler.batch_type is TransitionBatch
@@ -91,7 +116,8 @@ def test_transition_batch_from_the_sampler(dataset: OfflineDataset):
 
 def test_to_moves_every_field(dataset: OfflineDataset):
     flags = [True] * dataset.num_episodes  # every optional field present
-    sequence = SequenceBatch.collate([SequenceSampler(dataset, 3, imitated=flags)[1]])
+    paces = [30.0] * dataset.num_episodes
+    sequence = SequenceBatch.collate([SequenceSampler(dataset, 3, imitated=flags, paces=paces)[1]])
     transition = TransitionBatch.collate([TransitionSampler(dataset)[2]])
     for batch in (sequence, transition):
         moved = batch.to("meta")
@@ -104,7 +130,12 @@ def test_to_moves_every_field(dataset: OfflineDataset):
 
 
 def test_a_loader_batch_is_what_the_trainer_builds(dataset: OfflineDataset):
-    sampler = SequenceSampler(dataset, 4, imitated=[True, False] * (dataset.num_episodes // 2))
+    sampler = SequenceSampler(
+        dataset,
+        4,
+        imitated=[True, False] * (dataset.num_episodes // 2),
+        paces=np.arange(dataset.num_episodes, dtype=np.float64) + 20.0,
+    )
     raw = next(iter(DataLoader(sampler, batch_size=5)))
     batch = sampler.batch_type.from_sampler(raw)
     same = SequenceBatch.collate([sampler[i] for i in range(5)])

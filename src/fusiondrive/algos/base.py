@@ -154,6 +154,13 @@ class Algorithm(abc.ABC):
         return None
 
     @classmethod
+    def episode_paces(cls, dataset: Any, config: AlgoConfig) -> np.ndarray | None:
+        """Per dataset episode, the pace (km/h) the policy is told its driver aimed for, or None:
+        the policy reads no pace. The sequence sampler hands each window its episode's pace
+        (``SequenceBatch.episode_pace_kph``)."""
+        return None
+
+    @classmethod
     def sample_weights(cls, dataset: Any, config: AlgoConfig, episodes: np.ndarray) -> np.ndarray | None:
         """Relative sampling weight of each training episode (``episodes``), or None for uniform
         draws over every step of them; the trainer gives each step its episode's weight."""

@@ -102,6 +102,11 @@ DYNAMICS_TARGETS = ("next", "delta")
 COST_TOKENS = ("ctg", "budget")
 EPISODE_WEIGHTINGS = ("uniform", "cost")
 YIELD_GUARD_FALLBACKS = ("slowest", "clearest")
+# What the network reads of a pace p (km/h): (p - centre) / spread, about -1..1 over the drivers'
+# target speeds (20-52 km/h, the reckless to 75): a fixed scale, so a pace means the same on
+# every dataset.
+PACE_CENTER_KPH = 35.0
+PACE_SPREAD_KPH = 15.0
 # The paper's text, switch by switch: `fusion-paper` registers these on top of any preset.
 PAPER_SWITCHES: dict[str, Any] = {
     "cost_token": "ctg",
@@ -208,6 +213,15 @@ class FusionConfig(TransformerConfig):
     # takes the pace of whichever drivers it copies, and the fast drivers' clean episodes teach
     # full throttle in their states (docs/research/speeding-cause.md, sections 3 and 28).
     imitate_levels: tuple[str, ...] | None = None
+    # The pace input: the R token and the policy head's direct conditioning also read the target
+    # speed (km/h) the window's driver aimed for (the dataset's per-episode target_speed_kph), and
+    # online the policy is told pace_kph for the whole episode. Why: from a standstill the clean
+    # episodes start at throttle 0.64-0.86 (cautious drivers) or 1.0 (the others), so the first
+    # action is under-determined, each training seed picks its own, and copying it sets the run's
+    # pace for the episode (docs/research/speeding-cause.md, section 28). Told the pace, the first
+    # action is determined by an input instead of by the seed.
+    pace_input: bool = False
+    pace_kph: float | None = None
     # Entries of the "state" vector phi does not read (indices, docs/env.md; they read as the
     # data's mean, 0 after normalization). The dynamics heads still predict them and the guards
     # still read the true state. Why: entries 4-6 are the steering the car holds and the last
@@ -384,6 +398,11 @@ class FusionConfig(TransformerConfig):
                 "state_input_drop must be distinct state indices >= 0",
             ),
             (self.train_precision in PRECISIONS, f"train_precision must be one of {PRECISIONS}"),
+            (
+                not self.pace_input or (self.pace_kph is not None and self.pace_kph > 0),
+                "pace_input needs pace_kph (the target speed in km/h asked for online, > 0)",
+            ),
+            (self.pace_input or self.pace_kph is None, "pace_kph is read only with pace_input: true"),
             (self.ensemble_action in ENSEMBLE_ACTIONS, f"ensemble_action must be one of {ENSEMBLE_ACTIONS}"),
             (
                 self.speed_guard_margin_kph is None or self.speed_guard_margin_kph >= 0,
@@ -483,7 +502,9 @@ class FusionModel(nn.Module):
             keep[list(config.state_input_drop)] = 0.0
             # Not persistent: the config says which entries are dropped, checkpoints stay as they were.
             self.register_buffer("state_keep", keep, persistent=False)
-        sizes = {"ctg": 1, "rtg": 1, "state": config.latent_dim, "action": spec.action_dim}
+        # With the pace input the R token reads (R, pace): the pace conditions like the return.
+        self.pace_input = config.pace_input
+        sizes = {"ctg": 1, "rtg": 1 + self.pace_input, "state": config.latent_dim, "action": spec.action_dim}
         self.embed = nn.ModuleDict({k: nn.Linear(sizes[k], width) for k in self.token_kinds})
         # Timesteps past the env horizon (a longer evaluation) share the last embedding.
         self.max_timestep = int(spec.horizon)
@@ -493,7 +514,7 @@ class FusionModel(nn.Module):
         if config.direct_conditioning:
             # A residual path from (phi(s_t), C_t, R_t) into the policy head's input.
             self.direct = nn.Sequential(
-                nn.Linear(config.latent_dim + len(self.return_kinds), width),
+                nn.Linear(config.latent_dim + len(self.return_kinds) + self.pace_input, width),
                 nn.GELU(),
                 nn.Linear(width, width),
             )
@@ -555,13 +576,16 @@ class FusionModel(nn.Module):
     ) -> torch.Tensor:
         """The tokens of ``kinds`` (default: all) of each step: ``{kind: [B, T, size]}`` ->
         ``[B, T, kinds, W]``. The time embedding is looked up once and one LayerNorm call covers
-        every kind (the numbers of one call per kind, with a fraction of the calls)."""
+        every kind (the numbers of one call per kind, with a fraction of the calls). With the pace
+        input, ``values["pace"] [B, T, 1]`` (``pace_feature``) goes into the R token."""
         # Functional calls: the modules' own forwards, without their call overhead (online acting
         # embeds a few tokens per step at batch 1, where that overhead is most of the cost).
         time = F.embedding(timesteps.long().clamp(0, self.max_timestep), self.embed_time.weight)
         embedded = []
         for kind in self.token_kinds if kinds is None else kinds:
             value = self.token_input(values[kind]) if kind in self.return_kinds else values[kind]
+            if kind == "rtg" and self.pace_input:
+                value = torch.cat([value, values["pace"]], -1)
             embedded.append(F.linear(value, self.embed[kind].weight, self.embed[kind].bias))
         ln = self.embed_ln
         return F.layer_norm(
@@ -571,16 +595,28 @@ class FusionModel(nn.Module):
     def policy(self, out: ModelOutput, batch: SequenceBatch):
         """``p(a_t | ...)`` at every position of a training-style window (a ``TanhGaussian``)."""
         tokens = {"ctg": batch.ctg.unsqueeze(-1), "rtg": batch.rtg.unsqueeze(-1)}
+        if self.pace_input:
+            tokens["pace"] = self.window_pace(batch)
         mean, log_std = self.policy_head.gaussian(self.policy_input(out.state_out, out.latent, tokens))
         return action_distribution(self.config.action_likelihood, mean, log_std)
 
     def policy_input(self, state_out: torch.Tensor, latent: torch.Tensor, tokens: dict[str, torch.Tensor]):
         """The policy head's input: the state-token output, plus (direct conditioning) phi(s_t) and
-        the conditioning tokens ``{kind: [..., 1] scaled}`` straight from the current step."""
+        the conditioning tokens ``{kind: [..., 1] scaled}`` straight from the current step (and,
+        with the pace input, ``tokens["pace"]``, a ``pace_feature``)."""
         if not self.config.direct_conditioning:
             return state_out
         condition = [self.token_input(tokens[k]) for k in self.return_kinds]
+        if self.pace_input:
+            condition.append(tokens["pace"])
         return state_out + self.direct(torch.cat([latent, *condition], -1))
+
+    def window_pace(self, batch: SequenceBatch) -> torch.Tensor:
+        """The pace input of every position of a window: ``[B, H, 1]`` (``pace_feature`` of its
+        episode's ``episode_pace_kph``)."""
+        if batch.episode_pace_kph is None:
+            raise ValueError("pace_input needs the windows' episode_pace_kph (sampler batches have it)")
+        return pace_feature(batch.episode_pace_kph)[:, None, None].expand(*batch.mask.shape, 1)
 
     def encode(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Raw observations ``{m: [N, ...]}`` -> ``(phi(s) [N, latent], normalized obs)``."""
@@ -673,6 +709,8 @@ class FusionModel(nn.Module):
             "state": latent,
             "action": batch.actions,
         }
+        if self.pace_input:
+            values["pace"] = self.window_pace(batch)
         tokens = self.embed_step(values, batch.timesteps)
         kinds = len(self.token_kinds)
         key_mask = mask.repeat_interleave(kinds, dim=1)
@@ -695,6 +733,11 @@ class FusionModel(nn.Module):
         kinds = len(self.token_kinds)
         starts = torch.arange(horizon, device=device)[:, None] * kinds
         return (starts + torch.tensor([self.state_index, kinds - 1], device=device)).flatten()
+
+
+def pace_feature(pace_kph: torch.Tensor) -> torch.Tensor:
+    """What the network reads of a pace in km/h (same shape)."""
+    return (pace_kph - PACE_CENTER_KPH) / PACE_SPREAD_KPH
 
 
 def new_hazard_head(inputs: int) -> nn.Module:
@@ -865,6 +908,8 @@ class FusionAlgorithm(Algorithm):
         "curve_guard_decel_mps2",
         "imitate_levels",
         "yield_guard_fallback",
+        "pace_input",
+        "pace_kph",
     )
 
     acting_fields = (
@@ -883,6 +928,7 @@ class FusionAlgorithm(Algorithm):
         "yield_guard_fallback",
         "curve_guard_lateral_mps2",
         "curve_guard_decel_mps2",
+        "pace_kph",
     )
 
     @classmethod
@@ -902,6 +948,19 @@ class FusionAlgorithm(Algorithm):
                 f"(its levels: {', '.join(sorted(present))}); name levels it has"
             )
         return np.isin(levels, list(config.imitate_levels))
+
+    @classmethod
+    def episode_paces(cls, dataset: Any, config: FusionConfig) -> np.ndarray | None:
+        if not config.pace_input:
+            return None
+        paces = np.asarray(dataset.episodes["target_speed_kph"], dtype=np.float64)
+        unknown = int(np.count_nonzero(~np.isfinite(paces)))
+        if unknown:
+            raise UserError(
+                f"pace_input needs each episode's driver target speed, and {unknown} episodes of this "
+                "dataset have none (not driven by an IDM driver); train without pace_input"
+            )
+        return paces
 
     @classmethod
     def sample_weights(cls, dataset: Any, config: FusionConfig, episodes: np.ndarray) -> np.ndarray | None:
@@ -1261,6 +1320,11 @@ class FusionPolicy(BudgetConditionedPolicy):
         self.last_reward = torch.zeros(batch_size, 1, device=self.device)
         self.last_cost = torch.zeros(batch_size, 1, device=self.device)
         # What the tokens of each step were (for tests and debugging): lists of [B] arrays.
+        # The pace input, the same for every step of the episode: [B, 1] as the network reads it.
+        self.pace = None
+        if self.config.pace_input:
+            pace = torch.full((batch_size, 1), float(self.config.pace_kph), device=self.device)
+            self.pace = pace_feature(pace)
         self.rtg_trace: list[np.ndarray] = []
         self.ctg_trace: list[np.ndarray] = []
         self.guard_trace: list[np.ndarray] = []  # per step [B] bool: a guard lowered the throttle
@@ -1357,6 +1421,10 @@ class FusionPolicy(BudgetConditionedPolicy):
             self._update_tokens(None)
         # [B, 1 step, features] like one step of a training window.
         values = {"ctg": self.ctg.unsqueeze(1), "rtg": self.rtg.unsqueeze(1), "state": latent.unsqueeze(1)}
+        conditions = {"ctg": self.ctg, "rtg": self.rtg}
+        if self.pace is not None:
+            values["pace"] = self.pace.unsqueeze(1)
+            conditions["pace"] = self.pace
         kinds = model.token_kinds[:-1]
         current = model.embed_step(values, timestep, kinds).flatten(1, 2)
         if prefix is not None and cache is None:
@@ -1364,7 +1432,7 @@ class FusionPolicy(BudgetConditionedPolicy):
             hidden, cache = model.transformer.infer(torch.cat([prefix, current], dim=1), keep_last=1)
         else:
             hidden, cache = model.transformer.infer(current, past=cache, keep_last=1)
-        head_input = model.policy_input(hidden[:, -1], latent, {"ctg": self.ctg, "rtg": self.rtg})
+        head_input = model.policy_input(hidden[:, -1], latent, conditions)
         action = model.policy_head.mode(head_input)
         guarded = (
             self.leader_guard or self.yield_guard or self.curve_guard or self.config.hazard_guard is not None

@@ -103,6 +103,9 @@ class SequenceBatch(_Batch):
     # 1 where the policy imitates the window's episode, 0 where it does not (the algorithm's
     # ``imitated_episodes``, e.g. FUSION's imitate_levels); None: no such rule.
     episode_imitated: Tensor | None = None  # float [B]
+    # The pace (km/h) the window's driver aimed for, when the algorithm reads one
+    # (``episode_paces``, e.g. FUSION's pace_input); None: it reads none.
+    episode_pace_kph: Tensor | None = None  # float [B]
     # Steps from each step to the episode's next collision or departure (0: at this step; inf: none
     # follows): FUSION's hazard head learns "a crash within k steps" from it.
     steps_to_crash: Tensor | None = None  # float [B, H]
@@ -131,6 +134,7 @@ class SequenceBatch(_Batch):
             episode_return=optional("episode_return"),
             episode_cost=optional("episode_cost"),
             episode_imitated=optional("episode_imitated"),
+            episode_pace_kph=optional("episode_pace_kph"),
             steps_to_crash=optional("steps_to_crash"),
         )
 

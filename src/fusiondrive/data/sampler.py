@@ -321,6 +321,7 @@ class SequenceSampler(Dataset):
         cost_scale: float = 1.0,
         episode_filter: Any = None,
         imitated: np.ndarray | None = None,
+        paces: np.ndarray | None = None,
     ):
         if not isinstance(horizon, int) or horizon < 1:
             raise UserError(f"the sequence horizon must be a positive integer, got {horizon!r}")
@@ -336,6 +337,11 @@ class SequenceSampler(Dataset):
         if imitated is not None and np.shape(imitated) != (dataset.num_episodes,):
             raise ValueError(f"imitated needs one flag per dataset episode ({dataset.num_episodes})")
         self.imitated = None if imitated is None else np.asarray(imitated, dtype=bool)
+        # Per dataset episode, the pace the policy reads (``Algorithm.episode_paces``), handed to
+        # each window as ``episode_pace_kph``.
+        if paces is not None and np.shape(paces) != (dataset.num_episodes,):
+            raise ValueError(f"paces needs one value per dataset episode ({dataset.num_episodes})")
+        self.paces = None if paces is None else np.asarray(paces, dtype=np.float32)
 
     def __len__(self) -> int:
         return len(self.step_indices)
@@ -384,6 +390,8 @@ class SequenceSampler(Dataset):
         batch["episode_cost"] = torch.from_numpy(ds.episode_costs[episode].astype(np.float32))
         if self.imitated is not None:
             batch["episode_imitated"] = torch.from_numpy(self.imitated[episode].astype(np.float32))
+        if self.paces is not None:
+            batch["episode_pace_kph"] = torch.from_numpy(self.paces[episode])
         return batch
 
 

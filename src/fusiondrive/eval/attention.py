@@ -71,7 +71,7 @@ def run_attention(run_dir: str | Path, windows: int = DEFAULT_WINDOWS) -> Attent
     from fusiondrive.algos import load_algorithm
     from fusiondrive.algos.base import SequenceConfig
     from fusiondrive.algos.runs import open_run_dataset, read_run_info
-    from fusiondrive.data import SequenceSampler
+    from fusiondrive.algos.trainer import build_sampler
 
     algo = load_algorithm(run_dir, device="cpu")
     config = algo.config
@@ -80,13 +80,8 @@ def run_attention(run_dir: str | Path, windows: int = DEFAULT_WINDOWS) -> Attent
     info = read_run_info(run_dir)
     dataset = open_run_dataset(info)  # "moved or missing" when the recorded path is gone
     horizon = config.context_length
-    sampler = SequenceSampler(
-        dataset,
-        horizon,
-        tuple(algo.spec.modalities),
-        reward_scale=config.reward_scale,
-        cost_scale=config.cost_scale,
-    )
+    # The training sampler's windows, with whatever per-episode inputs the algorithm reads.
+    sampler = build_sampler(dataset, type(algo), config, None)
     items = window_items(
         dataset.episode_starts, dataset.episode_lengths, sampler.step_indices, horizon, windows
     )
