@@ -159,6 +159,8 @@ PRESET_DEPARTURES = {  # the switches only some presets turn on
         "speed_guard_margin_kph",
         "leader_guard_decel_mps2",
         "yield_guard_horizon_s",
+        "pace_input",
+        "pace_kph",
     },
 }
 
@@ -191,9 +193,12 @@ def test_safe_preset_is_the_cpu_model_with_its_changes_and_no_cewm_drops_the_gua
         "leader_guard_decel_mps2",
         "yield_guard_horizon_s",
         "cost_budget",
+        "pace_input",
+        "pace_kph",
     }
     assert dataclasses.replace(safe, **{k: getattr(cpu, k) for k in changed}) == cpu
     assert safe.cost_budget == 0.0  # the C0 it was measured at
+    assert safe.pace_input and safe.pace_kph == 22.0  # the pace chosen on validation seeds
     no_cewm = build_config(get_algorithm("fusion-no-cewm"), "cpu-safe")
     assert not no_cewm.use_cewm and no_cewm.speed_guard_margin_kph is None
     assert no_cewm.leader_guard_decel_mps2 is None and safe.leader_guard_decel_mps2 == 4.0

@@ -94,7 +94,8 @@ def test_sequence_windows_carry_their_episodes_pace(dataset: OfflineDataset):
     assert FusionAlgorithm.episode_paces(dataset, FusionConfig(modalities=("state",))) is None
     # A human episode has no target speed: refused with what to do, not trained on a NaN.
     with_human = SimpleNamespace(episodes={"target_speed_kph": np.array([25.0, np.nan, 31.0])})
-    with pytest.raises(UserError, match="1 episodes of this dataset have none .* train without pace_input"):
+    refusal = "1 episodes of this dataset have none .* --set pace_input=false --set pace_kph=null"
+    with pytest.raises(UserError, match=refusal):
         FusionAlgorithm.episode_paces(with_human, config)
     with pytest.raises(ValueError, match="one value per dataset episode"):
         SequenceSampler(dataset, 5, ("state",), paces=paces[:2])

@@ -123,6 +123,8 @@ PAPER_SWITCHES: dict[str, Any] = {
     "speed_guard_margin_kph": None,
     "leader_guard_decel_mps2": None,
     "yield_guard_horizon_s": None,
+    "pace_input": False,
+    "pace_kph": None,
 }
 # The departures only a preset turns on (cpu-safe); the plain DT undoes them as fusion-paper does.
 PRESET_SWITCHES = (
@@ -132,6 +134,8 @@ PRESET_SWITCHES = (
     "speed_guard_margin_kph",
     "leader_guard_decel_mps2",
     "yield_guard_horizon_s",
+    "pace_input",
+    "pace_kph",
 )
 
 
@@ -958,7 +962,8 @@ class FusionAlgorithm(Algorithm):
         if unknown:
             raise UserError(
                 f"pace_input needs each episode's driver target speed, and {unknown} episodes of this "
-                "dataset have none (not driven by an IDM driver); train without pace_input"
+                "dataset have none (not driven by an IDM driver); train without it: "
+                "--set pace_input=false --set pace_kph=null"
             )
         return paces
 

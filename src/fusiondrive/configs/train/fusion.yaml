@@ -56,6 +56,12 @@ cpu-safe:
   yield_guard_horizon_s: 1.5
   budget_frontier: true
   cost_budget: 0.0  # the default C0 it was measured at (docs/research/speeding-cause.md)
+  # The pace input (section 30 there): the policy reads the target speed its driver aimed for,
+  # so the pace is an input instead of what each training seed happens to copy; online it is
+  # told 22 km/h (a cautious driver's), chosen of 22 / 26 / 30 on validation seeds
+  # (docs/research/evals/pace-input/RULE.md).
+  pace_input: true
+  pace_kph: 22.0
 cpu-ensemble:
   # Three `cpu` models in one run (docs/fusion.md, "Ensemble"): the members train round-robin,
   # so steps and warmup count all three together (4,000 and 300 per member, as in `cpu`),
