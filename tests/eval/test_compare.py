@@ -128,6 +128,15 @@ def test_bad_pairs_are_refused(tmp_path, make, message):
         compare(f"{tmp_path}/a*.json", str(tmp_path / "b.json"))
 
 
+def test_seeds_one_side_lacks_are_refused_when_both_sides_are_one_method_and_seed(tmp_path):
+    # A run with and without an acting setting: same method, same training seed on both sides.
+    _write(tmp_path / "with.json", "fusion", 0, "policy-mismatch", [1, 2], [1, 1])
+    _write(tmp_path / "without.json", "fusion", 0, "policy-mismatch", [1, 2, 3], [0, 1, 1])
+    for method, against in (("with", "without"), ("without", "with")):
+        with pytest.raises(UserError, match="scenario seeds the others lack"):
+            compare(str(tmp_path / f"{method}.json"), str(tmp_path / f"{against}.json"))
+
+
 def test_cli_bad_input_is_one_line(tmp_path, capsys):
     assert main(["compare", "--method", f"{tmp_path}/none-*.json", "--against", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()

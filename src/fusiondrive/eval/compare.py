@@ -153,11 +153,13 @@ def compare_sides(a: Side, b: Side) -> Comparison:
             f"{a.method} and {b.method} were evaluated with different env configs in {a.setting}; "
             "a paired comparison needs one env config and one cost"
         )
-    seed_sets = {
-        f"{side.method} training seed {k}": set(run) for side in (a, b) for k, run in side.runs.items()
-    }
-    common = set.intersection(*seed_sets.values())
-    for name, seeds in seed_sets.items():
+    # A list, not a dict keyed by name: both sides may be runs of one method and training seed
+    # (two presets, or a run with and without an acting setting).
+    seed_sets = [
+        (f"{side.method} training seed {k}", set(run)) for side in (a, b) for k, run in side.runs.items()
+    ]
+    common = set.intersection(*(seeds for _, seeds in seed_sets))
+    for name, seeds in seed_sets:
         extra = sorted(seeds - common)
         if extra:
             raise UserError(
