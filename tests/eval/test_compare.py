@@ -133,8 +133,13 @@ def test_seeds_one_side_lacks_are_refused_when_both_sides_are_one_method_and_see
     _write(tmp_path / "with.json", "fusion", 0, "policy-mismatch", [1, 2], [1, 1])
     _write(tmp_path / "without.json", "fusion", 0, "policy-mismatch", [1, 2, 3], [0, 1, 1])
     for method, against in (("with", "without"), ("without", "with")):
-        with pytest.raises(UserError, match="scenario seeds the others lack"):
+        with pytest.raises(UserError, match="scenario seeds the others lack.*--shared-seeds"):
             compare(str(tmp_path / f"{method}.json"), str(tmp_path / f"{against}.json"))
+    # Asked to, it pairs on the two seeds both have: seed 1 (1 vs 0) and seed 2 (1 vs 1).
+    (result,) = compare(str(tmp_path / "with.json"), str(tmp_path / "without.json"), shared_seeds=True)
+    success = next(g for g in result.gaps if g.metric == "success")
+    assert result.scenarios == 2 and result.seed_range == (1, 2)
+    assert success.gap == pytest.approx(0.5) and success.mean_b == pytest.approx(0.5)
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys):

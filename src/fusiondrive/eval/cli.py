@@ -167,6 +167,13 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option(help="Names of A and B in the table, comma-separated (default: their methods)."),
         ] = None,
+        shared_seeds: Annotated[
+            bool,
+            typer.Option(
+                help="Pair on the scenario seeds every run of both sides has (default: runs whose "
+                "seeds differ are refused); the table's scenarios column says how many."
+            ),
+        ] = False,
     ) -> None:
         """Paired comparison of two methods on their shared scenario seeds: success, cost and
         reward gaps with standard errors (docs/evaluation.md, "Paired comparison")."""
@@ -179,7 +186,7 @@ def register(app: typer.Typer) -> None:
             if len(parts) != 2 or not all(parts):
                 raise UserError(f"--labels takes two comma-separated names (A,B), got {labels!r}")
             names = (parts[0], parts[1])
-        print(format_comparisons(compare(method, against, names)))
+        print(format_comparisons(compare(method, against, names, shared_seeds)))
 
     @app.command("report")
     def report_command(

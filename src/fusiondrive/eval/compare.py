@@ -147,7 +147,9 @@ def _values(side: Side, seeds: list[int], metric: str) -> np.ndarray:
     return np.array([[float(run[s][metric]) for s in seeds] for run in side.runs.values()], np.float64)
 
 
-def compare_sides(a: Side, b: Side) -> Comparison:
+def compare_sides(a: Side, b: Side, shared_seeds: bool = False) -> Comparison:
+    """``shared_seeds``: pair on the scenario seeds every run of both sides has (e.g. 60 episodes
+    against the first 60 of 180) instead of refusing runs whose seeds differ."""
     if a.env_config != b.env_config or a.density_factor != b.density_factor:
         raise UserError(
             f"{a.method} and {b.method} were evaluated with different env configs in {a.setting}; "
@@ -161,10 +163,11 @@ def compare_sides(a: Side, b: Side) -> Comparison:
     common = set.intersection(*(seeds for _, seeds in seed_sets))
     for name, seeds in seed_sets:
         extra = sorted(seeds - common)
-        if extra:
+        if extra and not shared_seeds:
             raise UserError(
                 f"{name} ({a.setting}) has scenario seeds the others lack ({extra[0]}..., "
-                f"{len(extra)} in all); evaluate every run on the same seeds"
+                f"{len(extra)} in all); evaluate every run on the same seeds, or pass --shared-seeds "
+                "to pair on the seeds all of them have"
             )
     seeds = sorted(common)
     if len(seeds) < 2:
@@ -187,9 +190,15 @@ def compare_sides(a: Side, b: Side) -> Comparison:
     return Comparison(a.method, b.method, a.setting, len(seeds), (seeds[0], seeds[-1]), gaps)
 
 
-def compare(method_spec: str, against_spec: str, labels: tuple[str, str] | None = None) -> list[Comparison]:
+def compare(
+    method_spec: str,
+    against_spec: str,
+    labels: tuple[str, str] | None = None,
+    shared_seeds: bool = False,
+) -> list[Comparison]:
     """Every setting both sides were evaluated in, in the paper's order; ``labels`` name A and B
-    (default: their methods, e.g. when both are `fusion` runs of two presets)."""
+    (default: their methods, e.g. when both are `fusion` runs of two presets); ``shared_seeds``:
+    see ``compare_sides``."""
     sides_a = load_sides(load_evaluations(method_spec, "--method"), "--method", labels[0] if labels else None)
     sides_b = load_sides(
         load_evaluations(against_spec, "--against"), "--against", labels[1] if labels else None
@@ -199,7 +208,7 @@ def compare(method_spec: str, against_spec: str, labels: tuple[str, str] | None 
         raise UserError(
             f"no setting in common: --method has {sorted(sides_a)}, --against has {sorted(sides_b)}"
         )
-    return [compare_sides(sides_a[s], sides_b[s]) for s in ordered_settings(shared)]
+    return [compare_sides(sides_a[s], sides_b[s], shared_seeds) for s in ordered_settings(shared)]
 
 
 def _runs(values: list[float]) -> str:
