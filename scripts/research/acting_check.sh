@@ -1,8 +1,8 @@
 #!/bin/bash
 # Finished runs evaluated with acting settings (`fusiondrive evaluate --act KEY=VALUE`, e.g. a
-# guard), 60 episodes per setting on the same scenario seeds for every run, one worker each.
+# guard), EPISODES (default 60) per setting on the same scenario seeds for every run, one worker each.
 #
-#     bash scripts/research/acting_check.sh OUT START_SEED TAG "RUN_0 RUN_1 ..." "KEY=VALUE ..." [SETTINGS]
+#     bash scripts/research/acting_check.sh OUT START_SEED TAG "RUN_0 RUN_1 ..." "KEY=VALUE ..." [SETTINGS] [EPISODES]
 #
 # SETTINGS: any of pm (policy mismatch), dm (1.5x traffic), st (2x traffic); default all three.
 # "KEY=VALUE ..." may be "" (the runs as trained). Writes OUT/TAG-<run name>-<setting>.json; an
@@ -16,6 +16,7 @@ TAG=$3
 RUNS=$4
 ACTS=$5
 SETTINGS=${6:-"pm dm st"}
+EPISODES=${7:-60}
 mkdir -p "$OUT"
 export SDL_AUDIODRIVER=dummy
 # shellcheck source=scripts/research/_settings.sh
@@ -31,7 +32,7 @@ for run in $RUNS; do
     [ -f "$out" ] && continue
     mkdir "$out.claim" 2> /dev/null || continue
     # shellcheck disable=SC2086
-    fusiondrive evaluate "$run" $flags --episodes 60 --start-seed "$START" --workers 1 \
+    fusiondrive evaluate "$run" $flags --episodes "$EPISODES" --start-seed "$START" --workers 1 \
       $act_flags --out "$out" > /dev/null
     rmdir "$out.claim"
     echo "$(date +%T) $out"
