@@ -59,21 +59,23 @@ def test_sequence_windows_carry_their_episodes_imitation_flag(dataset: OfflineDa
     from fusiondrive.errors import UserError
 
     config = FusionConfig(modalities=("state",), imitate_levels=("cautious", "aggressive"))
-    flags = FusionAlgorithm.imitated_episodes(dataset, config)
+    flags = FusionAlgorithm.episode_fields(dataset, config)["episode_imitated"]
     levels = list(dataset.episode_levels)
     assert flags.tolist() == [level in ("cautious", "aggressive") for level in levels] and 0 < flags.sum() < 4
-    sampler = SequenceSampler(dataset, 5, ("state",), imitated=flags)
+    sampler = SequenceSampler(dataset, 5, ("state",), episode_fields={"episode_imitated": flags})
     items = list(range(len(sampler)))
     batch = SequenceBatch.from_sampler(sampler.batch(items))
     episode = dataset.step_episode[sampler.step_indices]
     assert torch.equal(batch.episode_imitated, torch.from_numpy(flags[episode].astype("float32")))
     assert SequenceSampler(dataset, 5, ("state",)).batch([0]).get("episode_imitated") is None
-    assert FusionAlgorithm.imitated_episodes(dataset, FusionConfig(modalities=("state",))) is None
+    assert FusionAlgorithm.episode_fields(dataset, FusionConfig(modalities=("state",))) == {}
     human = FusionConfig(modalities=("state",), imitate_levels=("human",))
     with pytest.raises(UserError, match="imitate_levels names human, which no episode of this dataset has"):
-        FusionAlgorithm.imitated_episodes(dataset, human)
-    with pytest.raises(ValueError, match="one flag per dataset episode"):
-        SequenceSampler(dataset, 5, ("state",), imitated=flags[:2])
+        FusionAlgorithm.episode_fields(dataset, human)
+    with pytest.raises(ValueError, match="episode_imitated needs one value per dataset episode"):
+        SequenceSampler(dataset, 5, ("state",), episode_fields={"episode_imitated": flags[:2]})
+    with pytest.raises(ValueError, match="episode_level is not a per-episode batch field"):
+        SequenceSampler(dataset, 5, ("state",), episode_fields={"episode_level": flags})
 
 
 def test_sequence_windows_carry_their_episodes_pace(dataset: OfflineDataset):
@@ -83,22 +85,25 @@ def test_sequence_windows_carry_their_episodes_pace(dataset: OfflineDataset):
     from fusiondrive.errors import UserError
 
     config = FusionConfig(modalities=("state",), pace_input=True, pace_kph=25.0)
-    paces = FusionAlgorithm.episode_paces(dataset, config)
+    paces = FusionAlgorithm.episode_fields(dataset, config)["episode_pace_kph"]
     assert np.array_equal(paces, np.asarray(dataset.episodes["target_speed_kph"]))
     assert len(set(paces.tolist())) == dataset.num_episodes  # distinct: the test can tell them apart
-    sampler = SequenceSampler(dataset, 5, ("state",), paces=paces)
+    sampler = SequenceSampler(dataset, 5, ("state",), episode_fields={"episode_pace_kph": paces})
     batch = SequenceBatch.from_sampler(sampler.batch(list(range(len(sampler)))))
     episode = dataset.step_episode[sampler.step_indices]
     assert torch.equal(batch.episode_pace_kph, torch.from_numpy(paces[episode].astype("float32")))
     assert SequenceSampler(dataset, 5, ("state",)).batch([0]).get("episode_pace_kph") is None
-    assert FusionAlgorithm.episode_paces(dataset, FusionConfig(modalities=("state",))) is None
+    both = FusionConfig(
+        modalities=("state",), pace_input=True, pace_kph=25.0, imitate_levels=("cautious", "aggressive")
+    )
+    assert sorted(FusionAlgorithm.episode_fields(dataset, both)) == ["episode_imitated", "episode_pace_kph"]
     # A human episode has no target speed: refused with what to do, not trained on a NaN.
     with_human = SimpleNamespace(episodes={"target_speed_kph": np.array([25.0, np.nan, 31.0])})
     refusal = "1 episodes of this dataset have none .* --set pace_input=false --set pace_kph=null"
     with pytest.raises(UserError, match=refusal):
-        FusionAlgorithm.episode_paces(with_human, config)
-    with pytest.raises(ValueError, match="one value per dataset episode"):
-        SequenceSampler(dataset, 5, ("state",), paces=paces[:2])
+        FusionAlgorithm.episode_fields(with_human, config)
+    with pytest.raises(ValueError, match="episode_pace_kph needs one value per dataset episode"):
+        SequenceSampler(dataset, 5, ("state",), episode_fields={"episode_pace_kph": paces[:2]})
 
 
 def test_transition_batch_from_the_sampler(dataset: OfflineDataset):
@@ -118,7 +123,8 @@ def test_transition_batch_from_the_sampler(dataset: OfflineDataset):
 def test_to_moves_every_field(dataset: OfflineDataset):
     flags = [True] * dataset.num_episodes  # every optional field present
     paces = [30.0] * dataset.num_episodes
-    sequence = SequenceBatch.collate([SequenceSampler(dataset, 3, imitated=flags, paces=paces)[1]])
+    fields = {"episode_imitated": flags, "episode_pace_kph": paces}
+    sequence = SequenceBatch.collate([SequenceSampler(dataset, 3, episode_fields=fields)[1]])
     transition = TransitionBatch.collate([TransitionSampler(dataset)[2]])
     for batch in (sequence, transition):
         moved = batch.to("meta")
@@ -134,8 +140,10 @@ def test_a_loader_batch_is_what_the_trainer_builds(dataset: OfflineDataset):
     sampler = SequenceSampler(
         dataset,
         4,
-        imitated=[True, False] * (dataset.num_episodes // 2),
-        paces=np.arange(dataset.num_episodes, dtype=np.float64) + 20.0,
+        episode_fields={
+            "episode_imitated": [True, False] * (dataset.num_episodes // 2),
+            "episode_pace_kph": np.arange(dataset.num_episodes, dtype=np.float64) + 20.0,
+        },
     )
     raw = next(iter(DataLoader(sampler, batch_size=5)))
     batch = sampler.batch_type.from_sampler(raw)

@@ -147,18 +147,12 @@ class Algorithm(abc.ABC):
         return False
 
     @classmethod
-    def imitated_episodes(cls, dataset: Any, config: AlgoConfig) -> np.ndarray | None:
-        """Per dataset episode, whether the policy's loss imitates it (every window still feeds
-        the algorithm's other terms), or None: no such rule. The sequence sampler hands each
-        window its episode's flag (``SequenceBatch.episode_imitated``)."""
-        return None
-
-    @classmethod
-    def episode_paces(cls, dataset: Any, config: AlgoConfig) -> np.ndarray | None:
-        """Per dataset episode, the pace (km/h) the policy is told its driver aimed for, or None:
-        the policy reads no pace. The sequence sampler hands each window its episode's pace
-        (``SequenceBatch.episode_pace_kph``)."""
-        return None
+    def episode_fields(cls, dataset: Any, config: AlgoConfig) -> dict[str, np.ndarray]:
+        """Per dataset episode, values the algorithm's loss reads, by batch field name (one of
+        ``data.batch.EPISODE_FIELDS``): the sequence sampler hands each window its episode's value
+        under that name (e.g. FUSION's ``episode_imitated``, whether the policy loss imitates the
+        episode, and ``episode_pace_kph``, the pace its driver aimed for). The default: none."""
+        return {}
 
     @classmethod
     def sample_weights(cls, dataset: Any, config: AlgoConfig, episodes: np.ndarray) -> np.ndarray | None:

@@ -849,6 +849,32 @@ def front_gap_factors(dataset: Any, config: FusionConfig) -> np.ndarray:
     return np.maximum(config.episode_weight_floor, ratio**2)
 
 
+def _imitated_episodes(dataset: Any, imitate_levels: tuple[str, ...]) -> np.ndarray:
+    """Per dataset episode, 1 where its driver level is one the policy loss imitates."""
+    levels = np.asarray(dataset.episode_levels, dtype=str)
+    present = set(levels.tolist())
+    missing = [level for level in imitate_levels if level not in present]
+    if missing:
+        raise UserError(
+            f"imitate_levels names {', '.join(missing)}, which no episode of this dataset has "
+            f"(its levels: {', '.join(sorted(present))}); name levels it has"
+        )
+    return np.isin(levels, list(imitate_levels))
+
+
+def _episode_paces(dataset: Any) -> np.ndarray:
+    """Per dataset episode, the target speed (km/h) its IDM driver aimed for (``pace_input``)."""
+    paces = np.asarray(dataset.episodes["target_speed_kph"], dtype=np.float64)
+    unknown = int(np.count_nonzero(~np.isfinite(paces)))
+    if unknown:
+        raise UserError(
+            f"pace_input needs each episode's driver target speed, and {unknown} episodes of this "
+            "dataset have none (not driven by an IDM driver); train without it: "
+            "--set pace_input=false --set pace_kph=null"
+        )
+    return paces
+
+
 def _masked_mean(values: torch.Tensor, weights: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
     return (values * weights).sum() / count
 
@@ -940,32 +966,13 @@ class FusionAlgorithm(Algorithm):
         return config.use_cost_token
 
     @classmethod
-    def imitated_episodes(cls, dataset: Any, config: FusionConfig) -> np.ndarray | None:
-        if config.imitate_levels is None:
-            return None
-        levels = np.asarray(dataset.episode_levels, dtype=str)
-        present = set(levels.tolist())
-        missing = [level for level in config.imitate_levels if level not in present]
-        if missing:
-            raise UserError(
-                f"imitate_levels names {', '.join(missing)}, which no episode of this dataset has "
-                f"(its levels: {', '.join(sorted(present))}); name levels it has"
-            )
-        return np.isin(levels, list(config.imitate_levels))
-
-    @classmethod
-    def episode_paces(cls, dataset: Any, config: FusionConfig) -> np.ndarray | None:
-        if not config.pace_input:
-            return None
-        paces = np.asarray(dataset.episodes["target_speed_kph"], dtype=np.float64)
-        unknown = int(np.count_nonzero(~np.isfinite(paces)))
-        if unknown:
-            raise UserError(
-                f"pace_input needs each episode's driver target speed, and {unknown} episodes of this "
-                "dataset have none (not driven by an IDM driver); train without it: "
-                "--set pace_input=false --set pace_kph=null"
-            )
-        return paces
+    def episode_fields(cls, dataset: Any, config: FusionConfig) -> dict[str, np.ndarray]:
+        fields = {}
+        if config.imitate_levels is not None:
+            fields["episode_imitated"] = _imitated_episodes(dataset, config.imitate_levels)
+        if config.pace_input:
+            fields["episode_pace_kph"] = _episode_paces(dataset)
+        return fields
 
     @classmethod
     def sample_weights(cls, dataset: Any, config: FusionConfig, episodes: np.ndarray) -> np.ndarray | None:
@@ -1080,7 +1087,7 @@ class FusionAlgorithm(Algorithm):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The action loss's step weights and their count: ``weights`` without the windows of
         episodes whose cost (raw units, as the sampler gives it) is at or above ``imitate_below_cost``
-        and of episodes whose driver level is not in ``imitate_levels`` (``imitated_episodes``)."""
+        and of episodes whose driver level is not in ``imitate_levels`` (``episode_fields``)."""
         cfg = self.config
         if cfg.imitate_below_cost is None and cfg.imitate_levels is None:
             return weights, count

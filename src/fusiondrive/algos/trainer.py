@@ -114,8 +114,7 @@ def build_sampler(dataset: Any, algo_cls: type[Algorithm], config: AlgoConfig, e
             reward_scale=config.reward_scale,
             cost_scale=config.cost_scale,
             episode_filter=episode_filter,
-            imitated=algo_cls.imitated_episodes(dataset, config),
-            paces=algo_cls.episode_paces(dataset, config),
+            episode_fields=algo_cls.episode_fields(dataset, config),
         )
     if isinstance(config, TransitionConfig):
         return data.TransitionSampler(

@@ -78,6 +78,12 @@ class TransitionBatch(_Batch):
         return cls.from_sampler(default_collate(list(items)))
 
 
+# The per-episode fields an algorithm may ask the sequence sampler to hand each window
+# (``Algorithm.episode_fields`` -> ``SequenceSampler(episode_fields=)`` -> a float [B] field of
+# ``SequenceBatch`` of the same name).
+EPISODE_FIELDS = ("episode_imitated", "episode_pace_kph")
+
+
 @dataclass
 class SequenceBatch(_Batch):
     """Left-padded windows of ``H`` steps (``SequenceSampler``), leading dims ``[B, H]``; the
@@ -100,11 +106,11 @@ class SequenceBatch(_Batch):
     # None in a hand-made batch that has no episode behind it.
     episode_return: Tensor | None = None  # float [B]
     episode_cost: Tensor | None = None  # float [B]
-    # 1 where the policy imitates the window's episode, 0 where it does not (the algorithm's
-    # ``imitated_episodes``, e.g. FUSION's imitate_levels); None: no such rule.
+    # Per-episode values an algorithm asks the sampler for (``Algorithm.episode_fields``; the
+    # names are ``EPISODE_FIELDS``); None where the algorithm asked for none.
+    # 1 where the policy imitates the window's episode, 0 where it does not (FUSION's imitate_levels).
     episode_imitated: Tensor | None = None  # float [B]
-    # The pace (km/h) the window's driver aimed for, when the algorithm reads one
-    # (``episode_paces``, e.g. FUSION's pace_input); None: it reads none.
+    # The pace (km/h) the window's driver aimed for (FUSION's pace_input).
     episode_pace_kph: Tensor | None = None  # float [B]
     # Steps from each step to the episode's next collision or departure (0: at this step; inf: none
     # follows): FUSION's hazard head learns "a crash within k steps" from it.
@@ -133,8 +139,7 @@ class SequenceBatch(_Batch):
             timeouts=batch["timeouts"].float(),
             episode_return=optional("episode_return"),
             episode_cost=optional("episode_cost"),
-            episode_imitated=optional("episode_imitated"),
-            episode_pace_kph=optional("episode_pace_kph"),
+            **{name: optional(name) for name in EPISODE_FIELDS},
             steps_to_crash=optional("steps_to_crash"),
         )
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 from collections import OrderedDict
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,7 @@ import torch
 from torch.utils.data import Dataset
 
 from fusiondrive.data import schema
-from fusiondrive.data.batch import SequenceBatch, TransitionBatch
+from fusiondrive.data.batch import EPISODE_FIELDS, SequenceBatch, TransitionBatch
 from fusiondrive.data.storage import (
     open_shard,
     read_episode_column,
@@ -320,8 +321,7 @@ class SequenceSampler(Dataset):
         reward_scale: float = 1.0,
         cost_scale: float = 1.0,
         episode_filter: Any = None,
-        imitated: np.ndarray | None = None,
-        paces: np.ndarray | None = None,
+        episode_fields: Mapping[str, Any] | None = None,
     ):
         if not isinstance(horizon, int) or horizon < 1:
             raise UserError(f"the sequence horizon must be a positive integer, got {horizon!r}")
@@ -332,16 +332,17 @@ class SequenceSampler(Dataset):
         self.cost_scale = float(cost_scale)
         self.episodes = _episode_list(dataset, episode_filter)
         self.step_indices = _step_indices(dataset, self.episodes)
-        # Per dataset episode, whether the policy imitates it (``Algorithm.imitated_episodes``);
-        # each window then carries its episode's flag as ``episode_imitated``.
-        if imitated is not None and np.shape(imitated) != (dataset.num_episodes,):
-            raise ValueError(f"imitated needs one flag per dataset episode ({dataset.num_episodes})")
-        self.imitated = None if imitated is None else np.asarray(imitated, dtype=bool)
-        # Per dataset episode, the pace the policy reads (``Algorithm.episode_paces``), handed to
-        # each window as ``episode_pace_kph``.
-        if paces is not None and np.shape(paces) != (dataset.num_episodes,):
-            raise ValueError(f"paces needs one value per dataset episode ({dataset.num_episodes})")
-        self.paces = None if paces is None else np.asarray(paces, dtype=np.float32)
+        # Per dataset episode, values the algorithm reads (``Algorithm.episode_fields``, e.g.
+        # FUSION's imitation flags and paces); each window carries its episode's value under the
+        # same name.
+        self.episode_fields: dict[str, np.ndarray] = {}
+        for name, values in (episode_fields or {}).items():
+            if name not in EPISODE_FIELDS:
+                known = ", ".join(EPISODE_FIELDS)
+                raise ValueError(f"{name} is not a per-episode batch field (those are {known})")
+            if np.shape(values) != (dataset.num_episodes,):
+                raise ValueError(f"{name} needs one value per dataset episode ({dataset.num_episodes})")
+            self.episode_fields[name] = np.asarray(values, dtype=np.float32)
 
     def __len__(self) -> int:
         return len(self.step_indices)
@@ -388,10 +389,8 @@ class SequenceSampler(Dataset):
         # The window's whole episode outcome (raw units): CDT relabels on the episodes' frontier.
         batch["episode_return"] = torch.from_numpy(ds.episode_returns[episode].astype(np.float32))
         batch["episode_cost"] = torch.from_numpy(ds.episode_costs[episode].astype(np.float32))
-        if self.imitated is not None:
-            batch["episode_imitated"] = torch.from_numpy(self.imitated[episode].astype(np.float32))
-        if self.paces is not None:
-            batch["episode_pace_kph"] = torch.from_numpy(self.paces[episode])
+        for name, values in self.episode_fields.items():
+            batch[name] = torch.from_numpy(values[episode])
         return batch
 
 
