@@ -3,8 +3,11 @@ side's success rate, how many (run, seed) pairs A failed where B arrived and the
 A's failure kinds there (collision, off road, timeout).
 
     python scripts/research/paired_roads.py "A-s?.json" B.json
+    python scripts/research/paired_roads.py "first60/A-*.json,next120/A-*.json" "B-first.json,B-next.json"
 
-Every A file is paired with B seed by seed (B is usually an expert, evaluated once).
+Every A run is paired with B seed by seed (B is usually an expert, evaluated once). Either side
+may be a comma-separated list of files or quoted globs: a run's episodes may be split over several
+files (seed ranges), which are joined by the training seed their configs record.
 """
 
 from __future__ import annotations
@@ -18,19 +21,36 @@ from fusiondrive.eval import load_evaluation
 from fusiondrive.eval.metrics import episode_outcome
 
 
-def episodes_by_seed(path: str) -> dict[int, dict]:
-    return {e["seed"]: e for e in load_evaluation(path)["episodes"]}
+def _paths(spec: str) -> list[str]:
+    paths = [p for part in spec.split(",") if part.strip() for p in sorted(glob.glob(part.strip()))]
+    if not paths:
+        raise UserError(f"no file matches {spec!r}")
+    return paths
+
+
+def runs_by_training_seed(spec: str) -> list[dict[int, dict]]:
+    """Per run (training seed), its episodes by scenario seed, joined over the files of ``spec``."""
+    runs: dict[object, dict[int, dict]] = {}
+    for path in _paths(spec):
+        evaluation = load_evaluation(path)
+        run = runs.setdefault(evaluation["config"].get("training_seed"), {})
+        for episode in evaluation["episodes"]:
+            if episode["seed"] in run:
+                raise UserError(f"scenario seed {episode['seed']} appears twice for one run ({path})")
+            run[episode["seed"]] = episode
+    return list(runs.values())
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("method", help="A's evaluation files (a quoted glob)")
-    parser.add_argument("against", help="B's evaluation file")
+    parser.add_argument("method", help="A's evaluation files (quoted globs, comma-separated)")
+    parser.add_argument("against", help="B's evaluation files (one run or expert)")
     args = parser.parse_args()
-    runs = [episodes_by_seed(p) for p in sorted(glob.glob(args.method))]
-    if not runs:
-        raise SystemExit(f"error: no file matches {args.method!r}")
-    other = episodes_by_seed(args.against)
+    runs = runs_by_training_seed(args.method)
+    others = runs_by_training_seed(args.against)
+    if len(others) != 1:
+        raise UserError(f"{args.against!r} holds {len(others)} runs; B is one run or expert")
+    other = others[0]
     rows: dict[str, Counter] = {}
     for run in runs:
         for seed in sorted(set(run) & set(other)):
